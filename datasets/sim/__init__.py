@@ -1,0 +1,1 @@
+"""The simulator: routes, IMU, camera, effects, images (vio simulate)."""

@@ -1,0 +1,70 @@
+"""The ``vio`` command line. It only parses arguments and dispatches to the module that
+owns each subcommand; every module exposes ``add_arguments(parser)`` and ``main(args)``.
+Errors the user can act on (VioError) are printed as one sentence, never a traceback."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, one-line help). Modules are imported lazily.
+COMMANDS = {
+    "simulate": ("vio_datasets.sim.cli", "simulate a sequence folder with injectable timing effects"),
+    "run": ("vio.run", "run VIO on a sequence folder, ROS bag or MCAP"),
+    "eval": ("vio_eval.cli_eval", "evaluate a run against ground truth (ATE, RPE, error vs speed)"),
+    "compare": ("vio_eval.compare", "run a sequence with td fixed and online and compare"),
+    "sweep": ("vio_eval.sweep", "many runs over a grid, aggregated (fleet regression)"),
+    "diagnose": ("vio_eval.diagnose", "rank the timing effects a run's model is missing"),
+    "calib-td": ("vio_calib.cli", "offline td by gyro/camera rotation-rate cross-correlation"),
+    "convert": ("vio_datasets.convert", "convert a ROS1/ROS2 bag or MCAP into a sequence folder"),
+    "demo": ("vio.demo", "simulate -> run -> eval -> diagnose on a built-in default"),
+}
+
+TD_CONVENTION = "Sign convention: t_imu = t_cam + td (camera stamps 12 ms late => td = -12 ms)."
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+    parser = argparse.ArgumentParser(prog="vio", description="Visual-inertial odometry that estimates the camera-IMU time offset td online. " + TD_CONVENTION)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = {}
+    for name, (modname, help_) in COMMANDS.items():
+        try:
+            mod = importlib.import_module(modname)
+        except ImportError as exc:  # a subcommand whose module is missing stays listed
+            if exc.name and not modname.startswith(exc.name):
+                raise
+            p = sub.add_parser(name, help=help_ + " [not available]")
+            modules[name] = None
+            continue
+        p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip() + "\n\n" + TD_CONVENTION,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        mod.add_arguments(p)
+        modules[name] = mod
+    return parser, modules
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vio_datasets.errors import VioError
+
+    parser, modules = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 1
+    mod = modules[args.command]
+    if mod is None:
+        print(f"vio {args.command}: not available in this build", file=sys.stderr)
+        return 1
+    try:
+        rc = mod.main(args)
+    except VioError as err:
+        print(f"vio {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"vio {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
