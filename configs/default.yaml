@@ -1,0 +1,68 @@
+# Default configuration of `vio run`. Every option is documented with its unit.
+# CLI flags override these; `vio run --config my.yaml` overlays a user file on this one.
+# Sign convention everywhere: t_imu = t_cam + td (camera stamps 12 ms late => td = -12 ms).
+
+td:
+  mode: online            # fixed | online: estimate td (and enabled time models) in the window
+  init_ms: 0.0            # [ms] initial td (or the fixed value in fixed mode)
+  prior_sigma_ms: 30.0    # [ms] sigma of the initial td prior (>= 30 ms so 30 ms offsets are found)
+  random_walk_ms_per_sqrt_s: 0.05  # [ms/sqrt(s)] td random walk: lets a drifting offset be tracked
+  gate_sigma_ms: 1.5      # [ms] td is updated only when the window alone pins it to better than this
+  recut_threshold_ms: 0.1 # [ms] re-cut the preintegration intervals when td moves more than this
+
+models:                   # extra effect models (names of shared/FORMATS.md); `--model NAME` adds one
+  enabled: []
+  exposure_prior_sigma: 1.0          # [-] prior sigma of k in td = td0 + k*exposure
+  clock_drift_prior_sigma_ppm: 200.0 # [ppm] prior sigma of the camera clock drift rate
+  rolling_shutter_prior_sigma_us: 60.0  # [us] prior sigma of the line time (0 = global shutter)
+  extrinsics_prior_sigma_deg: 2.0    # [deg] prior sigma of the camera-IMU rotation correction
+  extrinsics_prior_sigma_cm: 5.0     # [cm] prior sigma of the lever-arm correction
+  imu_batch_gap_ratio: 0.2           # [-] stamps closer than this x nominal period are one burst
+  frame_drops_gap_ratio: 1.5         # [-] camera stamp gaps above this x period are drops
+
+window:
+  size: 10                # [keyframes] sliding-window length (every frame is a keyframe)
+  max_iterations: 4       # [-] Levenberg-Marquardt iterations per frame
+  lm_lambda0: 1.0e-4      # [-] initial LM damping (relative to the diagonal)
+
+vision:
+  pixel_sigma_px: 1.0     # [px] observation noise (converted to normalised units with the focal)
+  huber_px: 2.0           # [px] robust (Huber) threshold on the whitened residual
+  chi2_gate: 9.21         # [-] per-observation chi-square gate (2 dof, 99 %) to reject outliers
+  max_landmarks: 220      # [-] landmarks kept in the window (best-observed first)
+  min_parallax_deg: 1.0   # [deg] triangulation needs this much parallax
+  min_depth_m: 0.2        # [m] points closer than this (or behind) are rejected
+  max_depth_m: 80.0       # [m]
+
+imu:
+  noise_scale: 1.0        # [-] multiplies the sensor.yaml noise densities
+  integration_sigma: 1.0e-4  # [-] GTSAM preintegration integration uncertainty (sqrt)
+  gravity: 9.81           # [m/s^2]
+
+static:                   # zero-velocity detection (a parked robot must not drift)
+  gyro_max_rad_s: 0.01    # [rad/s] max gyro deviation from its mean over the frame interval
+  accel_max_m_s2: 0.08    # [m/s^2] max accel-norm deviation from its mean over the interval
+  image_max_px: 0.3       # [px] max median feature displacement between frames
+  zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint
+  still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion pose constraint (rotation: /1 m)
+
+init:
+  still_s: 0.8            # [s] IMU span looked at for static initialisation
+  motion_frames: 12       # [frames] frames used by the visual-inertial initialisation from motion
+  bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias
+  bias_accel_sigma: 0.2   # [m/s^2] prior sigma of the initial accel bias
+  velocity_sigma: 0.05    # [m/s] prior sigma of the initial velocity (motion init: x10)
+
+frontend:                 # image front end (used when there is no tracks.csv or --frontend klt)
+  max_features: 150       # [-]
+  min_distance_px: 20     # [px]
+  klt_win_px: 21          # [px]
+  klt_levels: 3           # [-]
+  fb_max_err_px: 1.0      # [px] forward-backward consistency limit
+  ransac_thresh_px: 1.0   # [px]
+  clahe: true             # photometric normalisation against auto-exposure swings
+  clahe_clip: 3.0         # [-]
+
+output:
+  mcap: true              # write RUN/vio.mcap (ROS2 messages for Foxglove)
+  progress: true          # progress bar
