@@ -124,16 +124,31 @@ def _sampson(params: np.ndarray, R0: np.ndarray, h1: np.ndarray, h2: np.ndarray)
     return num / den
 
 
-def refine_rotation_translation(R0: np.ndarray, x1: np.ndarray, x2: np.ndarray, scale: float) -> np.ndarray:
+def refine_rotation_translation(R0: np.ndarray, x1: np.ndarray, x2: np.ndarray, scale: float,
+                                rounds: int = 3) -> np.ndarray:
     """Least-squares (R, t) on the Sampson error from R0; t starts at its linear solution
-    given R0 (x2^T [t]x R x1 = t . ((R x1) x x2) = 0). Returns the refined R."""
+    given R0 (x2^T [t]x R x1 = t . ((R x1) x x2) = 0). Returns the refined R.
+
+    Small baselines make (R, t) ill-conditioned (a sideways translation looks like a yaw),
+    so the few outliers that pass RANSAC pull R noticeably: each round drops observations
+    beyond 3 robust sigmas (MAD) of the residuals and refits from the current solution.
+    """
     h1 = np.column_stack([x1, np.ones(len(x1))])
     h2 = np.column_stack([x2, np.ones(len(x2))])
     A = np.cross(h1 @ R0.T, h2)
-    t0 = np.linalg.svd(A, full_matrices=False)[2][-1]
-    sol = least_squares(_sampson, np.concatenate([np.zeros(3), t0]), args=(R0, h1, h2),
-                        loss="soft_l1", f_scale=scale, x_scale="jac", max_nfev=50)
-    return Rotation.from_rotvec(sol.x[:3]).as_matrix() @ R0
+    params = np.concatenate([np.zeros(3), np.linalg.svd(A, full_matrices=False)[2][-1]])
+    keep = np.ones(len(h1), bool)
+    for _ in range(rounds):
+        sol = least_squares(_sampson, params, args=(R0, h1[keep], h2[keep]),
+                            loss="soft_l1", f_scale=scale, x_scale="jac", max_nfev=100)
+        params = sol.x
+        r = np.abs(_sampson(params, R0, h1, h2))
+        sigma = 1.4826 * np.median(r[keep])
+        new_keep = r <= max(3.0 * sigma, 1e-3 * scale)
+        if new_keep.sum() < 8 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return Rotation.from_rotvec(params[:3]).as_matrix() @ R0
 
 
 def rate_from_rotation(R: np.ndarray, dt_s: float) -> np.ndarray:
