@@ -42,7 +42,7 @@ imu:
 static:                   # zero-velocity detection (a parked robot must not drift)
   gyro_max_rad_s: 0.01    # [rad/s] max gyro deviation from its mean over the frame interval
   accel_max_m_s2: 0.08    # [m/s^2] max accel-norm deviation from its mean over the interval
-  image_max_px: 0.3       # [px] max median feature displacement between frames
+  image_max_px: 1.5       # [px] max median feature displacement between frames (noise included)
   zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint
   still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion pose constraint (rotation: /1 m)
 

@@ -1,0 +1,298 @@
+"""`vio run` as a function: load a sequence (folder, bag or MCAP), apply the input-side
+effect models (IMU burst back-dating, frame re-stamping), feed frames to the estimator,
+write the run directory of shared/FORMATS.md (trajectory.tum, td.csv, summary.json, plus
+cov-free extras: frames.csv with per-frame status and residuals.npz for `vio diagnose`).
+
+It owns files and the frame loop; the estimation itself is vio.estimator.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from vio_configs import load_config
+from vio_datasets.errors import VioError
+from vio_datasets.timefmt import td_words
+from vio_datasets.types import Sequence
+from vio_factors.camera import CameraModel
+from vio_factors.imu import ImuBuffer
+
+from .estimator import Estimator
+from . import preprocess
+
+MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
+               "frame_drops", "extrinsics")
+THETA_MODELS = ("exposure", "clock_drift", "rolling_shutter")
+
+
+def load_source(source, repair: bool = True) -> Sequence:
+    p = Path(source)
+    if not p.exists():
+        raise VioError(f"{p} does not exist")
+    try:
+        from vio_datasets.rosbag import is_recording, load_recording
+        if is_recording(p):
+            return load_recording(p)
+    except ImportError:
+        pass
+    from vio_datasets.io import load_sequence
+    return load_sequence(p, repair=repair)
+
+
+def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dict, progress: bool):
+    """Per frame: (track_ids, xy normalised, vel [1/s], row - H/2)."""
+    tracks = seq.tracks
+    if frontend == "klt" or tracks is None:
+        if not any(p is not None for p in seq.frames.paths):
+            raise VioError("the sequence has neither cam0/tracks.csv nor images in cam0/data/")
+        from .frontend import track_sequence
+        tracks = track_sequence(seq, cfg["frontend"], progress=progress)
+    ft = seq.frames.t_ns
+    order = np.argsort(tracks.t_ns, kind="stable")
+    tt = tracks.t_ns[order]
+    fidx = np.searchsorted(ft, tt)
+    ok = (fidx < ft.shape[0]) & (ft[np.minimum(fidx, ft.shape[0] - 1)] == tt)
+    if not ok.all():
+        seq.count("tracks.csv:observations_not_on_a_frame_dropped", int((~ok).sum()))
+    order, fidx = order[ok], fidx[ok]
+    ids = tracks.track_id[order]
+    uv = tracks.uv[order]
+    xy_all = cam.undistort(uv)
+    bounds = np.searchsorted(fidx, np.arange(ft.shape[0] + 1))
+    H = cam.height
+    out = []
+    prev = {}
+    t_s = (ft - ft[0]) * 1e-9
+    for f in range(ft.shape[0]):
+        a, b = bounds[f], bounds[f + 1]
+        tid = ids[a:b]
+        xy = xy_all[a:b]
+        vel = np.zeros_like(xy)
+        if f > 0 and prev:
+            dt = t_s[f] - t_s[f - 1]
+            pi, pxy = prev["ids"], prev["xy"]
+            common, ia, ib = np.intersect1d(tid, pi, return_indices=True)
+            if dt > 0:
+                vel[ia] = (xy[ia] - pxy[ib]) / dt
+        out.append((tid, xy, vel, uv[a:b, 1] - H / 2.0, uv[a:b]))
+        prev = {"ids": tid, "xy": xy}
+    return out
+
+
+def _is_static(imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg) -> bool:
+    sc = cfg["static"]
+    gy, ac = imu.window(t0, t1)
+    if gy.shape[0] < 2:
+        return False
+    if np.abs(gy - gy.mean(0)).max() > sc["gyro_max_rad_s"] * 3 or np.linalg.norm(gy.mean(0)) > 0.05:
+        return False
+    an = np.linalg.norm(ac, axis=1)
+    if np.abs(an - an.mean()).max() > sc["accel_max_m_s2"] * 3:
+        return False
+    common, ia, ib = np.intersect1d(obs_cur[0], obs_prev[0], return_indices=True)
+    if common.size < 10:
+        return False
+    disp = np.linalg.norm(obs_cur[4][ia] - obs_prev[4][ib], axis=1)
+    return bool(np.median(disp) < sc["image_max_px"])
+
+
+def run_sequence(source, out_dir, config=None, progress: bool | None = None, **overrides) -> dict:
+    """Run VIO on `source` and write the run directory. overrides: td_mode, td_init_ms,
+    models (list of effect names), frontend ('tracks'|'klt'), window, any config section."""
+    t_wall0 = time.perf_counter()
+    cfg = config if isinstance(config, dict) else load_config(config)
+    cfg = json.loads(json.dumps(cfg))
+    models = list(overrides.pop("models", None) or cfg["models"]["enabled"] or [])
+    for m in models:
+        if m not in MODEL_NAMES:
+            raise VioError(f"unknown model {m!r}; known: {', '.join(MODEL_NAMES)}")
+    td_mode = overrides.pop("td_mode", None) or cfg["td"]["mode"]
+    if "time_offset" in models:
+        td_mode = "online"
+    if td_mode not in ("fixed", "online"):
+        raise VioError(f"td mode must be fixed or online, not {td_mode!r}")
+    td_init_ms = overrides.pop("td_init_ms", None)
+    td_init_ms = cfg["td"]["init_ms"] if td_init_ms is None else float(td_init_ms)
+    frontend = overrides.pop("frontend", None) or "tracks"
+    for k, v in overrides.items():
+        if k in cfg and isinstance(cfg[k], dict) and isinstance(v, dict):
+            cfg[k].update(v)
+        elif v is not None:
+            raise VioError(f"unknown override {k!r}")
+    if progress is None:
+        progress = bool(cfg["output"]["progress"])
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    t_io0 = time.perf_counter()
+    seq = load_source(source)
+    if seq.gt is None and seq.imu is None:
+        raise VioError(f"{source}: no IMU data")
+    pre_report = {}
+    if "imu_batch" in models:
+        pre_report["imu_batch"] = preprocess.backdate_imu_bursts(seq, cfg["models"]["imu_batch_gap_ratio"])
+    if "frame_drops" in models:
+        pre_report["frame_drops"] = preprocess.restamp_frames(seq, cfg["models"]["frame_drops_gap_ratio"])
+    preprocess.check_imu_monotonic(seq)
+    cam = CameraModel(seq.cam)
+    obs = _frame_observations(seq, cam, frontend, cfg, progress)
+    t_io = time.perf_counter() - t_io0
+
+    t_ref_ns = int(seq.imu.t_ns[0])
+    imu_t = (seq.imu.t_ns - t_ref_ns) * 1e-9
+    imu = ImuBuffer(imu_t, seq.imu.gyro, seq.imu.accel)
+    cam_t = (seq.frames.t_ns - t_ref_ns) * 1e-9
+    exposure_s = (seq.frames.exposure_ns * 1e-9 if seq.frames.exposure_ns is not None
+                  else np.zeros(cam_t.shape[0]))
+    if "exposure" in models and seq.frames.exposure_ns is None:
+        raise VioError("model 'exposure' needs cam0/exposure.csv, which this sequence does not have")
+    theta_models = [m for m in THETA_MODELS if m in models]
+    est = Estimator(cfg, imu, seq.imu_calib, seq.cam.T_BS, cam.focal, theta_models,
+                    "extrinsics" in models, td_init_ms * 1e-3, td_mode,
+                    t_drift_ref=float(cam_t[0]))
+    est.central_velocity = frontend == "tracks"
+
+    rows = []
+    frames_used = 0
+    skipped = 0
+    initialised = False
+    init_kind = None
+    n = cam_t.shape[0]
+    bar = tqdm(total=n, desc="vio run", unit="frame", disable=not progress, leave=False)
+    prev_obs = None
+    for f in range(n):
+        bar.update(1)
+        tid, xy, vel, row_c, uv = obs[f]
+        t_state_guess = cam_t[f] + td_init_ms * 1e-3
+        if t_state_guess <= imu_t[0] + 1e-3 or t_state_guess >= imu_t[-1] - 1e-3:
+            skipped += 1
+            continue
+        if not initialised:
+            kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
+            init = _initialise(seq, est, kf, cfg, imu_t, t_ref_ns, f, obs, cam_t, td_init_ms)
+            if init is None:
+                skipped += 1
+                est.next_id -= 1
+                continue
+            initialised = True
+            init_kind = init
+        else:
+            kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
+            static = _is_static(imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
+            est.add_keyframe(kf, static)
+        prev_obs = obs[f]
+        res = est.optimise()
+        frames_used += 1
+        rows.append((t_ref_ns, res))
+        if est.window_full():
+            est.marginalise_oldest()
+    bar.close()
+    if not initialised:
+        raise VioError("could not initialise: no still period at the start and the "
+                       "visual-inertial initialisation from motion failed")
+    est.flush()
+    t_w0 = time.perf_counter()
+    _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
+    t_io += time.perf_counter() - t_w0
+    wall = time.perf_counter() - t_wall0
+    duration = float(cam_t[-1] - cam_t[0]) if n > 1 else 0.0
+    last = rows[-1][1]
+    counters = dict(seq.counters)
+    counters.update({k: v for k, v in est.counters.__dict__.items()})
+    counters["frames_skipped_outside_imu"] = skipped
+    summary = {
+        "sequence": str(Path(source).resolve()),
+        "td_mode": td_mode,
+        "models": models,
+        "td_init_s": td_init_ms * 1e-3,
+        "td_final_s": last.td,
+        "td_sigma_s": last.sigma,
+        "td_final_words": td_words(last.td, last.sigma),
+        "td_last_good_s": est.last_good_td,
+        "theta": {name: {"value": float(v), "sigma": float(s)} for name, v, s in zip(est.theta_models, last.theta, last.theta_sigma)},
+        "frames": frames_used,
+        "duration_s": duration,
+        "wall_time_s": wall,
+        "realtime_factor": duration / wall if wall > 0 else None,
+        "initialisation": init_kind,
+        "frontend": frontend,
+        "status_counts": {s: sum(1 for _, r in rows if r.status == s) for s in ("estimating", "held", "fixed")},
+        "stage_times_s": dict(est.times.as_dict(), io=round(t_io, 4)),
+        "counters": counters,
+        "preprocess": pre_report,
+        "window": cfg["window"]["size"],
+    }
+    if "clock_drift" in est.theta_models:
+        k = est.theta_models.index("clock_drift")
+        summary["clock_drift_ppm"] = {"value": float(last.theta[k] * 1e6), "sigma": float(last.theta_sigma[k] * 1e6)}
+    if est.ext:
+        T_est = est.T_bc().matrix()
+        summary["extrinsics"] = {"T_BS_estimated": T_est.tolist(), "T_BS_written": np.asarray(seq.cam.T_BS).tolist()}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if cfg["output"]["mcap"]:
+        try:
+            from .mcap_out import write_run_mcap
+            write_run_mcap(out)
+        except ImportError:
+            pass
+    return summary
+
+
+def _initialise(seq, est, kf, cfg, imu_t, t_ref_ns, f, obs, cam_t, td_init_ms):
+    from .init import static_init
+    ic = cfg["init"]
+    t0 = kf.t_state
+    t0_ns = t_ref_ns + int(round(t0 * 1e9))
+    t1_ns = t0_ns + int(round(ic["still_s"] * 1e9))
+    res = static_init(seq.imu, t0_ns - int(0.1e9), t1_ns, seq.imu_calib.gyroscope_noise_density,
+                      seq.imu_calib.accelerometer_noise_density, g_norm=cfg["imu"]["gravity"])
+    if res is not None:
+        est.initialise(kf, res.R_wb, np.zeros(3), np.zeros(3), res.bg, res.ba, moving=False)
+        return "static"
+    from .init import motion_init
+    nfr = int(ic["motion_frames"])
+    if f + nfr > len(obs):
+        return None
+    ft = seq.frames.t_ns[f:f + nfr] + int(round(td_init_ms * 1e6))
+    mres = motion_init(seq.imu, ft, [(o[0], o[1]) for o in obs[f:f + nfr]], seq.cam.T_BS,
+                       bg0=np.zeros(3), g_norm=cfg["imu"]["gravity"], n_frames=nfr,
+                       focal_px=est.focal, gyro_noise_density=seq.imu_calib.gyroscope_noise_density,
+                       accel_noise_density=seq.imu_calib.accelerometer_noise_density)
+    if not mres.success:
+        return None
+    est.initialise(kf, mres.R_wb[0], mres.p_wb[0], mres.v_w[0], mres.bg, mres.ba, moving=True)
+    for tid, P in mres.landmarks.items():
+        est.track_point[int(tid)] = np.asarray(P, float)
+    for c in kf.chunk:
+        t = int(est.ch_track[c])
+        if t in est.track_point:
+            est.ch_P[c] = est.track_point[t]
+            est.ch_has_init[c] = True
+    return "motion"
+
+
+def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models, cfg):
+    poses = sorted(est.finished_poses, key=lambda p: p[0])
+    with open(out / "trajectory.tum", "w") as fh:
+        fh.write("# timestamp tx ty tz qx qy qz qw  (body in world, IMU clock, s)\n")
+        for t, P in poses:
+            q = P.rotation().toQuaternion()
+            tr = P.translation()
+            ts = (t_ref_ns + t * 1e9) * 1e-9
+            fh.write(f"{ts:.9f} {tr[0]:.9f} {tr[1]:.9f} {tr[2]:.9f} {q.x():.9f} {q.y():.9f} {q.z():.9f} {q.w():.9f}\n")
+    with open(out / "td.csv", "w") as fh:
+        fh.write("#t [s],td [s],sigma [s],excitation,status\n")
+        for tr, r in rows:
+            ts = (tr + r.t_state * 1e9) * 1e-9
+            fh.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
+    if len(est.theta_models) > 1:
+        with open(out / "theta.csv", "w") as fh:
+            fh.write("#t [s]," + ",".join(f"{m},{m}_sigma" for m in est.theta_models) + ",status\n")
+            for tr, r in rows:
+                ts = (tr + r.t_state * 1e9) * 1e-9
+                vals = ",".join(f"{v:.9e},{s:.9e}" for v, s in zip(r.theta, r.theta_sigma))
+                fh.write(f"{ts:.9f},{vals},{r.status}\n")
