@@ -117,10 +117,14 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
              effects=(), images: bool = False, exposure: str = "auto", exposure_ms: float = 5.0,
              pixel_noise_px: float = 0.7, camera_rate_hz: float = 20.0, imu_rate_hz: float = 200.0,
              still_start_s: float = 1.0, n_landmarks: int | None = None, imu_noise: bool = True,
-             max_tracks: int = MAX_TRACKS, name: str | None = None, progress: bool = False) -> SimResult:
+             max_tracks: int = MAX_TRACKS, camera_phase_ms: float = 0.0, name: str | None = None,
+             progress: bool = False) -> SimResult:
     """Simulate one sequence. Units: speed m/s, duration s (IMU span), exposure_ms ms (fixed
     mode), pixel_noise_px px (Gaussian sigma per axis), rates Hz, still_start_s s. ``effects``:
-    strings "NAME:param=value,..." (effects.parse_effect) or (name, params) pairs."""
+    strings "NAME:param=value,..." (effects.parse_effect) or (name, params) pairs.
+    ``camera_phase_ms``: true frame instants start this much after the IMU sample grid point
+    (0 = every frame instant is an IMU instant, as in EuRoC's hardware-synchronised rig).
+    ``max_tracks``: the tracker's cap on tracks per frame."""
     eff = fx.parse_effects(effects)
     if camera_rate_hz <= 0 or imu_rate_hz <= 0:
         raise VioError("camera_rate_hz and imu_rate_hz must be positive")
@@ -135,7 +139,9 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
 
     # ---- camera frames: true instants and exposure
     period_ns = int(round(1e9 / camera_rate_hz))
-    cam_start_ns = T0_NS + int(round(CAM_MARGIN_S * 1e9))
+    if not (0.0 <= camera_phase_ms < 1e3 / camera_rate_hz):
+        raise VioError("camera_phase_ms must be in [0, one camera period)")
+    cam_start_ns = T0_NS + int(round(CAM_MARGIN_S * 1e9)) + int(round(camera_phase_ms * 1e6))
     n_frames = int(np.floor((duration - 2 * CAM_MARGIN_S) * 1e9 / period_ns)) + 1
     counter_all = np.arange(n_frames, dtype=np.int64)
     t_true_all = cam_start_ns + counter_all * period_ns
@@ -237,6 +243,7 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
         "exposure_ms": float(exposure_ms) if exposure == "fixed" else None,
         "pixel_noise_px": float(pixel_noise_px), "camera_rate_hz": float(camera_rate_hz),
         "imu_rate_hz": float(imu_rate_hz), "imu_noise": bool(imu_noise),
+        "camera_phase_ms": float(camera_phase_ms), "max_tracks": int(max_tracks),
         "effects": effects_list,
         "effect_order": list(fx.ORDER),
         "td_true_s": float(td_pf[0]) if const else None,

@@ -71,7 +71,7 @@ def _ground(rng, path, route, dens):
     pts = [
         _rect(rng, (x0, -half, 0.0), (L, 0, 0), (0, 0, 3.5), 1.3 * dens),   # right wall
         _rect(rng, (x0, +half, 0.0), (L, 0, 0), (0, 0, 3.5), 1.3 * dens),   # left wall
-        _rect(rng, (x0, -half, 0.0), (L, 0, 0), (0, 2 * half, 0), 0.45 * dens),  # floor
+        _rect(rng, (x0, -half, 0.0), (L, 0, 0), (0, 2 * half, 0), 0.9 * dens),  # floor
         _rect(rng, (x1, -half, 0.0), (0, 2 * half, 0), (0, 0, 3.5), 1.3 * dens),  # end wall
     ]
     # pillars and boxes along both walls, one every ~4 m
