@@ -148,10 +148,15 @@ def _read_text(path: Path) -> str:
     return text
 
 
+_ROW_START = frozenset("0123456789+-.")
+
+
 def _data_rows(text: str):
     """Non-blank, non-comment lines and their 1-based line numbers."""
     lines = text.split("\n")
-    keep = [i for i, s in enumerate(lines) if s.strip() and not s.lstrip().startswith("#")]
+    # the first test settles almost every line of a real file (rows start with a digit)
+    keep = [i for i, s in enumerate(lines)
+            if s and (s[0] in _ROW_START or (s.strip() and not s.lstrip().startswith("#")))]
     rows = [lines[i] for i in keep]
     line_no = np.asarray(keep, dtype=np.int64) + 1
     # A header without '#' ("timestamp,filename") at the top is tolerated.
@@ -414,7 +419,7 @@ def _check_units(table: _Table, period_s=None, ref_t_ns=None) -> None:
                             _unit_message(unit, f"first stamp {int(t[0])}"))
 
 
-def _check_order(table: _Table, repair: bool, counters: dict, what: str = "timestamps") -> None:
+def _check_order(table: _Table, repair: bool, counters: dict, what: str = "timestamp(s)") -> None:
     """Strictly increasing stamps. Without repair: error with count and first offending line.
     With repair: stable sort, then drop later duplicates; both counted."""
     t = table.data["t"]
@@ -665,6 +670,9 @@ def resolve_inside(base: Path, rel: str, file, line) -> Path:
     return p
 
 
+_PLAIN_NAME = re.compile(r"[^/\\:]+\Z")     # no folder separators, no drive letter
+
+
 def _frame_paths(tab: _Table, data_dir: Path) -> list:
     """Absolute Path per frame when the image file exists, else None. Escapes are errors."""
     base = data_dir.resolve()
@@ -674,12 +682,15 @@ def _frame_paths(tab: _Table, data_dir: Path) -> list:
             entries = {e.name: e for e in it}
     out = []
     for name, line in zip(tab.data["name"], tab.line):
-        e = entries.get(name)
-        if e is not None and not e.is_symlink() and "/" not in name and "\\" not in name \
-                and name not in (".", ".."):
-            out.append(base / name if e.is_file() else None)      # fast path: plain file
-            continue
-        p = resolve_inside(base, name, tab.path, int(line))
+        if _PLAIN_NAME.match(name) and name not in (".", ".."):
+            e = entries.get(name)
+            if e is None:               # a plain name that is not there cannot point anywhere
+                out.append(None)
+                continue
+            if not e.is_symlink():
+                out.append(base / name if e.is_file() else None)
+                continue
+        p = resolve_inside(base, name, tab.path, int(line))     # symlinks, sub-folders, escapes
         out.append(p if p.is_file() else None)
     return out
 
@@ -871,6 +882,8 @@ def load_sequence(path, repair: bool = False, require_images: bool = False,
         cam_tab = _load_cam_table(cam_dir / "data.csv", cam.rate_hz, repair, counters)
         step("cam0/data.csv")
 
+        # image names first: an escape from cam0/data/ is an error whatever else is wrong
+        cam_tab.data["path"] = _frame_paths(cam_tab, cam_dir / "data")
         frame_t = cam_tab.data["t"]
         keep = np.ones(frame_t.size, bool)
         extra = {}
@@ -896,7 +909,7 @@ def load_sequence(path, repair: bool = False, require_images: bool = False,
                                      counters)
             step("cam0/tracks.csv")
 
-        paths = _frame_paths(cam_tab, cam_dir / "data")
+        paths = cam_tab.data["path"]
         missing = [i for i, p in enumerate(paths) if p is None]
         _count(counters, "cam0/data.csv:missing_images", len(missing))
         if missing and require_images and tracks is None:
@@ -1075,6 +1088,14 @@ def write_sequence(seq: Sequence, root, images: dict | None = None) -> Path:
         f.writelines(f"{s},{n}\n" for s, n in zip(t.tolist(), names))
     (cam_dir / "sensor.yaml").write_text(_cam_yaml(seq.cam))
 
+    # optional files: written when present in seq, removed when a previous write left one
+    gt_file = mav / "state_groundtruth_estimate0" / "data.csv"
+    for f, present in ((cam_dir / "exposure.csv", fr.exposure_ns is not None),
+                       (cam_dir / "sequence.csv", fr.counter is not None),
+                       (cam_dir / "tracks.csv", seq.tracks is not None),
+                       (gt_file, seq.gt is not None)):
+        if not present and f.is_file():
+            f.unlink()
     if fr.exposure_ns is not None:
         _write_csv(cam_dir / "exposure.csv", EXPOSURE_HEADER,
                    [t, _as_int64(fr.exposure_ns, "frames.exposure_ns")])
