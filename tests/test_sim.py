@@ -269,6 +269,20 @@ def test_clock_drift():
     assert res.truth["td_model"]["drift_s_per_s"] == pytest.approx(-100e-6)
 
 
+def test_combined_clock_effects_follow_td_model():
+    res = simulate("figure8", duration=8.0, camera_phase_ms=2.345,
+                   effects=["clock_drift:ppm=-40", "exposure:latency_ms=3", "time_offset:td_ms=4"])
+    t_true, _, e = _frames(res)
+    assert np.all((t_true - res.truth["t0_ns"]) % 5_000_000 == 2_345_000)   # off the IMU grid
+    m = res.truth["td_model"]
+    pred = m["td0_s"] + m["k_exposure"] * e * 1e-9 + m["drift_s_per_s"] * (t_true - m["t_ref_ns"]) * 1e-9
+    assert np.abs(pred - np.array(res.truth["td_true_per_frame_s"])).max() < 1.5e-9
+    assert m["td0_s"] == pytest.approx(0.004 - 0.003)
+    expect = (t_true - 4 * MS - e // 2 + 3 * MS
+              + np.rint(-40e-6 * (t_true - t_true[0])).astype(np.int64))
+    assert np.array_equal(res.seq.frames.t_ns, expect)
+
+
 def test_imu_batch():
     base = simulate("slalom", duration=5.0)
     res = simulate("slalom", duration=5.0, effects=["imu_batch:size=32,latency_ms=1.5"])

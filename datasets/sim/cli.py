@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--still-start", type=float, default=1.0,
                    help="seconds fully still at the start (default 1.0)")
     p.add_argument("--landmarks", type=int, default=None, help="number of landmarks (default: automatic)")
+    p.add_argument("--camera-phase-ms", type=float, default=0.0,
+                   help="frame instants this long after an IMU sample instant, ms (default 0)")
+    p.add_argument("--max-tracks", type=int, default=150, help="tracks per frame cap (default 150)")
     p.add_argument("--no-imu-noise", action="store_true", help="exact IMU, zero biases")
     p.add_argument("--out", default=None, help="sequence folder to write (default sim_<route>_s<seed>)")
     p.add_argument("--force", action="store_true", help="replace an existing simulated sequence at --out")
@@ -103,7 +106,8 @@ def main(args) -> int:
                    exposure_ms=args.exposure_ms, pixel_noise_px=args.pixel_noise,
                    camera_rate_hz=args.camera_rate, imu_rate_hz=args.imu_rate,
                    still_start_s=args.still_start, n_landmarks=args.landmarks,
-                   imu_noise=not args.no_imu_noise, progress=True)
+                   imu_noise=not args.no_imu_noise, camera_phase_ms=args.camera_phase_ms,
+                   max_tracks=args.max_tracks, progress=True)
     root = res.write(out)
     tr = res.truth
     print(f"wrote {root} ({len(res.seq.frames)} frames, {len(res.seq.imu)} IMU samples, "

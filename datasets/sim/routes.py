@@ -194,7 +194,7 @@ def _heading(P1, P2):
 
 class Weave(PathRoute):
     """Ground path x = s, y = A sin(2 pi s / L); heading along the tangent (non-holonomic)."""
-    height = 0.40       # body height above the floor, m
+    height = 0.70       # body (IMU) height above the floor, m (a delivery robot)
     amplitude = 1.2     # lateral weave amplitude, m
     wavelength = 10.0   # m
 
