@@ -124,15 +124,16 @@ def plot_td_over_time(series_list, path, title="td over time", td_true_s=None):
     return _save(fig, path)
 
 
-def plot_td_vs_exposure(exposure_s, td_s, status, fit, path, title="td vs exposure time"):
+def plot_td_vs_exposure(exposure_s, td_s, used, fit, path, title="td vs exposure time"):
+    """used: which frames entered the fit (converged, estimating); the others are grey."""
     fig, ax = _new()
     ax = ax[0, 0]
     ex = np.asarray(exposure_s) * 1e3
     td = np.asarray(td_s) * 1e3
-    est = np.asarray(status) == "estimating"
-    ax.plot(ex[est], td[est], ".", ms=4, label="frames (estimating)")
+    est = np.asarray(used, bool)
+    ax.plot(ex[est], td[est], ".", ms=4, label="frames in the fit (estimating, converged)")
     if (~est).any():
-        ax.plot(ex[~est], td[~est], ".", ms=4, color="grey", label="frames (held/fixed)")
+        ax.plot(ex[~est], td[~est], ".", ms=4, color="grey", alpha=0.5, label="other frames (converging, held or fixed)")
     if fit.get("slope") is not None:
         xx = np.linspace(ex.min(), ex.max(), 20)
         ax.plot(xx, (fit["intercept_s"] + fit["slope"] * xx * 1e-3) * 1e3, color="tab:red",

@@ -129,13 +129,28 @@ def match_exposure(series: TdSeries, frame_t_ns: np.ndarray, exposure_ns: np.nda
     return np.nonzero(ok)[0], ex[j[ok]]
 
 
-def td_vs_exposure(series: TdSeries, frame_t_ns, exposure_ns) -> dict:
-    """Fit td = td0 + k * exposure over the 'estimating' rows (all rows when none):
-    k (slope, s of td per s of exposure), td0, Pearson rho, n. Nulls when exposure is constant."""
+def exposure_rows(series: TdSeries, frame_t_ns, exposure_ns):
+    """(rows, exposure_s, used): td rows matched to a frame, their exposure, and which of them
+    enter the fit: 'estimating' rows past the convergence transient (sigma at most twice the
+    median sigma of the last half of the estimating rows); all matched rows when fewer than 3
+    qualify (e.g. a fixed-td run)."""
     rows, ex = match_exposure(series, frame_t_ns, exposure_ns)
-    use = series.status[rows] == "estimating"
-    if use.sum() >= 3:
-        rows, ex = rows[use], ex[use]
+    est = series.status[rows] == "estimating"
+    used = est.copy()
+    if est.sum() >= 3:
+        sig = series.sigma_s[rows][est]
+        ref = float(np.median(sig[len(sig) // 2:]))
+        used = est & (series.sigma_s[rows] <= 2.0 * ref)
+    if used.sum() < 3:
+        used = np.ones(rows.size, bool)
+    return rows, ex, used
+
+
+def td_vs_exposure(series: TdSeries, frame_t_ns, exposure_ns) -> dict:
+    """Fit td = td0 + k * exposure over the converged 'estimating' rows (exposure_rows):
+    k (slope, s of td per s of exposure), td0, Pearson rho, n. Nulls when exposure is constant."""
+    rows, ex, used = exposure_rows(series, frame_t_ns, exposure_ns)
+    rows, ex = rows[used], ex[used]
     td = series.td_s[rows]
     out = {"n": int(rows.size), "slope": None, "intercept_s": None, "rho": None,
            "exposure_range_s": [float(ex.min()), float(ex.max())] if ex.size else None}
@@ -164,7 +179,7 @@ def td_report(run_dir: str | Path, frame_t_ns=None, exposure_ns=None, plots: boo
         P.plot_td_over_time([(run_dir.name or "run", s)], run_dir / "td_over_time.png")
         rep["figures"] = ["td_over_time.png"]
         if "vs_exposure" in rep:
-            rows, ex = match_exposure(s, frame_t_ns, exposure_ns)
-            P.plot_td_vs_exposure(ex, s.td_s[rows], s.status[rows], rep["vs_exposure"], run_dir / "td_vs_exposure.png")
+            rows, ex, used = exposure_rows(s, frame_t_ns, exposure_ns)
+            P.plot_td_vs_exposure(ex, s.td_s[rows], used, rep["vs_exposure"], run_dir / "td_vs_exposure.png")
             rep["figures"].append("td_vs_exposure.png")
     return rep

@@ -71,7 +71,7 @@ def write_fake_sequence(seq_dir, v0=2.0, td_true_ms=-12.0, duration=30.0, exposu
     seq_dir = Path(seq_dir)
     seq_dir.mkdir(parents=True, exist_ok=True)
     (seq_dir / "fake_params.json").write_text(json.dumps({"v0": v0, "duration": duration, "exposure": exposure}))
-    Path(str(seq_dir) + ".truth.json").write_text(json.dumps({"td_s": td_true_ms * 1e-3}))
+    Path(str(seq_dir) + ".truth.json").write_text(json.dumps({"td_true_s": td_true_ms * 1e-3}))
     return seq_dir
 
 
@@ -93,7 +93,7 @@ def fake_run_sequence(source, out_dir, config=None, td_mode="online", td_init_ms
     source, out_dir = Path(source), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     prm = json.loads((source / "fake_params.json").read_text())
-    td_true = json.loads(Path(str(source) + ".truth.json").read_text())["td_s"]
+    td_true = json.loads(Path(str(source) + ".truth.json").read_text())["td_true_s"]
     t = camera_stamps(prm["duration"])
     n = t.size
     if td_mode == "fixed":
@@ -105,7 +105,7 @@ def fake_run_sequence(source, out_dir, config=None, td_mode="online", td_init_ms
         td = td_true + (td_init_ms * 1e-3 - td_true) * np.exp(-k / 30.0) + 2e-4
         sig = 3e-3 * np.exp(-k / 60.0) + 2e-4
         status = ["estimating"] * n
-        for i in range(200, 240):
+        for i in range(n // 3, min(n, n // 3 + 40)):
             status[i] = "held"
     # the estimator's pose at t carries the offset error that remains
     est = estimate(t, td_err_s=td_true - td[-1], noise_m=0.002, seed=1, v0=prm["v0"], yaw_deg=10.0, shift=(1.0, 2.0, 0.0))

@@ -1,0 +1,96 @@
+"""`vio eval` and `vio compare` end to end on a fake run with a known injected offset error
+(v * td): eval.json has the FORMATS.md keys, the error-vs-speed slope recovers the offset,
+the figures exist, and compare prints one table with td in words."""
+import json
+
+import numpy as np
+import pytest
+
+import vio_eval.cli_eval as CE
+from vio.cli import main as vio_main
+from vio_eval.compare import compare
+from vio_eval.tum import write_tum
+from test_eval_synth import fake_load_sequence, fake_run_sequence, slalom, gt_stamps, write_fake_sequence
+
+
+@pytest.fixture
+def fake_seq(tmp_path, monkeypatch):
+    monkeypatch.setattr(CE, "_load_sequence", fake_load_sequence)
+    return write_fake_sequence(tmp_path / "slalom_v2", v0=2.0, td_true_ms=-12.0, duration=30.0, exposure=True)
+
+
+def test_vio_eval_writes_eval_json_and_figures(fake_seq, tmp_path, capsys):
+    run = tmp_path / "run"
+    fake_run_sequence(fake_seq, run, td_mode="fixed", td_init_ms=0.0)
+    assert vio_main(["eval", str(run)]) == 0            # --gt defaults to summary["sequence"]
+    d = json.loads((run / "eval.json").read_text())
+    for k in ("ate_rmse_m", "ate_alignment", "rpe", "error_vs_speed", "ate_4dof_rmse_m", "td"):
+        assert k in d
+    assert d["ate_alignment"] == "se3" and d["ate_rmse_m"] == d["ate_se3_rmse_m"]
+    evs = d["error_vs_speed"]
+    assert set(("slope_s", "intercept_m", "r2")) <= set(evs)
+    # the fake run's pose lags the truth by 12 ms: the slope is a time close to 12 ms
+    assert 0.009 < evs["slope_s"] < 0.013
+    assert d["rpe"]["lengths_mode"] in ("metres", "percent_of_length") and d["rpe"]["per_length"]
+    assert d["td"]["td_final_s"] == 0.0 and d["td"]["n_fixed"] == d["td"]["n_rows"]
+    assert d["association"]["n_outside_gt_span"] == 0
+    for f in ("trajectory.png", "error_over_time.png", "error_vs_speed.png", "td_over_time.png", "td_vs_exposure.png"):
+        assert (run / f).stat().st_size > 10_000, f
+    out = capsys.readouterr().out
+    assert "ATE RMSE" in out and "error vs speed" in out and "camera" in out
+
+
+def test_vio_eval_with_tum_gt_and_4dof(tmp_path, fake_seq):
+    run = tmp_path / "run"
+    fake_run_sequence(fake_seq, run, td_mode="online", td_init_ms=0.0)
+    gt = write_tum(tmp_path / "gt.tum", slalom(gt_stamps(31.0)))
+    assert vio_main(["eval", str(run), "--gt", str(gt), "--align", "4dof", "--no-plots"]) == 0
+    d = json.loads((run / "eval.json").read_text())
+    assert d["ate_alignment"] == "4dof" and d["ate_rmse_m"] == d["ate_4dof_rmse_m"]
+    assert d["ate_se3_rmse_m"] <= d["ate_4dof_rmse_m"] + 1e-12      # SE3 has more freedom
+    assert d["ate_rmse_m"] < 0.004                                 # td converged: noise only
+    assert abs(d["error_vs_speed"]["slope_s"]) < 0.002
+    assert not (run / "trajectory.png").exists()
+
+
+def test_vio_eval_refuses_gt_that_does_not_cover_the_run(tmp_path, fake_seq, capsys):
+    run = tmp_path / "run"
+    fake_run_sequence(fake_seq, run, td_mode="online")
+    gt = write_tum(tmp_path / "gt.tum", slalom(gt_stamps(31.0)[:20]))   # 0.1 s of GT only
+    assert vio_main(["eval", str(run), "--gt", str(gt)]) == 1
+    assert "ground-truth span" in capsys.readouterr().err
+
+
+def test_eval_counts_poses_outside_gt(tmp_path, fake_seq):
+    run = tmp_path / "run"
+    fake_run_sequence(fake_seq, run, td_mode="online")
+    gt = write_tum(tmp_path / "gt.tum", slalom(gt_stamps(31.0)[1000:]))   # GT starts 5 s late
+    d = CE.evaluate_run(run, gt, plots=False)
+    a = d["association"]
+    assert a["n_outside_gt_span"] == 90 and a["n_used"] == a["n_estimate"] - 90   # 4.5 s of 20 Hz frames
+
+
+def test_compare_fixed_vs_online(fake_seq, tmp_path):
+    out = tmp_path / "cmp"
+    res = compare(fake_seq, out, td_init_ms=0.0, run_fn=fake_run_sequence)
+    fx, on = res["modes"]["fixed"], res["modes"]["online"]
+    assert fx["td_mode"] == "fixed" and on["td_mode"] == "online"
+    assert 0.009 < fx["evs_slope_s"] < 0.013 and abs(on["evs_slope_s"]) < 0.002
+    assert fx["ate_rmse_m"] > 5 * on["ate_rmse_m"]
+    t = res["table"]
+    assert "camera stamps are 11.80 ms late" in t          # online final td = -11.8 ms
+    assert "camera and IMU stamps agree" in t              # fixed at 0
+    assert "injected  td = -12.00 ms (camera stamps are 12.00 ms late)" in t
+    for k in ("ATE RMSE", "RPE trans", "td final +- sigma", "slope [ms]", "intercept [mm]", "wall time"):
+        assert k in t
+    assert json.loads((out / "compare.json").read_text())["modes"]["online"]["td_final_s"] == pytest.approx(-0.0118)
+    assert (out / "compare.png").stat().st_size > 20_000
+    assert (out / "fixed" / "eval.json").is_file() and (out / "online" / "eval.json").is_file()
+
+
+def test_compare_cli_dispatch(fake_seq, tmp_path, monkeypatch, capsys):
+    import vio_eval.compare as C
+    monkeypatch.setattr(C, "_default_run_fn", lambda: fake_run_sequence)
+    assert vio_main(["compare", str(fake_seq), "--td-init-ms", "-5", "--out", str(tmp_path / "c2")]) == 0
+    out = capsys.readouterr().out
+    assert "td fixed at -5.00 ms" in out and "camera stamps are 5.00 ms late" in out
