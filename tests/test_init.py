@@ -1,0 +1,258 @@
+"""Tests of vio.init: static and motion (visual-inertial) initialisation against a synthetic
+scene with known analytic motion (and, when present, the project simulator)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vio.init import motion_init, preintegrate, make_preint_params, static_init
+from vio_datasets.types import ImuData
+
+G = 9.81
+G_W = np.array([0.0, 0.0, -G])
+FOCAL = 460.0
+W, H = 752, 480
+GYRO_ND, ACCEL_ND = 1.7e-4, 2.0e-3           # noise densities of the synthetic IMU
+
+# camera-to-body: camera z (optical axis) along body x, camera x along -body y, y along -z
+R_BC = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+T_BS = np.eye(4)
+T_BS[:3, :3] = Rotation.from_euler("xyz", [1.0, -2.0, 1.5], degrees=True).as_matrix() @ R_BC
+T_BS[:3, 3] = [0.06, -0.03, 0.02]
+
+
+class Motion:
+    """Smooth analytic body motion: position with analytic derivatives, orientation
+    R_wb = Rz(yaw) Ry(pitch) Rx(roll) with sinusoidal angles."""
+
+    def __init__(self, translate=True, v0=1.5, sway=True):
+        self.translate = translate
+        self.v0 = v0
+        # hand-held-like sway: accelerations of 2-4.5 m/s^2 make the scale observable in 1 s
+        self.pa = np.array([0.3, 0.5, 0.25])      # m
+        self.pw = np.array([2.5, 3.0, 2.7])       # rad/s
+        self.pph = np.array([0.3, 0.0, 1.0])
+        if not sway:
+            self.pa = np.zeros(3)
+        self.ea = np.array([0.25, 0.12, 0.10])    # yaw, pitch, roll amplitudes, rad
+        self.ew = np.array([1.1, 1.9, 2.3])
+        self.e0 = np.array([0.4, 0.05, -0.08])
+
+    def p(self, t):
+        t = np.asarray(t, float)[..., None]
+        if not self.translate:
+            return np.zeros(t.shape[:-1] + (3,)) + np.array([1.0, 2.0, 0.5])
+        lin = np.array([self.v0, 0.0, 0.0]) * t
+        return lin + self.pa * np.sin(self.pw * t + self.pph)
+
+    def v(self, t):
+        t = np.asarray(t, float)[..., None]
+        if not self.translate:
+            return np.zeros(t.shape[:-1] + (3,))
+        return np.array([self.v0, 0.0, 0.0]) + self.pa * self.pw * np.cos(self.pw * t + self.pph)
+
+    def a(self, t):
+        t = np.asarray(t, float)[..., None]
+        if not self.translate:
+            return np.zeros(t.shape[:-1] + (3,))
+        return -self.pa * self.pw ** 2 * np.sin(self.pw * t + self.pph)
+
+    def R(self, t):
+        t = np.atleast_1d(np.asarray(t, float))
+        ang = self.e0 + self.ea * np.sin(self.ew * t[:, None])
+        return Rotation.from_euler("ZYX", ang).as_matrix()
+
+    def omega_b(self, t, h=1e-5):
+        # body angular rate by a central difference of the analytic rotation (error O(h^2))
+        Rm, Rp = self.R(np.asarray(t) - h), self.R(np.asarray(t) + h)
+        rel = np.einsum("nji,njk->nik", Rm, Rp)
+        return Rotation.from_matrix(rel).as_rotvec() / (2 * h)
+
+
+def make_imu(motion, t_end, rate=200.0, bg=np.zeros(3), ba=np.zeros(3), noise=True, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, t_end, 1.0 / rate)
+    R = motion.R(t)
+    f = np.einsum("nji,nj->ni", R, motion.a(t) - G_W)
+    w = motion.omega_b(t)
+    if noise:
+        f = f + rng.normal(0, ACCEL_ND * np.sqrt(rate), f.shape)
+        w = w + rng.normal(0, GYRO_ND * np.sqrt(rate), w.shape)
+    return ImuData(t_ns=np.round(t * 1e9).astype(np.int64), gyro=w + bg, accel=f + ba)
+
+
+def make_frames(motion, t_frames, n_land=300, px_noise=0.0, seed=1):
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(5, 14, n_land), rng.uniform(-6, 8, n_land),
+                           rng.uniform(-3, 3, n_land)])
+    Rb = motion.R(t_frames)
+    pb = motion.p(t_frames)
+    obs = []
+    for k in range(len(t_frames)):
+        R_wc = Rb[k] @ T_BS[:3, :3]
+        p_wc = pb[k] + Rb[k] @ T_BS[:3, 3]
+        pc = (pts - p_wc) @ R_wc
+        z = pc[:, 2]
+        xy = pc[:, :2] / np.maximum(z, 1e-9)[:, None]
+        uv = xy * FOCAL + [W / 2, H / 2]
+        vis = (z > 0.5) & (uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H)
+        ids = np.nonzero(vis)[0].astype(np.int64)
+        xyv = xy[vis] + rng.normal(0, px_noise / FOCAL, (len(ids), 2))
+        obs.append((ids, xyv))
+    return obs, pts
+
+
+def _roll_pitch(R):
+    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX")
+    return roll, pitch
+
+
+# ------------------------------------------------------------------------------- static
+
+
+def test_static_init_recovers_gravity_and_gyro_bias():
+    rng = np.random.default_rng(3)
+    R_true = Rotation.from_euler("ZYX", [0.7, -0.05, 0.09]).as_matrix()
+    bg = np.array([0.004, -0.012, 0.007])
+    n = 400
+    f = R_true.T @ -G_W
+    imu = ImuData(t_ns=np.arange(n, dtype=np.int64) * 5_000_000,
+                  gyro=bg + rng.normal(0, GYRO_ND * np.sqrt(200), (n, 3)),
+                  accel=f + rng.normal(0, ACCEL_ND * np.sqrt(200), (n, 3)))
+    res = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND)
+    assert res is not None
+    r, p = _roll_pitch(res.R_wb)
+    r0, p0 = _roll_pitch(R_true)
+    assert abs(np.rad2deg(r - r0)) < 0.1 and abs(np.rad2deg(p - p0)) < 0.1
+    yaw = Rotation.from_matrix(res.R_wb).as_euler("ZYX")[0]
+    assert abs(yaw) < 1e-9
+    # gravity in the world: R_wb f = +z specific force
+    np.testing.assert_allclose(res.R_wb @ f / np.linalg.norm(f), [0, 0, 1], atol=2e-3)
+    np.testing.assert_allclose(res.bg, bg, atol=5e-4)
+    np.testing.assert_array_equal(res.v_w, np.zeros(3))
+
+
+def test_static_init_refuses_motion():
+    m = Motion()
+    imu = make_imu(m, 2.0)
+    res, reason = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True)
+    assert res is None and "not still" in reason
+    # slow constant turn: still variances but a mean rate too big for a bias
+    n = 400
+    imu2 = ImuData(t_ns=np.arange(n, dtype=np.int64) * 5_000_000,
+                   gyro=np.tile([0.0, 0.0, 0.3], (n, 1)), accel=np.tile([0, 0, G], (n, 1)))
+    res, reason = static_init(imu2, 0, imu2.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True)
+    assert res is None and "bias" in reason
+
+
+# ------------------------------------------------------------------------ preintegration
+
+
+def test_preintegration_matches_analytic_motion():
+    m = Motion()
+    imu = make_imu(m, 2.0, noise=False)
+    t0, t1 = 0.5, 0.55
+    pim = preintegrate(imu, int(t0 * 1e9), int(t1 * 1e9), make_preint_params(G), np.zeros(3))
+    R0, R1 = m.R(t0)[0], m.R(t1)[0]
+    dt = t1 - t0
+    dR = R0.T @ R1
+    dV = R0.T @ (m.v(t1) - m.v(t0) - G_W * dt)
+    dP = R0.T @ (m.p(t1) - m.p(t0) - m.v(t0) * dt - 0.5 * G_W * dt * dt)
+    assert np.linalg.norm(Rotation.from_matrix(pim.deltaRij().matrix().T @ dR).as_rotvec()) < 1e-5
+    np.testing.assert_allclose(pim.deltaVij(), dV, atol=1e-4)
+    np.testing.assert_allclose(pim.deltaPij(), dP, atol=1e-5)
+    assert abs(pim.deltaTij() - dt) < 1e-12
+
+
+# ------------------------------------------------------------------------------- motion
+
+
+def _run_motion(px_noise, imu_noise, bg=np.zeros(3), n_frames=20, translate=True, sway=True,
+                seed=0):
+    m = Motion(translate=translate, sway=sway)
+    t_frames = 0.5 + 0.05 * np.arange(n_frames)
+    imu = make_imu(m, t_frames[-1] + 0.5, bg=bg, noise=imu_noise, seed=seed)
+    obs, pts = make_frames(m, t_frames, px_noise=px_noise, seed=seed + 1)
+    res = motion_init(imu, np.round(t_frames * 1e9).astype(np.int64), obs, T_BS,
+                      bg0=np.zeros(3), g_norm=G, n_frames=n_frames, focal_px=FOCAL)
+    return m, t_frames, res, pts
+
+
+def _errors(m, t_frames, res):
+    """Errors of res against truth after the 4-DoF gauge of the result (first body at the
+    origin, yaw of the first body 0): rotate truth by the same yaw."""
+    k = res.frame_indices
+    t = t_frames[k]
+    Rt = m.R(t)
+    yaw0 = Rotation.from_matrix(Rt[0]).as_euler("ZYX")[0]
+    Rz = Rotation.from_euler("z", -yaw0).as_matrix()
+    p_true = (m.p(t) - m.p(t[0])) @ Rz.T
+    v_true = m.v(t) @ Rz.T
+    R_true = np.einsum("ij,njk->nik", Rz, Rt)
+    p_est = np.array(res.p_wb)
+    v_est = np.array(res.v_w)
+    R_est = np.array(res.R_wb)
+    # scale: length of the estimated path against the true one
+    scale_err = np.linalg.norm(p_est[-1]) / np.linalg.norm(p_true[-1]) - 1.0
+    rot_err = max(np.linalg.norm(Rotation.from_matrix(a.T @ b).as_rotvec())
+                  for a, b in zip(R_est, R_true))
+    # gravity direction: angle between estimated and true world z of the body frames
+    grav_err = max(np.arccos(np.clip((a.T @ [0, 0, 1]) @ (b.T @ [0, 0, 1]), -1, 1))
+                   for a, b in zip(R_est, R_true))
+    v_err = np.abs(v_est - v_true).max()
+    p_err = np.abs(p_est - p_true).max()
+    return dict(scale=scale_err, rot_deg=np.rad2deg(rot_err), grav_deg=np.rad2deg(grav_err),
+                v=v_err, p=p_err)
+
+
+def test_motion_init_noise_free_is_exact():
+    m, t, res, _ = _run_motion(px_noise=0.0, imu_noise=False)
+    assert res.success, res.reason
+    e = _errors(m, t, res)
+    print("noise-free", e, res.scale, res.bg)
+    assert len(res.frame_indices) == 20
+    assert abs(e["scale"]) < 1e-3
+    assert e["grav_deg"] < 0.01
+    assert e["v"] < 1e-3
+    assert e["p"] < 1e-3
+    np.testing.assert_allclose(res.bg, 0, atol=1e-4)
+
+
+def test_motion_init_noisy_with_gyro_bias():
+    bg = np.array([0.012, -0.02, 0.015])
+    m, t, res, pts = _run_motion(px_noise=0.5, imu_noise=True, bg=bg)
+    assert res.success, res.reason
+    e = _errors(m, t, res)
+    print("noisy", e, res.scale, res.scale_sigma, res.bg, res.reprojection_rms_px)
+    assert abs(e["scale"]) < 0.05
+    assert e["grav_deg"] < 1.0
+    assert e["v"] < 0.1
+    np.testing.assert_allclose(res.bg, bg, atol=5e-3)
+    # landmarks in the same world frame as the poses
+    k0 = t[res.frame_indices[0]]
+    yaw0 = Rotation.from_matrix(m.R(k0)[0]).as_euler("ZYX")[0]
+    Rz = Rotation.from_euler("z", -yaw0).as_matrix()
+    ids = np.array(sorted(res.landmarks))
+    est = np.array([res.landmarks[i] for i in ids])
+    true = (pts[ids] - m.p(k0)) @ Rz.T
+    assert len(ids) > 50
+    assert np.median(np.linalg.norm(est - true, axis=1) / np.linalg.norm(true, axis=1)) < 0.05
+
+
+def test_motion_init_refuses_pure_rotation():
+    m, t, res, _ = _run_motion(px_noise=0.5, imu_noise=True, translate=False)
+    assert not res.success
+    assert "parallax" in res.reason
+
+
+def test_motion_init_refuses_too_few_frames():
+    m, t, res, _ = _run_motion(px_noise=0.0, imu_noise=False, n_frames=3)
+    assert not res.success
+
+
+def test_motion_init_refuses_constant_velocity():
+    # straight line at constant speed (turning, but no acceleration): scale unobservable
+    m, t, res, _ = _run_motion(px_noise=0.5, imu_noise=True, sway=False)
+    assert not res.success
+    assert "conditioning" in res.reason

@@ -1,0 +1,842 @@
+"""Initialisation of the visual-inertial state: gravity direction, gyro bias, velocity and
+metric scale, before the sliding-window smoother starts.
+
+Two entry points, both pure functions of arrays (no I/O, no configuration files, no graph of
+the estimator):
+
+* ``static_init``  - the sequence starts still: roll/pitch from the mean specific force, the
+  gyro bias from the mean angular rate, velocity zero.
+* ``motion_init``  - the sequence starts moving (VINS-Mono style, Qin & Shen 2018): an
+  up-to-scale structure from motion over the first 10..20 frames (OpenCV essential matrix,
+  triangulation, PnP; GTSAM bundle adjustment), the gyro bias from visual rotations against
+  GTSAM-preintegrated IMU rotations, then the linear alignment of VINS-Mono (body-frame
+  velocities, gravity in the first camera frame, scale) by least squares, a refinement of
+  gravity on the sphere |g| = g_norm, and a rotation of everything into a gravity-aligned
+  world frame (z up, g_w = (0, 0, -g_norm), yaw of the first body frame 0, its position 0).
+
+Neither function estimates the accelerometer bias (returned as zero; it is weakly observable
+over one second and the smoother estimates it), the time offset (camera instants must already
+be in the IMU clock: t_imu = t_cam + td), or the camera-IMU extrinsic (T_BS is taken as given).
+Both fail honestly: ``static_init`` returns None (with a reason when asked) and
+``motion_init`` returns ``success=False`` and a one-sentence reason rather than a guess.
+
+Frames: R_wb / p_wb is the body (IMU) frame in the world; T_BS is camera-to-body, so a point
+p_c in the camera is p_b = R_BS p_c + t_BS in the body.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, L, V, X
+from scipy.spatial.transform import Rotation
+
+from vio_datasets.types import ImuData
+
+log = logging.getLogger(__name__)
+
+G_NORM = 9.81
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class StaticInitResult:
+    R_wb: np.ndarray            # (3,3) body in world, yaw = 0, world z up
+    bg: np.ndarray              # (3,) rad/s, mean gyro over the still interval
+    ba: np.ndarray              # (3,) m/s^2 guess (zero unless ba_along_gravity)
+    v_w: np.ndarray             # (3,) zero
+    g_w: np.ndarray             # (3,) (0, 0, -g_norm)
+    accel_norm_mean: float      # m/s^2, mean |accel| over the interval
+    accel_norm_std: float       # m/s^2, std of |accel| (the stillness statistic)
+    gyro_std: float             # rad/s, max over axes of the per-axis std (stillness statistic)
+    n_samples: int
+
+
+@dataclass
+class MotionInitResult:
+    success: bool
+    reason: str                                   # "ok" or why it refused
+    frame_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    frame_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    R_wb: list = field(default_factory=list)      # per used frame, (3,3)
+    p_wb: list = field(default_factory=list)      # per used frame, (3,) m, first = 0
+    v_w: list = field(default_factory=list)       # per used frame, (3,) m/s
+    scale: float = float("nan")                   # metres per SfM unit (|t_ref| = 1)
+    scale_sigma: float = float("nan")             # 1-sigma of scale from the alignment LS
+    bg: np.ndarray = field(default_factory=lambda: np.zeros(3))   # refined gyro bias, rad/s
+    ba: np.ndarray = field(default_factory=lambda: np.zeros(3))   # not estimated: zero
+    g_w: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -G_NORM]))
+    landmarks: dict = field(default_factory=dict)  # track_id -> (3,) world point, m
+    g_norm_unconstrained: float = float("nan")     # |g| of the first (free) alignment, m/s^2
+    reprojection_rms_px: float = float("nan")      # after bundle adjustment, focal_px units
+    ref_pair: tuple = ()                           # (0, j): the frames of the essential matrix
+    parallax_px: float = float("nan")              # rotation-compensated median parallax
+    linear_scale: float = float("nan")             # scale of the linear alignment alone
+    refined: bool = False                          # visual-inertial BA applied
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _ns_to_s(t_ns) -> float:
+    return float(t_ns) * 1e-9
+
+
+def _yaw(R: np.ndarray) -> float:
+    """Yaw (about world z) of a ZYX Euler decomposition."""
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def _rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_aligning(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation R with R a/|a| = b/|b|."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        # antiparallel: half turn about any axis orthogonal to a
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(np.pi * perp / np.linalg.norm(perp)).as_matrix()
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()
+
+
+def gravity_aligned_rotation(f_body: np.ndarray) -> np.ndarray:
+    """R_wb with yaw 0 such that the specific force at rest f_body points along world +z
+    (R_wb f/|f| = e_z), i.e. gravity g_w = (0, 0, -g)."""
+    f = np.asarray(f_body, float) / np.linalg.norm(f_body)
+    roll = np.arctan2(f[1], f[2])
+    pitch = np.arctan2(-f[0], np.hypot(f[1], f[2]))
+    return Rotation.from_euler("ZYX", [0.0, pitch, roll]).as_matrix()
+
+
+def make_preint_params(g_norm: float = G_NORM, gyro_noise_density: float = 1.7e-4,
+                       accel_noise_density: float = 2.0e-3) -> gtsam.PreintegrationParams:
+    """GTSAM preintegration parameters, z-up navigation frame (gravity (0, 0, -g_norm))."""
+    p = gtsam.PreintegrationParams.MakeSharedU(g_norm)
+    p.setGyroscopeCovariance(np.eye(3) * gyro_noise_density ** 2)
+    p.setAccelerometerCovariance(np.eye(3) * accel_noise_density ** 2)
+    p.setIntegrationCovariance(np.eye(3) * 1e-10)
+    return p
+
+
+def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, params: gtsam.PreintegrationParams,
+                 bg: np.ndarray, ba: np.ndarray | None = None
+                 ) -> gtsam.PreintegratedImuMeasurements:
+    """GTSAM preintegration of the IMU over [t0_ns, t1_ns] with bias (ba, bg) removed.
+
+    The samples are read as a piecewise-linear signal: the interval ends are interpolated
+    between their neighbouring samples, and each sub-interval is integrated with the mean of
+    its two end values (midpoint rule, second order; GTSAM's integrateMeasurement holds one
+    value constant over dt, so feeding it raw samples would be first order only)."""
+    if ba is None:
+        ba = np.zeros(3)
+    bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
+    pim = gtsam.PreintegratedImuMeasurements(params, bias)
+    t = imu.t_ns
+    if t1_ns <= t0_ns:
+        return pim
+    if t0_ns < t[0] or t1_ns > t[-1]:
+        raise ValueError("IMU does not cover the interval")
+    i0 = int(np.searchsorted(t, t0_ns, side="right"))
+    i1 = int(np.searchsorted(t, t1_ns, side="left"))
+    lo, hi = max(i0 - 1, 0), min(i1 + 1, len(t))
+    ts = np.concatenate(([t0_ns], t[i0:i1], [t1_ns])).astype(np.int64)
+    tw = (t[lo:hi] - t0_ns).astype(np.float64)
+    tq = (ts - t0_ns).astype(np.float64)
+    acc = np.stack([np.interp(tq, tw, imu.accel[lo:hi, k]) for k in range(3)], axis=1)
+    gyr = np.stack([np.interp(tq, tw, imu.gyro[lo:hi, k]) for k in range(3)], axis=1)
+    dts = np.diff(ts) * 1e-9
+    am = 0.5 * (acc[1:] + acc[:-1])
+    wm = 0.5 * (gyr[1:] + gyr[:-1])
+    # GTSAM rotates the specific force of a step by the rotation at the START of the step;
+    # the mean of R(tau) a over the step is R_start Exp(w dt/2) a (to second order), so the
+    # midpoint accel is pre-rotated by half the step's rotation. Bias is removed first
+    # (GTSAM subtracts biasHat from what it is given, so add it back after rotating).
+    half = Rotation.from_rotvec((wm - np.asarray(bg, float)) * (0.5 * dts)[:, None])
+    am = half.apply(am - np.asarray(ba, float)) + np.asarray(ba, float)
+    for k in range(len(dts)):
+        if dts[k] > 0:
+            pim.integrateMeasurement(am[k], wm[k], float(dts[k]))
+    return pim
+
+
+# ----------------------------------------------------------------------------- static
+
+
+# Stillness thresholds. A still IMU shows white noise of per-sample standard deviation
+# sigma_d = noise_density * sqrt(rate_hz). The thresholds are STILL_K times that, but never
+# below a floor that real sensors on a parked vehicle (fans, engine idle) show:
+STILL_K = 4.0                    # x discrete noise sigma
+ACC_STD_FLOOR = 0.05             # m/s^2, std of |accel|
+GYRO_STD_FLOOR = 0.005           # rad/s, per-axis std of gyro
+ACC_NORM_TOL = 0.5               # m/s^2, | mean |accel| - g_norm | above this: not at rest
+GYRO_BIAS_MAX = 0.1              # rad/s, |mean gyro| above this: turning slowly, not a bias
+MIN_STILL_SAMPLES = 20
+
+
+def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
+                accel_noise_density: float, g_norm: float = G_NORM,
+                ba_along_gravity: bool = False, return_reason: bool = False):
+    """Static initialisation over the IMU samples with t0_ns <= t <= t1_ns.
+
+    Still when (thresholds above, sigma_d = density * sqrt(rate)):
+      std(|accel|)        < max(STILL_K * sigma_d,accel, ACC_STD_FLOOR)
+      max_axis std(gyro)  < max(STILL_K * sigma_d,gyro,  GYRO_STD_FLOOR)
+      | mean|accel| - g | < ACC_NORM_TOL   and   |mean gyro| < GYRO_BIAS_MAX.
+    Returns a StaticInitResult (R_wb with yaw 0 and world z up, bg = mean gyro, ba = 0 or,
+    with ba_along_gravity, the residual (mean|a| - g) along the measured gravity direction),
+    or None when not still. With return_reason=True returns (result_or_None, reason)."""
+    def refuse(reason):
+        log.info("static_init refused: %s", reason)
+        return (None, reason) if return_reason else None
+
+    sel = (imu.t_ns >= t0_ns) & (imu.t_ns <= t1_ns)
+    n = int(sel.sum())
+    if n < MIN_STILL_SAMPLES:
+        return refuse(f"only {n} IMU samples in the interval (need {MIN_STILL_SAMPLES})")
+    acc = imu.accel[sel]
+    gyr = imu.gyro[sel]
+    dt = np.diff(imu.t_ns[sel]) * 1e-9
+    rate = 1.0 / float(np.median(dt)) if len(dt) else 200.0
+    acc_thr = max(STILL_K * accel_noise_density * np.sqrt(rate), ACC_STD_FLOOR)
+    gyr_thr = max(STILL_K * gyro_noise_density * np.sqrt(rate), GYRO_STD_FLOOR)
+    an = np.linalg.norm(acc, axis=1)
+    acc_std = float(an.std())
+    gyr_std = float(gyr.std(axis=0).max())
+    if acc_std >= acc_thr:
+        return refuse(f"accelerometer not still: std |a| = {acc_std:.3f} m/s^2 "
+                      f">= {acc_thr:.3f}")
+    if gyr_std >= gyr_thr:
+        return refuse(f"gyroscope not still: std = {gyr_std:.4f} rad/s >= {gyr_thr:.4f}")
+    a_mean = acc.mean(axis=0)
+    if abs(float(an.mean()) - g_norm) >= ACC_NORM_TOL:
+        return refuse(f"mean |a| = {an.mean():.2f} m/s^2 is not gravity ({g_norm:.2f}); "
+                      f"accelerating steadily or wrong units")
+    bg = gyr.mean(axis=0)
+    if np.linalg.norm(bg) >= GYRO_BIAS_MAX:
+        return refuse(f"mean gyro {np.linalg.norm(bg):.3f} rad/s is too large for a bias "
+                      f"(turning slowly?)")
+    R_wb = gravity_aligned_rotation(a_mean)
+    ba = np.zeros(3)
+    if ba_along_gravity:
+        u = a_mean / np.linalg.norm(a_mean)
+        ba = (float(np.linalg.norm(a_mean)) - g_norm) * u
+    res = StaticInitResult(R_wb=R_wb, bg=bg, ba=ba, v_w=np.zeros(3),
+                           g_w=np.array([0.0, 0.0, -g_norm]),
+                           accel_norm_mean=float(an.mean()), accel_norm_std=acc_std,
+                           gyro_std=gyr_std, n_samples=n)
+    return (res, "ok") if return_reason else res
+
+
+# ----------------------------------------------------------------------------- SfM
+
+
+class _Refuse(Exception):
+    pass
+
+
+def _common(a_ids, b_ids):
+    _, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
+    return ia, ib
+
+
+def _project(R_cw, t_cw, X):
+    Xc = X @ R_cw.T + t_cw
+    return Xc[:, :2] / Xc[:, 2:3], Xc[:, 2]
+
+
+def _triangulate_pair(P0, P1, x0, x1):
+    Xh = cv2.triangulatePoints(P0, P1, x0.T.astype(np.float64), x1.T.astype(np.float64))
+    return (Xh[:3] / Xh[3]).T
+
+
+class _SfM:
+    """Up-to-scale structure from motion over a handful of frames in normalised coordinates.
+    Poses are world(c0)-to-camera: x_c = R_cw X + t_cw."""
+
+    def __init__(self, obs, focal_px, min_tri_angle_deg, reproj_px):
+        self.obs = [(np.asarray(ids, np.int64), np.asarray(xy, np.float64)) for ids, xy in obs]
+        self.index = [dict(zip(ids.tolist(), range(len(ids)))) for ids, _ in self.obs]
+        self.n = len(obs)
+        self.R = [None] * self.n
+        self.t = [None] * self.n
+        self.points: dict[int, np.ndarray] = {}
+        self.f = focal_px
+        self.min_cos = np.cos(np.deg2rad(min_tri_angle_deg))
+        self.thr = reproj_px / focal_px
+
+    def posed(self):
+        return [k for k in range(self.n) if self.R[k] is not None]
+
+    def triangulate_new(self):
+        """Triangulate every untriangulated track seen in >= 2 posed frames, from its first
+        and last posed observation (widest baseline), keeping points in front of both cameras
+        with enough triangulation angle and small reprojection error."""
+        posed = self.posed()
+        seen: dict[int, list] = {}
+        for k in posed:
+            for tid in self.obs[k][0].tolist():
+                if tid not in self.points:
+                    seen.setdefault(tid, []).append(k)
+        groups: dict[tuple, list] = {}
+        for tid, ks in seen.items():
+            if len(ks) >= 2:
+                groups.setdefault((ks[0], ks[-1]), []).append(tid)
+        for (a, b), tids in groups.items():
+            xa = np.array([self.obs[a][1][self.index[a][t]] for t in tids])
+            xb = np.array([self.obs[b][1][self.index[b][t]] for t in tids])
+            Pa = np.hstack([self.R[a], self.t[a][:, None]])
+            Pb = np.hstack([self.R[b], self.t[b][:, None]])
+            Xw = _triangulate_pair(Pa, Pb, xa, xb)
+            pa, za = _project(self.R[a], self.t[a], Xw)
+            pb, zb = _project(self.R[b], self.t[b], Xw)
+            ca = -self.R[a].T @ self.t[a]
+            cb = -self.R[b].T @ self.t[b]
+            da = Xw - ca
+            db = Xw - cb
+            cosang = np.sum(da * db, 1) / (np.linalg.norm(da, axis=1) * np.linalg.norm(db, axis=1)
+                                           + 1e-300)
+            ok = ((za > 0) & (zb > 0) & (cosang < self.min_cos)
+                  & (np.linalg.norm(pa - xa, axis=1) < self.thr)
+                  & (np.linalg.norm(pb - xb, axis=1) < self.thr) & np.all(np.isfinite(Xw), 1))
+            for tid, X_, good in zip(tids, Xw, ok):
+                if good:
+                    self.points[tid] = X_
+
+    def pnp(self, k, guess_k):
+        ids, xy = self.obs[k]
+        sel = [i for i, tid in enumerate(ids.tolist()) if tid in self.points]
+        if len(sel) < 8:
+            return False
+        Xw = np.array([self.points[int(ids[i])] for i in sel])
+        x = xy[sel]
+        rvec0 = cv2.Rodrigues(self.R[guess_k])[0]
+        tvec0 = self.t[guess_k].reshape(3, 1).copy()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            Xw.reshape(-1, 1, 3), x.reshape(-1, 1, 2), np.eye(3), None, rvec0, tvec0,
+            useExtrinsicGuess=True, iterationsCount=200, reprojectionError=self.thr,
+            confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < 8:
+            return False
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(Xw[inl].reshape(-1, 1, 3), x[inl].reshape(-1, 1, 2),
+                                          np.eye(3), None, rvec, tvec)
+        self.R[k] = cv2.Rodrigues(rvec)[0]
+        self.t[k] = tvec.ravel()
+        return True
+
+    def bundle_adjust(self, ref_j, sigma_px=1.0, huber_k=1.345, max_iter=100):
+        """GTSAM bundle adjustment of the posed cameras and the points (camera poses T_wc,
+        GenericProjectionFactorCal3_S2 with unit intrinsics, Huber loss). Gauge: a tight prior
+        on camera 0 and a unit-distance factor on the reference camera (the scale)."""
+        K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+        base = gtsam.noiseModel.Isotropic.Sigma(2, sigma_px / self.f)
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k),
+                                               base)
+        graph = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        posed = self.posed()
+        for k in posed:
+            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(self.R[k].T), -self.R[k].T @ self.t[k]))
+        used = set()
+        for k in posed:
+            ids, xy = self.obs[k]
+            for i, tid in enumerate(ids.tolist()):
+                if tid in self.points:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(
+                        gtsam.Point2(*xy[i]), noise, X(k), L(tid), K))
+                    used.add(tid)
+        for tid in used:
+            vals.insert(L(tid), gtsam.Point3(*self.points[tid]))
+        graph.add(gtsam.PriorFactorPose3(X(0), vals.atPose3(X(0)),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-8)))
+        d0 = float(np.linalg.norm(vals.atPose3(X(ref_j)).translation()))
+
+        def unit_distance(this, v, H):
+            # residual |t_ref| - d0: fixes the one scale degree of freedom of the gauge only
+            # (a full Pose3 prior on the reference camera would also pin its direction)
+            pose = v.atPose3(this.keys()[0])
+            t = pose.translation()
+            nt = np.linalg.norm(t)
+            if H is not None:
+                J = np.zeros((1, 6))
+                J[0, 3:] = (t / nt) @ pose.rotation().matrix()   # Pose3 retract: t + R dt
+                H[0] = J
+            return np.array([nt - d0])
+
+        # soft (sigma 1e-2 of the unit): scale has no other information, and a stiff
+        # constraint on this curved function would force LM into tiny steps
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, 1e-2), [X(ref_j)],
+                                     unit_distance))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iter)
+        params.setRelativeErrorTol(1e-10)
+        params.setAbsoluteErrorTol(1e-12)
+        params.setDiagonalDamping(True)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
+        res = opt.optimize()
+        log.debug("SfM BA: %d iterations, error %.3g -> %.3g", opt.iterations(),
+                  graph.error(vals), opt.error())
+        # back to exactly |c_ref| = d0 (the soft gauge lets it breathe a little)
+        f = d0 / float(np.linalg.norm(res.atPose3(X(ref_j)).translation()))
+        for k in posed:
+            T = res.atPose3(X(k))
+            Rwc = T.rotation().matrix()
+            self.R[k] = Rwc.T
+            self.t[k] = -Rwc.T @ (f * T.translation())
+        for tid in used:
+            self.points[tid] = f * np.asarray(res.atPoint3(L(tid)))
+        if f != 1.0:
+            res = gtsam.Values(res)
+            for k in posed:
+                T = res.atPose3(X(k))
+                res.update(X(k), gtsam.Pose3(T.rotation(), f * T.translation()))
+            for tid in used:
+                res.update(L(tid), gtsam.Point3(*self.points[tid]))
+        self._graph, self._values = graph, res
+        return self.reprojection_errors()
+
+    def centre_covariance(self, frames):
+        """Joint covariance (3F x 3F, SfM units, c0 frame) of the camera centres of `frames`
+        from the last bundle adjustment (gauge: camera 0 and the unit reference distance),
+        or None when GTSAM cannot compute the marginals."""
+        try:
+            marg = gtsam.Marginals(self._graph, self._values)
+            keys = gtsam.KeyVector([X(k) for k in frames])
+            full = marg.jointMarginalCovariance(keys).fullMatrix()
+        except RuntimeError:
+            return None
+        F = len(frames)
+        Rs = [self._values.atPose3(X(k)).rotation().matrix() for k in frames]
+        C = np.zeros((3 * F, 3 * F))
+        for a in range(F):
+            for b in range(F):
+                blk = full[6 * a + 3:6 * a + 6, 6 * b + 3:6 * b + 6]   # Pose3: [rot, trans]
+                C[3 * a:3 * a + 3, 3 * b:3 * b + 3] = Rs[a] @ blk @ Rs[b].T
+        return C
+
+    def reprojection_errors(self):
+        """(frame, track_id, error in normalised units) for every observation of a point."""
+        out = []
+        for k in self.posed():
+            ids, xy = self.obs[k]
+            sel = [i for i, tid in enumerate(ids.tolist()) if tid in self.points]
+            if not sel:
+                continue
+            Xw = np.array([self.points[int(ids[i])] for i in sel])
+            p, z = _project(self.R[k], self.t[k], Xw)
+            e = np.linalg.norm(p - xy[sel], axis=1)
+            e[z <= 0] = np.inf
+            out.extend((k, int(ids[i]), float(ei)) for i, ei in zip(sel, e))
+        return out
+
+
+# ----------------------------------------------------------------------------- motion
+
+
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarray,
+                bg0: np.ndarray | None = None, g_norm: float = G_NORM, n_frames: int = 20,
+                focal_px: float = 460.0, min_parallax_px: float = 20.0,
+                min_features: int = 30, gyro_noise_density: float = 1.7e-4,
+                accel_noise_density: float = 2.0e-3, max_g_norm_error: float = 1.0,
+                max_scale_rel_sigma: float = 0.1, reproj_thresh_px: float = 3.0,
+                min_tri_angle_deg: float = 1.0, refine: bool = True,
+                ba_prior_sigma: float = 0.05, bg_prior_sigma: float = 0.1
+                ) -> MotionInitResult:
+    """Visual-inertial initialisation from motion over the first n_frames frames.
+
+    imu          IMU samples (IMU clock) covering the frame instants.
+    frame_t_ns   (M,) camera instants already in the IMU clock (t_cam + td).
+    obs          M entries (track_ids (n,) int64, xy (n,2) undistorted normalised coords).
+    T_BS         (4,4) camera-to-body.
+    bg0          (3,) gyro bias guess, rad/s (zero when None).
+    focal_px     focal length, px: converts the pixel thresholds below to normalised units.
+    min_parallax_px  median rotation-compensated parallax (px) the reference pair needs.
+    min_features     tracks a reference pair / the final structure needs at least.
+    *_noise_density  IMU white-noise densities (rad/s/sqrt(Hz), m/s^2/sqrt(Hz)): weights of
+                     the alignment least squares and the scale's sigma.
+    max_g_norm_error  m/s^2; refuse when the free alignment's |g| is further from g_norm.
+    max_scale_rel_sigma  refuse when sigma(scale)/scale from the alignment exceeds it.
+    reproj_thresh_px  RANSAC / outlier gate, px.
+    min_tri_angle_deg minimum triangulation angle of a new point, deg.
+    refine       finish with a visual-inertial bundle adjustment (GTSAM ImuFactor +
+                 reprojection factors) seeded by the linear alignment.
+    ba_prior_sigma, bg_prior_sigma  m/s^2, rad/s: priors of that refinement on the accel
+                 bias (about 0) and the gyro bias (about bg0).
+
+    Returns MotionInitResult; success False with a reason on too little parallax, too few
+    features, a failed reconstruction or a poorly conditioned alignment."""
+    bg0 = np.zeros(3) if bg0 is None else np.asarray(bg0, float).copy()
+    m = min(int(n_frames), len(obs), len(frame_t_ns))
+    if m < 4:
+        return MotionInitResult(False, f"need at least 4 frames, got {m}")
+    frame_t_ns = np.asarray(frame_t_ns, np.int64)[:m]
+    obs = obs[:m]
+    if frame_t_ns[0] < imu.t_ns[0] or frame_t_ns[-1] > imu.t_ns[-1]:
+        return MotionInitResult(False, "IMU samples do not cover the initialisation frames")
+    if np.any(np.diff(frame_t_ns) <= 0):
+        return MotionInitResult(False, "frame instants are not strictly increasing")
+    try:
+        return _motion_init(imu, frame_t_ns, obs, np.asarray(T_BS, float), bg0, g_norm,
+                            focal_px, min_parallax_px, min_features, gyro_noise_density,
+                            accel_noise_density, max_g_norm_error, max_scale_rel_sigma,
+                            reproj_thresh_px, min_tri_angle_deg, refine, ba_prior_sigma,
+                            bg_prior_sigma)
+    except _Refuse as e:
+        log.info("motion_init refused: %s", e)
+        return MotionInitResult(False, str(e))
+
+
+def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax_px,
+                 min_features, gyro_nd, accel_nd, max_g_norm_error, max_scale_rel_sigma,
+                 reproj_px, min_tri_angle_deg, refine, ba_prior_sigma,
+                 bg_prior_sigma) -> MotionInitResult:
+    m = len(frame_t_ns)
+    R_bc = T_BS[:3, :3]
+    p_bc = T_BS[:3, 3]
+    params = make_preint_params(g_norm, gyro_nd, accel_nd)
+
+    def preint_all(bg):
+        return [preintegrate(imu, int(frame_t_ns[k]), int(frame_t_ns[k + 1]), params, bg)
+                for k in range(m - 1)]
+
+    # --- 1. reference pair: frame 0 and the frame with the largest median parallax after
+    # removing the gyro-predicted rotation (parallax from rotation alone carries no depth).
+    pims = preint_all(bg0)
+    R_b0_bk = [np.eye(3)]
+    for p in pims:
+        R_b0_bk.append(R_b0_bk[-1] @ p.deltaRij().matrix())
+    ids0, xy0 = obs[0]
+    ids0 = np.asarray(ids0, np.int64)
+    best = (-1.0, -1, 0)
+    for k in range(1, m):
+        ia, ib = _common(ids0, np.asarray(obs[k][0], np.int64))
+        if len(ia) < min_features:
+            continue
+        R_ck_c0 = R_bc.T @ R_b0_bk[k].T @ R_bc
+        b0 = np.hstack([xy0[ia], np.ones((len(ia), 1))]) @ R_ck_c0.T
+        pred = b0[:, :2] / b0[:, 2:3]
+        par = float(np.median(np.linalg.norm(pred - np.asarray(obs[k][1])[ib], axis=1)))
+        par_px = par * focal_px
+        if par_px > best[0]:
+            best = (par_px, k, len(ia))
+    par_px, j, n_common = best
+    if j < 0:
+        raise _Refuse(f"too few features: no frame shares {min_features} tracks with frame 0")
+    if par_px < min_parallax_px:
+        raise _Refuse(f"too little parallax: best rotation-compensated median parallax "
+                      f"{par_px:.1f} px < {min_parallax_px:.0f} px (pure rotation or standing?)")
+
+    # --- 2. relative pose of the pair (OpenCV, normalised coordinates: K = I)
+    sfm = _SfM(obs, focal_px, min_tri_angle_deg, reproj_px)
+    ia, ib = _common(ids0, np.asarray(obs[j][0], np.int64))
+    x0 = np.ascontiguousarray(xy0[ia], np.float64)
+    xj = np.ascontiguousarray(np.asarray(obs[j][1])[ib], np.float64)
+    E, mask = cv2.findEssentialMat(x0, xj, np.eye(3), method=cv2.RANSAC, prob=0.999,
+                                   threshold=reproj_px / focal_px)
+    if E is None or E.shape[0] < 3:
+        raise _Refuse("essential matrix estimation failed")
+    E = E[:3]
+    n_good, R, t, mask2 = cv2.recoverPose(E, x0, xj, np.eye(3), mask=mask.copy())
+    if n_good < min_features:
+        raise _Refuse(f"too few features: {n_good} inliers of the essential matrix "
+                      f"(need {min_features})")
+    # sanity: the visual relative rotation must agree with the gyro (bias error allowed)
+    R_vis_b = R_bc @ R.T @ R_bc.T            # R_b0_bj from vision
+    ang = np.rad2deg(np.linalg.norm(_so3_log(R_vis_b.T @ R_b0_bk[j])))
+    if ang > 10.0:
+        raise _Refuse(f"visual rotation disagrees with the gyro by {ang:.1f} deg")
+    sfm.R[0], sfm.t[0] = np.eye(3), np.zeros(3)
+    sfm.R[j], sfm.t[j] = R, t.ravel() / np.linalg.norm(t)
+    sfm.triangulate_new()
+    if len(sfm.points) < min_features:
+        raise _Refuse(f"too few features: {len(sfm.points)} points triangulated from the "
+                      f"reference pair (need {min_features})")
+
+    # --- 3. the other frames by PnP, outward from the pair, re-triangulating as we go
+    order = list(range(1, j)) + list(range(j + 1, m))
+    for k in order:
+        guess = max(p for p in sfm.posed() if p < k) if k > 0 else 0
+        if sfm.pnp(k, guess):
+            sfm.triangulate_new()
+    # --- 4. bundle adjustment; drop gross outliers, adjust again
+    errs = sfm.bundle_adjust(j)
+    bad = [(k, tid) for k, tid, e in errs if e > reproj_px / focal_px]
+    if bad:
+        badt = {tid for _, tid in bad}
+        for tid in badt:
+            sfm.points.pop(tid, None)
+        errs = sfm.bundle_adjust(j)
+    posed = sfm.posed()
+    if 0 not in posed or len(posed) < 4:
+        raise _Refuse(f"reconstruction failed: only {len(posed)} frames posed")
+    if len(sfm.points) < min_features:
+        raise _Refuse(f"too few features: {len(sfm.points)} landmarks after bundle adjustment")
+    e = np.array([x for _, _, x in errs])
+    rms_px = float(np.sqrt(np.mean(e[np.isfinite(e)] ** 2)) * focal_px)
+
+    # body rotations in the c0 frame, camera positions (up to scale) in c0
+    R_c0_b = [sfm.R[k].T @ R_bc.T for k in posed]
+    pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]
+    tk = frame_t_ns[posed]
+    n = len(posed)
+
+    # --- 5. gyro bias: visual relative rotations vs preintegrated deltaRij (Gauss-Newton,
+    # Jacobian by finite differences of the re-preintegration: gtsam's Python wrapper does
+    # not expose the preintegration's bias Jacobians).
+    def rot_residuals(bg):
+        r = []
+        for i in range(n - 1):
+            p = preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg)
+            q = R_c0_b[i].T @ R_c0_b[i + 1]
+            r.append(_so3_log(p.deltaRij().matrix().T @ q))
+        return np.concatenate(r)
+
+    bg = bg0.copy()
+    for _ in range(3):
+        r = rot_residuals(bg)
+        J = np.zeros((len(r), 3))
+        h = 1e-4
+        for a in range(3):
+            d = np.zeros(3)
+            d[a] = h
+            J[:, a] = (rot_residuals(bg + d) - r) / h
+        delta = np.linalg.lstsq(J, -r, rcond=None)[0]
+        bg = bg + delta
+        if np.linalg.norm(delta) < 1e-7:
+            break
+    pims = [preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg) for i in range(n - 1)]
+
+    # --- 6. linear alignment. VINS-Mono's LinearAlignment (unknowns v_k, g_c0, s) puts the
+    # SfM positions, the noisiest input, into the regressor of s, which biases s towards zero
+    # (errors-in-variables attenuation: 0.5 px of noise over 50 ms frame intervals gave a
+    # scale 90x too small in the tests). The same model is solved here with the positions as
+    # unknowns and the SfM positions as measurements, divided through by s so it stays linear:
+    #   lam = 1/s,  q_k = camera centre in c0 (SfM units),  u_k = lam * v_k (body frame k),
+    #   gam = lam * g_c0 (gravity acceleration in c0).  With R_k = R_c0_bk, R_kk1 = R_k^T R_k+1
+    #   and body position p_bk = s q_k - R_k p_bc:
+    #   R_k^T (q_k+1 - q_k) - dt u_k - dt^2/2 R_k^T gam - lam (dP_k + R_kk1 p_bc - p_bc) = 0
+    #   -u_k + R_kk1 u_k+1 - dt R_k^T gam - lam dV_k                                     = 0
+    #   q_k = qbar_k (SfM),  whitened by the bundle adjustment's joint covariance
+    # IMU rows are whitened by GTSAM's preintegrated covariance (times lam: they were scaled).
+    # Unknown vector: [q_1..q_n-1, u_0..u_n-1, gam, lam]; q_0 = 0 by the SfM gauge.
+    nq = 3 * (n - 1)
+    iu, ig, il = nq, nq + 3 * n, nq + 3 * n + 3
+    nx = il + 1
+    Cq = sfm.centre_covariance(posed[1:])
+    if Cq is None:
+        sig = max(rms_px, 0.3) / focal_px * np.median(np.linalg.norm(
+            np.array(list(sfm.points.values())), axis=1))
+        Cq = np.eye(nq) * sig ** 2
+    Cq = Cq + np.eye(nq) * (1e-6 * np.trace(Cq) / nq + 1e-18)
+    Wq = np.linalg.cholesky(np.linalg.inv(Cq)).T
+    Aq = np.zeros((nq, nx))
+    Aq[:, :nq] = np.eye(nq)
+    bq = np.concatenate(pbar_c[1:])
+
+    def qcol(k):
+        return slice(3 * (k - 1), 3 * k) if k > 0 else None
+
+    A_imu, C_imu = [], []
+    for k in range(n - 1):
+        dt = pims[k].deltaTij()
+        Rk, Rk1 = R_c0_b[k], R_c0_b[k + 1]
+        Rkk1 = Rk.T @ Rk1
+        A = np.zeros((6, nx))
+        if qcol(k + 1) is not None:
+            A[0:3, qcol(k + 1)] = Rk.T
+        if qcol(k) is not None:
+            A[0:3, qcol(k)] = -Rk.T
+        A[0:3, iu + 3 * k:iu + 3 * k + 3] = -dt * np.eye(3)
+        A[0:3, ig:ig + 3] = -0.5 * dt * dt * Rk.T
+        A[0:3, il] = -(pims[k].deltaPij() + Rkk1 @ p_bc - p_bc)
+        A[3:6, iu + 3 * k:iu + 3 * k + 3] = -np.eye(3)
+        A[3:6, iu + 3 * k + 3:iu + 3 * k + 6] = Rkk1
+        A[3:6, ig:ig + 3] = -dt * Rk.T
+        A[3:6, il] = -pims[k].deltaVij()
+        A_imu.append(A)
+        C_imu.append(pims[k].preintMeasCov()[3:9, 3:9] + np.eye(6) * 1e-14)  # (dP, dV)
+
+    def system(lam):
+        rows = [Wq @ Aq]
+        rhs = [Wq @ bq]
+        for A, C in zip(A_imu, C_imu):
+            W = np.linalg.cholesky(np.linalg.inv(C * lam * lam)).T
+            rows.append(W @ A)
+            rhs.append(np.zeros(6))
+        return np.vstack(rows), np.concatenate(rhs)
+
+    def solve(A, b):
+        cn = np.linalg.norm(A, axis=0)
+        cn[cn == 0] = 1.0
+        x, *_ = np.linalg.lstsq(A / cn, b, rcond=None)
+        x = x / cn
+        r = A @ x - b
+        dof = max(A.shape[0] - A.shape[1], 1)
+        chi2 = float(r @ r) / dof
+        try:
+            cov = np.linalg.inv(A.T @ A) * max(1.0, chi2)
+        except np.linalg.LinAlgError:
+            cov = np.full((A.shape[1], A.shape[1]), np.inf)
+        return x, cov
+
+    # free solve (|g| unconstrained); lam enters the IMU weights, so iterate from the
+    # scale of the SfM gauge (lam = 1) - the weights only balance IMU against vision rows
+    lam = 1.0
+    for _ in range(3):
+        x, _ = solve(*system(lam))
+        if not np.isfinite(x[il]) or x[il] <= 0:
+            break
+        lam = float(x[il])
+    if not np.isfinite(x[il]) or x[il] <= 0:
+        raise _Refuse(f"poor conditioning: free alignment gives scale 1/{x[il]:.3g} <= 0")
+    g_free = x[ig:ig + 3] / x[il]
+    g_free_norm = float(np.linalg.norm(g_free))
+    if not np.isfinite(g_free_norm) or abs(g_free_norm - g_norm) > max_g_norm_error:
+        raise _Refuse(f"poor conditioning: free alignment gives |g| = {g_free_norm:.2f} m/s^2 "
+                      f"(expected {g_norm:.2f}, tolerance {max_g_norm_error:.1f})")
+
+    # --- 7. gravity refinement on the sphere |g| = g_norm: gam = lam g_norm ghat + B w,
+    # B a tangent basis at ghat; re-linearised about the new direction each iteration
+    ghat = g_free / g_free_norm
+    other = np.r_[0:ig]
+    for _ in range(4):
+        tmp = np.array([1.0, 0.0, 0.0]) if abs(ghat[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        b1 = np.cross(ghat, tmp)
+        b1 /= np.linalg.norm(b1)
+        b2 = np.cross(ghat, b1)
+        B = np.stack([b1, b2], axis=1)
+        A, b = system(lam)
+        Ag = A[:, ig:ig + 3]
+        A2 = np.hstack([A[:, other], Ag @ B, (A[:, il] + Ag @ (g_norm * ghat))[:, None]])
+        y, cov = solve(A2, b)
+        lam = float(y[-1])
+        if not np.isfinite(lam) or lam <= 0:
+            raise _Refuse(f"poor conditioning: refined scale 1/{lam:.3g} <= 0")
+        gam = lam * g_norm * ghat + B @ y[ig:ig + 2]
+        ghat = gam / np.linalg.norm(gam)
+    g_c0 = g_norm * ghat
+    s = 1.0 / lam
+    s_sigma = float(np.sqrt(cov[-1, -1])) / lam ** 2
+    q = [np.zeros(3)] + list(y[:nq].reshape(n - 1, 3))
+    v_b = y[iu:ig].reshape(n, 3) / lam
+    if s_sigma / s > max_scale_rel_sigma:
+        raise _Refuse(f"poor conditioning: scale {s:.3g} +- {s_sigma:.2g} "
+                      f"(relative sigma {s_sigma / s:.2f} > {max_scale_rel_sigma}); "
+                      f"too little acceleration")
+
+    # --- 8. into the gravity-aligned world frame, yaw of body 0 = 0, body 0 at the origin
+    R_w_c0 = _rot_aligning(g_c0, np.array([0.0, 0.0, -1.0]))
+    R_w_c0 = _rotz(-_yaw(R_w_c0 @ R_c0_b[0])) @ R_w_c0
+    p_c0_b = [s * q[k] - R_c0_b[k] @ p_bc for k in range(n)]
+    origin = p_c0_b[0]
+    R_wb = [R_w_c0 @ R_c0_b[k] for k in range(n)]
+    p_wb = [R_w_c0 @ (p_c0_b[k] - origin) for k in range(n)]
+    v_w = [R_w_c0 @ R_c0_b[k] @ v_b[k] for k in range(n)]
+    landmarks = {tid: R_w_c0 @ (s * X_ - origin) for tid, X_ in sfm.points.items()}
+    result = MotionInitResult(
+        success=True, reason="ok", frame_indices=np.asarray(posed, np.int64),
+        frame_t_ns=np.asarray(tk, np.int64), R_wb=R_wb, p_wb=p_wb, v_w=v_w, scale=s,
+        scale_sigma=s_sigma, bg=bg, ba=np.zeros(3), g_w=np.array([0.0, 0.0, -g_norm]),
+        landmarks=landmarks, g_norm_unconstrained=g_free_norm, reprojection_rms_px=rms_px,
+        ref_pair=(0, j), parallax_px=par_px, linear_scale=s)
+    if refine:
+        _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
+                   g_norm)
+    return result
+
+
+def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
+               focal_px: float, bg0: np.ndarray, ba_prior_sigma: float, bg_prior_sigma: float,
+               g_norm: float) -> None:
+    """Visual-inertial bundle adjustment of the aligned initial state, in place: body poses,
+    velocities, one IMU bias for the window and the landmarks, with GTSAM ImuFactors between
+    the frames and reprojection factors through T_BS (GenericProjectionFactorCal3_S2 with a
+    body_P_sensor). The up-to-scale SfM cannot separate a slow rotation drift from a change
+    of translation (the bas-relief ambiguity of a narrow field of view), and the linear
+    alignment takes its rotations as exact; here the gyro and the gravity direction seen by
+    the accelerometer constrain that drift. Gauge: the first body's position and world yaw
+    are held by a prior (roll and pitch are observable through gravity and stay free). Keeps
+    the linear result (res.refined False) when the optimisation fails."""
+    posed = list(res.frame_indices)
+    n = len(posed)
+    K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+    body_P_cam = gtsam.Pose3(T_BS)
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+        gtsam.noiseModel.Isotropic.Sigma(2, 1.0 / focal_px))
+    graph = gtsam.NonlinearFactorGraph()
+    vals = gtsam.Values()
+    for i, k in enumerate(posed):
+        vals.insert(X(i), gtsam.Pose3(gtsam.Rot3(res.R_wb[i]), res.p_wb[i]))
+        vals.insert(V(i), np.asarray(res.v_w[i], float))
+        ids, xy = sfm.obs[k]
+        for a, tid in enumerate(ids.tolist()):
+            if tid in res.landmarks:
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(
+                    gtsam.Point2(*xy[a]), noise, X(i), L(tid), K, False, False, body_P_cam))
+    for tid, p in res.landmarks.items():
+        vals.insert(L(tid), gtsam.Point3(*p))
+    vals.insert(B(0), gtsam.imuBias.ConstantBias(np.zeros(3), np.asarray(res.bg, float)))
+    for i in range(n - 1):
+        graph.add(gtsam.ImuFactor(X(i), V(i), X(i + 1), V(i + 1), B(0), pims[i]))
+    graph.add(gtsam.PriorFactorConstantBias(
+        B(0), gtsam.imuBias.ConstantBias(np.zeros(3), np.asarray(bg0, float)),
+        gtsam.noiseModel.Diagonal.Sigmas(np.r_[[ba_prior_sigma] * 3, [bg_prior_sigma] * 3])))
+    # gauge prior on body 0: position (1 mm) and yaw about world z (1e-4 rad); Pose3's
+    # tangent is [body rotation, body translation], world z in body axes is R^T e_z
+    a = res.R_wb[0].T @ np.array([0.0, 0.0, 1.0])
+    info = np.zeros((6, 6))
+    info[:3, :3] = np.outer(a, a) / 1e-4 ** 2 + np.eye(3) / 10.0 ** 2
+    info[3:, 3:] = np.eye(3) / 1e-3 ** 2
+    graph.add(gtsam.PriorFactorPose3(X(0), vals.atPose3(X(0)),
+                                     gtsam.noiseModel.Gaussian.Information(info)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-8)
+    try:
+        e0 = graph.error(vals)
+        out = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
+        e1 = graph.error(out)
+    except RuntimeError as err:
+        log.info("visual-inertial refinement failed (%s); keeping the linear alignment", err)
+        return
+    if not np.isfinite(e1) or e1 > e0:
+        return
+    R_wb = [out.atPose3(X(i)).rotation().matrix() for i in range(n)]
+    p_wb = [np.asarray(out.atPose3(X(i)).translation()) for i in range(n)]
+    v_w = [np.asarray(out.atVector(V(i))) for i in range(n)]
+    bias = out.atConstantBias(B(0))
+    # restore the gauge exactly (the prior holds it only to its sigmas)
+    Rz = _rotz(-_yaw(R_wb[0]))
+    o = p_wb[0].copy()
+    res.R_wb = [Rz @ R for R in R_wb]
+    res.p_wb = [Rz @ (p - o) for p in p_wb]
+    res.v_w = [Rz @ v for v in v_w]
+    res.landmarks = {tid: Rz @ (np.asarray(out.atPoint3(L(tid))) - o) for tid in res.landmarks}
+    res.bg = np.asarray(bias.gyroscope())
+    res.ba = np.asarray(bias.accelerometer())
+    # scale: metres per SfM unit = metric distance of the reference pair's camera centres
+    j = posed.index(res.ref_pair[1])
+    c = [p + R @ T_BS[:3, 3] for R, p in zip(res.R_wb, res.p_wb)]
+    res.scale = float(np.linalg.norm(c[j] - c[0]))
+    res.scale_sigma = res.scale_sigma * res.scale / res.linear_scale
+    res.refined = True
