@@ -17,7 +17,10 @@ repair=True turns the repairable problems (order, duplicates, NaN rows, a trunca
 rows that do not match the frames) into dropped/sorted rows, each counted in
 ``Sequence.counters`` under "<sensor>/<file>:<what>" (e.g. "imu0/data.csv:duplicate_stamps_dropped").
 Gaps (IMU > 5 nominal periods, camera > 1.5 frame periods) are never errors; they are counted as
-"imu0/data.csv:gaps" / "cam0/data.csv:gaps". Missing image files are counted as
+"imu0/data.csv:gaps" / "cam0/data.csv:gaps". In imu0/data.csv, rows that share a stamp but not
+their values are a burst stamped at arrival (the imu_batch effect): they are kept in file order
+and counted as "imu0/data.csv:equal_stamp_samples"; only a row repeating both the stamp and the
+values is a duplicate. Missing image files are counted as
 "cam0/data.csv:missing_images" and their paths are None.
 
 Tracks are returned sorted by time (stable), whatever order tracks.csv has; that is not a repair.
@@ -419,36 +422,58 @@ def _check_units(table: _Table, period_s=None, ref_t_ns=None) -> None:
                             _unit_message(unit, f"first stamp {int(t[0])}"))
 
 
-def _check_order(table: _Table, repair: bool, counters: dict, what: str = "timestamp(s)") -> None:
+def _check_order(table: _Table, repair: bool, counters: dict, what: str = "timestamp(s)",
+                 burst_cols: tuple = ()) -> None:
     """Strictly increasing stamps. Without repair: error with count and first offending line.
-    With repair: stable sort, then drop later duplicates; both counted."""
+    With repair: stable sort, then drop later duplicates; both counted.
+
+    burst_cols (IMU): a row with the previous row's stamp but different values in these
+    columns is not a duplicate but a sample of a burst stamped at arrival (the imu_batch effect
+    of FORMATS.md). Such rows are kept in file order and counted as
+    '<label>:equal_stamp_samples'; only rows repeating the stamp AND the values are duplicates.
+    """
     t = table.data["t"]
     if t.size < 2:
         return
-    d = np.diff(t)
-    back, dup = d < 0, d == 0
-    if not back.any() and not dup.any():
-        return
-    if not repair:
-        parts, first = [], None
+
+    def equal_stamps():
+        same_t = np.diff(table.data["t"]) == 0
+        if not burst_cols:
+            return same_t, np.zeros_like(same_t)
+        same_v = np.ones_like(same_t)
+        for c in burst_cols:
+            a = table.data[c].reshape(len(table), -1)
+            same_v &= (a[1:] == a[:-1]).all(axis=1)
+        return same_t & same_v, same_t & ~same_v
+
+    back = np.diff(t) < 0
+    dup, burst = equal_stamps()
+    if back.any() or dup.any():
+        if not repair:
+            parts, first = [], None
+            if back.any():
+                ln = int(table.line[1 + np.argmax(back)])
+                parts.append(f"{int(back.sum())} {what} go backwards (first at line {ln})")
+                first = ln
+            if dup.any():
+                ln = int(table.line[1 + np.argmax(dup)])
+                if burst_cols:
+                    parts.append(f"{int(dup.sum())} duplicate row(s) (same stamp and values; "
+                                 f"first at line {ln})")
+                else:
+                    parts.append(f"{int(dup.sum())} duplicate {what} (first at line {ln})")
+                first = ln if first is None else min(first, ln)
+            raise SequenceError(table.path, first, "; ".join(parts) + " - stamps must be "
+                                "increasing; load with repair=True to sort and drop them")
         if back.any():
-            ln = int(table.line[1 + np.argmax(back)])
-            parts.append(f"{int(back.sum())} {what} go backwards (first at line {ln})")
-            first = ln
+            table.take(np.argsort(t, kind="stable"))     # stable: bursts keep their order
+            _count(counters, f"{table.label}:non_monotonic_sorted", int(back.sum()))
+            dup, burst = equal_stamps()
         if dup.any():
-            ln = int(table.line[1 + np.argmax(dup)])
-            parts.append(f"{int(dup.sum())} duplicate {what} (first at line {ln})")
-            first = ln if first is None else min(first, ln)
-        raise SequenceError(table.path, first, "; ".join(parts) + " - stamps must be strictly "
-                            "increasing; load with repair=True to sort and drop them")
-    if back.any():
-        table.take(np.argsort(t, kind="stable"))
-        _count(counters, f"{table.label}:non_monotonic_sorted", int(back.sum()))
-        t = table.data["t"]
-    dup = np.concatenate([[False], np.diff(t) == 0])
-    if dup.any():
-        table.take(~dup)
-        _count(counters, f"{table.label}:duplicate_stamps_dropped", int(dup.sum()))
+            table.take(~np.concatenate([[False], dup]))
+            _count(counters, f"{table.label}:duplicate_stamps_dropped", int(dup.sum()))
+            dup, burst = equal_stamps()
+    _count(counters, f"{table.label}:equal_stamp_samples", int(burst.sum()))
 
 
 def _count_gaps(table: _Table, factor: float, counters: dict) -> None:
@@ -456,6 +481,9 @@ def _count_gaps(table: _Table, factor: float, counters: dict) -> None:
     if t.size < 3:
         return
     d = np.diff(t)
+    d = d[d > 0]                     # equal stamps (IMU bursts) are not steps
+    if d.size == 0:
+        return
     nominal = float(np.median(d))
     if nominal > 0:
         _count(counters, f"{table.label}:gaps", int((d > factor * nominal).sum()))
@@ -634,7 +662,7 @@ def load_imu_csv(path, rate_hz: float | None = None, repair: bool = False,
     period = 1.0 / rate_hz if rate_hz else None
     tab = _read_table(Path(path), _IMU_COLS, repair=repair, counters=counters, period_s=period)
     _check_units(tab, period)
-    _check_order(tab, repair, counters)
+    _check_order(tab, repair, counters, burst_cols=("gyro", "accel"))
     _count_gaps(tab, IMU_GAP_FACTOR, counters)
     return ImuData(t_ns=tab.data["t"], gyro=tab.data["gyro"], accel=tab.data["accel"])
 

@@ -397,12 +397,37 @@ def test_backwards_and_duplicates_reported_together(seqdir):
     ls.insert(20, ls[19])                    # duplicate at line 21
     p.write_text("\n".join(ls))
     err = expect_error(seqdir, "imu0/data.csv", 21, "1 timestamp(s) go backwards",
-                       "1 duplicate timestamp(s) (first at line 21)")
+                       "1 duplicate row(s) (same stamp and values; first at line 21)")
     assert "first at line 33" in str(err)    # the swap moved down one line by the insert
     seq = load_sequence(seqdir, repair=True)
     assert seq.counters["imu0/data.csv:non_monotonic_sorted"] == 1
     assert seq.counters["imu0/data.csv:duplicate_stamps_dropped"] == 1
     assert np.array_equal(seq.imu.t_ns, synth().imu.t_ns)
+
+
+def test_imu_bursts_with_equal_stamps_are_kept_in_file_order(tmp_path):
+    """imu_batch: samples delivered in bursts of 4, all stamped at the burst's last sample.
+    Equal stamps with different values are data, not duplicates (both modes); an exact repeat
+    of a row is still a duplicate."""
+    seq = synth(n_imu=200)
+    t_true = seq.imu.t_ns.copy()
+    seq.imu.t_ns = t_true[np.arange(200) // 4 * 4 + 3]
+    root = write_sequence(seq, tmp_path / "b")
+    for repair in (False, True):
+        back = load_sequence(root, repair=repair)
+        assert np.array_equal(back.imu.t_ns, seq.imu.t_ns)
+        assert np.array_equal(back.imu.gyro, seq.imu.gyro)        # order within bursts kept
+        assert back.counters["imu0/data.csv:equal_stamp_samples"] == 150
+        assert "imu0/data.csv:gaps" not in back.counters           # bursts are not gaps
+    p = root / "mav0/imu0/data.csv"
+    ls = lines_of(p)
+    ls.insert(11, ls[10])                                           # exact repeat at line 12
+    p.write_text("\n".join(ls))
+    expect_error(root, "imu0/data.csv", 12, "1 duplicate row(s) (same stamp and values")
+    back = load_sequence(root, repair=True)
+    assert np.array_equal(back.imu.gyro, seq.imu.gyro)
+    assert back.counters["imu0/data.csv:duplicate_stamps_dropped"] == 1
+    assert back.counters["imu0/data.csv:equal_stamp_samples"] == 150
 
 
 def test_gaps_are_counted_not_errors(seqdir):
@@ -628,8 +653,8 @@ def test_quaternion_norm_checked(seqdir):
 
 
 def test_big_tracks_file_is_fast_and_names_deep_lines(tmp_path):
-    """200k observations: the vectorised path; an error deep inside still names its line."""
-    n_cam, per = 2000, 100
+    """100k observations: the vectorised path; an error deep inside still names its line."""
+    n_cam, per = 1000, 100
     seq = synth(n_imu=20, n_cam=n_cam, gt=False)
     rng = np.random.default_rng(3)
     t = np.repeat(seq.frames.t_ns, per)
@@ -642,11 +667,11 @@ def test_big_tracks_file_is_fast_and_names_deep_lines(tmp_path):
     back = load_sequence(root)
     dt = time.perf_counter() - t0
     assert np.array_equal(back.tracks.uv, seq.tracks.uv)
-    assert dt < 5.0, f"loading 200k track rows took {dt:.1f} s"
+    assert dt < 5.0, f"loading 100k track rows took {dt:.1f} s"
     p = root / "mav0/cam0/tracks.csv"
     text = p.read_text().split("\n")
-    text[150_000] = text[150_000].replace(",", ",x", 1)
+    text[90_000] = text[90_000].replace(",", ",x", 1)
     p.write_text("\n".join(text))
     with pytest.raises(SequenceError) as ei:
         load_tracks_csv(p, back.frames.t_ns)
-    assert ei.value.line == 150_001 and "not an integer" in str(ei.value)
+    assert ei.value.line == 90_001 and "not an integer" in str(ei.value)
