@@ -426,3 +426,13 @@ def test_cli_writes_sequence_and_truth(tmp_path, capsys):
     assert (out / "mav0" / "cam0" / "tracks.csv").is_file() and truth_path(out).is_file()
     with pytest.raises(VioError):
         cli.main(args)                       # refuses to overwrite without --force
+
+
+def test_imu_batch_sequence_loads_with_equal_stamps_kept(tmp_path):
+    from vio_datasets.io import load_sequence
+
+    res = simulate("corridor", duration=3.0, effects=["imu_batch:size=32"])
+    res.write(tmp_path / "B")
+    seq = load_sequence(tmp_path / "B", repair=True)
+    assert np.array_equal(seq.imu.t_ns, res.seq.imu.t_ns)       # bursts written as they are
+    assert np.array_equal(seq.gt.t_ns, res.seq.gt.t_ns)

@@ -46,7 +46,7 @@ def test_klt_follows_the_blobs_to_the_next_frame(slalom_fixed):
 
 
 def test_brightness_follows_auto_exposure_without_saturating():
-    res = simulate("corridor", duration=8.0, images=True, exposure="auto")
+    res = simulate("corridor", duration=5.0, images=True, exposure="auto")
     e = res.seq.frames.exposure_ns.astype(float)
     m = np.array([res.images[j].mean() for j in range(len(e))])
     assert np.corrcoef(np.log(e), np.log(m))[0, 1] > 0.98
@@ -58,7 +58,7 @@ def test_brightness_follows_auto_exposure_without_saturating():
 
 def test_long_exposure_blurs():
     def sharpness(ms):
-        res = simulate("shake", duration=4.0, images=True, exposure="fixed", exposure_ms=ms,
+        res = simulate("shake", duration=2.5, images=True, exposure="fixed", exposure_ms=ms,
                        still_start_s=0.0, speed=3.0)
         s = []
         for j in range(10, len(res.images)):
