@@ -125,7 +125,8 @@ class _Table:
         if idx.dtype == bool:
             idx = np.flatnonzero(idx)
         for k, v in self.data.items():
-            self.data[k] = [v[i] for i in idx] if isinstance(v, list) else v[idx]
+            if v is not None:              # None: a column group the file does not have
+                self.data[k] = [v[i] for i in idx] if isinstance(v, list) else v[idx]
         self.line = self.line[idx]
 
 
@@ -254,8 +255,7 @@ def _read_table(path: Path, cols: list, *, repair: bool, counters: dict, widths=
             line = int(line_no[bad_row])
             if bad_row == len(rows) - 1 and not ends_newline and kind != "time_not_int":
                 _truncated(path, line, msg, repair)       # raises unless repair
-                counters[f"{label}:truncated_line_dropped"] = \
-                    counters.get(f"{label}:truncated_line_dropped", 0) + 1
+                _count(counters, f"{label}:truncated_line_dropped", 1)
                 rows, line_no = rows[:-1], line_no[:-1]
                 ends_newline = True
                 if not rows:

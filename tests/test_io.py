@@ -193,6 +193,18 @@ def test_ground_truth_without_biases_round_trips(tmp_path):
     root = write_sequence(seq, tmp_path / "s2")
     back = load_sequence(root)
     assert back.gt.v is None and np.array_equal(back.gt.q, seq.gt.q)
+    # 8 columns, repaired: a NaN row and a repeated row are dropped, absent groups stay None
+    p = root / "mav0/state_groundtruth_estimate0/data.csv"
+    ls = lines_of(p)
+    assert ls[1].count(",") == 7
+    ls[5] = ls[5].replace(ls[5].split(",")[2], "nan")
+    ls.insert(20, ls[19])
+    p.write_text("\n".join(ls))
+    expect_error(root, "state_groundtruth_estimate0/data.csv", 6, "NaN or inf")
+    back = load_sequence(root, repair=True)
+    assert len(back.gt) == len(seq.gt) - 1 and back.gt.v is None and back.gt.ba is None
+    assert back.counters["state_groundtruth_estimate0/data.csv:nonfinite_rows_dropped"] == 1
+    assert back.counters["state_groundtruth_estimate0/data.csv:duplicate_stamps_dropped"] == 1
 
 
 def test_euroc_fixture_loads_unchanged():
