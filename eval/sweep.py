@@ -96,7 +96,9 @@ def run_task(cell: dict, seq_dir: str, run_dir: str, config=None, run_sequence=N
     from vio_eval.compare import _default_run_fn, read_truth, row_from_eval
     run = run_sequence or _default_run_fn()
     t0 = time.time()
-    summary = run(str(seq_dir), str(run_dir), config=config, td_mode=cell["mode"], td_init_ms=cell["td_init_ms"]) or {}
+    # no per-frame progress bars from the workers (the sweep has its own)
+    summary = run(str(seq_dir), str(run_dir), config=config, td_mode=cell["mode"], td_init_ms=cell["td_init_ms"],
+                  progress=False) or {}
     ev = evaluate_run(run_dir, seq_dir, plots=plots, segment_s=segment_s)
     ev.pop("_evaluation", None)
     row = dict(cell)
