@@ -148,12 +148,21 @@ def _frames(seq: Sequence, images: dict | None):
         yield i, img
 
 
-def _events(seq: Sequence, images, imu_latency_ns: int, image_latency_ns: int, with_imu: bool):
+def _log_times(stamps, latency_ns: int, given, what: str) -> np.ndarray:
+    if given is None:
+        return np.asarray(stamps, np.int64) + int(latency_ns)
+    log = np.asarray(given, np.int64)
+    if log.shape != np.shape(stamps):
+        raise VioError(f"{what}: {log.size} log times for {np.size(stamps)} messages")
+    if log.size > 1 and (np.diff(log) < 0).any():
+        raise VioError(f"{what}: log (arrival) times must be non-decreasing")
+    return log
+
+
+def _events(seq: Sequence, images, imu_log: np.ndarray, cam_log: np.ndarray, with_imu: bool):
     """(log_ns, kind, index, image) in log-time order, merged lazily."""
-    imu_t = np.asarray(seq.imu.t_ns, np.int64)
-    imu_ev = ((int(t) + imu_latency_ns, 0, i, None) for i, t in enumerate(imu_t)) if with_imu else iter(())
-    cam_t = np.asarray(seq.frames.t_ns, np.int64)
-    cam_ev = ((int(cam_t[i]) + image_latency_ns, 1, i, img) for i, img in _frames(seq, images))
+    imu_ev = ((int(t), 0, i, None) for i, t in enumerate(imu_log)) if with_imu else iter(())
+    cam_ev = ((int(cam_log[i]), 1, i, img) for i, img in _frames(seq, images))
     return heapq.merge(imu_ev, cam_ev, key=lambda e: (e[0], e[1], e[2]))
 
 
@@ -167,14 +176,17 @@ def write_recording(seq: Sequence, out: str | Path, fmt: str = "ros2", images: d
                     compressed: bool = False, camera_info: bool = True,
                     imu_latency_ns: int = 1_000_000, image_latency_ns: int = 15_000_000,
                     frame_id_imu: str = "imu", frame_id_cam: str = "cam0",
-                    kalibr_dir: str | Path | None = None) -> Path:
+                    kalibr_dir: str | Path | None = None, imu_log_ns=None,
+                    image_log_ns=None) -> Path:
     """Write ``seq`` as a recording at ``out`` and return its path.
 
     fmt: "ros1" (.bag file), "ros2" (bag folder, sqlite3), "ros2-mcap" (bag folder, mcap
     storage) or "mcap" (a plain ROS2 .mcap file). images: frame index -> uint8 image, else
     the images are read from seq.frames.paths. imu_topic=None writes no IMU (a bad
     recording, for tests). kalibr_dir: also write camchain-imucam.yaml and imu.yaml there
-    (seq.td_prior_s, if set, as timeshift_cam_imu)."""
+    (seq.td_prior_s, if set, as timeshift_cam_imu). imu_log_ns / image_log_ns: explicit
+    arrival (log) times, non-decreasing, to record messages whose stamps arrive out of
+    order; default stamp + latency."""
     if fmt not in FORMATS:
         raise VioError(f"unknown recording format {fmt!r} (choose from {', '.join(FORMATS)})")
     out = Path(out)
@@ -189,7 +201,9 @@ def write_recording(seq: Sequence, out: str | Path, fmt: str = "ros2", images: d
         plan += [(_camera_info_topic(t), INFO_MSG) for t in topics]
     build = _Messages(seq, frame_id_imu, frame_id_cam)
     ros1 = fmt == "ros1"
-    events = _events(seq, images, imu_latency_ns, image_latency_ns, bool(imu_topic))
+    imu_log = _log_times(seq.imu.t_ns, imu_latency_ns, imu_log_ns, "imu_log_ns")
+    cam_log = _log_times(seq.frames.t_ns, image_latency_ns, image_log_ns, "image_log_ns")
+    events = _events(seq, images, imu_log, cam_log, bool(imu_topic))
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def messages():

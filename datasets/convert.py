@@ -59,7 +59,11 @@ def convert_recording(recording, out, calib=None, imu_calib=None, imu_topic=None
     recording, out = Path(recording), Path(out)
     if not is_recording(recording):
         raise VioError(f"{recording} is not a ROS1 .bag, ROS2 bag folder or .mcap file")
-    cal = _resolve_calibration(calib, imu_calib, recording) if calib is not None else None
+    from .rosbag import find_sidecar_calibration
+    if calib is None and find_sidecar_calibration(recording)[0] is None:
+        cal = None
+    else:
+        cal = _resolve_calibration(calib, imu_calib, recording)
     hints = (cal.imu_topic, cal.image_topic) if cal is not None else (None, None)
     data_dir = out / "mav0" / "cam0" / "data"
     ing = ingest(recording, data_dir, imu_topic, image_topic, hints=hints, progress=progress)
@@ -73,7 +77,7 @@ def convert_recording(recording, out, calib=None, imu_calib=None, imu_topic=None
                           imu=ImuCalib(), cam_rate_known=False)
     seq = _build_sequence(recording, ing, data_dir, cal)
     write_sequence(seq, out)
-    wrote_calib = calib is not None
+    wrote_calib = cal.sources != [] or calib is not None
     if not wrote_calib:
         for p in (out / "mav0" / "cam0" / "sensor.yaml", out / "mav0" / "imu0" / "sensor.yaml"):
             p.unlink(missing_ok=True)

@@ -258,6 +258,8 @@ def write_kalibr_imu(path: str | Path, imu: ImuCalib, rostopic: str = "/imu0") -
     doc = {k: float(getattr(imu, k)) for k in _IMU_KEYS}
     doc["rostopic"] = rostopic
     doc["update_rate"] = float(imu.rate_hz)
+    if not np.allclose(np.asarray(imu.T_BS, float), np.eye(4), atol=0.0):
+        doc["T_i_b"] = [_flow_list(r) for r in np.linalg.inv(np.asarray(imu.T_BS, float))]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("# Kalibr imu.yaml: continuous-time noise densities and bias random walks\n"
                     + yaml.safe_dump(doc, sort_keys=False))

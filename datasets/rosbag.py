@@ -21,8 +21,9 @@ the key hashes the recording's path, size, mtime and topics, so a rerun reuses i
 returned Sequence's ``frames.paths`` point at those PNGs, like a sequence folder's.
 
 This module reads recordings; it does not estimate, and it never invents a calibration: a
-recording carries none, so ``calib`` (Kalibr camchain-imucam.yaml, EuRoC sensor.yaml or a
-sequence folder) is required by load_recording.
+recording carries none, so load_recording needs ``calib`` (Kalibr camchain-imucam.yaml, EuRoC
+sensor.yaml or a sequence folder) or Kalibr files next to the recording (one
+``*camchain-imucam*.yaml`` and one ``imu*.yaml``, see find_sidecar_calibration).
 """
 from __future__ import annotations
 
@@ -557,13 +558,35 @@ def ingest(path: str | Path, data_dir: str | Path, imu_topic: str | None = None,
                      imu_topic=imu_t.name, image_topic=img_t.name, shape=shape)
 
 
+def find_sidecar_calibration(path: str | Path) -> tuple[Path | None, Path | None]:
+    """Kalibr files kept next to a recording: exactly one ``*camchain-imucam*.yaml`` and
+    (optionally) exactly one ``imu*.yaml`` in the folder holding the bag/.mcap (for a ROS2
+    bag folder: the folder itself, then its parent). (None, None) when absent or ambiguous."""
+    p = Path(path)
+    dirs = [p, p.parent] if p.is_dir() else [p.parent]
+    for d in dirs:
+        chains = sorted(d.glob("*camchain-imucam*.yaml"))
+        if len(chains) == 1:
+            imus = [f for f in sorted(d.glob("imu*.yaml")) if f != chains[0]]
+            return chains[0], (imus[0] if len(imus) == 1 else None)
+        if chains:
+            return None, None
+    return None, None
+
+
 def _resolve_calibration(calib, imu_calib, path: Path):
-    """``calib`` / ``imu_calib`` as given by a caller -> kalibr.Calibration."""
+    """``calib`` / ``imu_calib`` as given by a caller -> kalibr.Calibration. Without calib,
+    Kalibr files next to the recording are used (find_sidecar_calibration)."""
     from .kalibr import Calibration, load_calibration
+    if calib is None:
+        calib, side_imu = find_sidecar_calibration(path)
+        if imu_calib is None:
+            imu_calib = side_imu
     if calib is None:
         raise VioError(f"{path.name}: a recording carries no camera-IMU calibration; pass "
                        f"--calib with a Kalibr camchain-imucam.yaml, a EuRoC cam0/sensor.yaml "
-                       f"or a sequence folder (and --imu-calib with a Kalibr imu.yaml)")
+                       f"or a sequence folder (and --imu-calib with a Kalibr imu.yaml), or put "
+                       f"camchain-imucam.yaml and imu.yaml next to the recording")
     if isinstance(calib, Calibration):
         cal = calib
     elif isinstance(calib, CameraCalib):
