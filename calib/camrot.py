@@ -6,10 +6,11 @@ small pairwise KLT when only images exist) are undistorted with the calibrated c
 
 * rotation only (orthogonal Procrustes on unit bearings, scipy's Rotation.align_vectors,
   inliers from a RANSAC homography on normalised coordinates, which for a pure rotation is
-  H = R) when that already explains the motion to within the pixel noise, i.e. when the
-  translation is negligible (there the essential matrix is degenerate);
-* otherwise the essential matrix (cv2.findEssentialMat, RANSAC, normalised coordinates)
-  and cv2.recoverPose.
+  H = R) when the translation is negligible, i.e. when the rotation-only residuals are no
+  larger than the essential matrix's would be for a pure rotation (there E is degenerate);
+* otherwise the essential matrix (cv2.findEssentialMat, USAC_ACCURATE, normalised
+  coordinates) decomposed with cv2.decomposeEssentialMat, keeping the rotation of the
+  pair nearest the rotation-only fit.
 
 The rotation R maps frame-1 camera coordinates to frame 2 (X2 = R X1), so the camera's
 own rotation over the interval is R^T = Exp(omega_C * dt) and omega_C = log(R^T) / dt.
@@ -24,7 +25,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
@@ -53,15 +53,23 @@ class RotFitConfig:
     """Per-pair rotation fit settings.
 
     min_matches: fewest matched observations (count) for a pair to be used.
-    ransac_px: RANSAC inlier threshold (pixels, converted to normalised units by 1/focal).
-    rotation_only_px: when the rotation-only fit's median residual (pixels) is at most this,
-        translation is treated as negligible and the rotation-only fit is kept.
+    ransac_px: RANSAC inlier threshold (pixels) of the homography and the essential matrix;
+        about 4x the per-axis tracking noise (a pair's difference has sqrt(2) times the noise).
+    max_residual_ratio: translation is treated as negligible, and the rotation-only fit kept,
+        while median(rotation-only residual) / median(Sampson distance to E) over E's inliers
+        stays at or below this. For a pure rotation with Gaussian noise the ratio is about
+        1.66 / 0.67 = 2.5 whatever the noise level (2-D residual vs 1-D epipolar distance);
+        parallax from translation raises it. Measured (150 points, depths 2-8 m, 30 Hz):
+        ratio 1.8-2.8 up to 1 cm of translation per frame; above ~3 the essential matrix's
+        rotation is the more accurate (2 cm/frame at 0.2 px: rotation-only 0.22 rad/s off,
+        essential 0.12; 8 cm: 0.44 against 0.04). cv2.recoverPose alone picked wrong
+        solutions at these baselines (errors of several rad/s on the simulated shake).
     max_gap_factor: pairs whose interval exceeds this many times the median frame interval
         (dropped frames) are skipped.
     """
     min_matches: int = 12
-    ransac_px: float = 1.5
-    rotation_only_px: float = 0.8
+    ransac_px: float = 3.0
+    max_residual_ratio: float = 3.0
     max_gap_factor: float = 2.5
 
 
@@ -70,85 +78,51 @@ def _bearings(x: np.ndarray) -> np.ndarray:
     return b / np.linalg.norm(b, axis=1, keepdims=True)
 
 
+def _sampson_px(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, focal_px: float) -> np.ndarray:
+    """|Sampson distance| (pixels) of each match to the epipolar geometry E (normalised coords)."""
+    h1 = np.column_stack([x1, np.ones(len(x1))])
+    h2 = np.column_stack([x2, np.ones(len(x2))])
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2) + 1e-15
+    return np.abs(np.sum(h2 * Ex1, axis=1)) / den * focal_px
+
+
 def fit_rotation(x1: np.ndarray, x2: np.ndarray, focal_px: float,
                  cfg: RotFitConfig = RotFitConfig()) -> tuple[np.ndarray | None, int, int]:
     """Rotation R (X2 = R X1) between two views from normalised coordinates (N,2) each.
 
     Returns (R or None, n_inliers, method).
     """
-    n = len(x1)
-    if n < cfg.min_matches:
+    if len(x1) < cfg.min_matches:
         return None, 0, METHOD_NONE
-    thr = cfg.ransac_px / focal_px
     x1 = np.ascontiguousarray(x1, np.float64)
     x2 = np.ascontiguousarray(x2, np.float64)
-    # rotation only: for a pure rotation the normalised-plane homography is R itself
-    H, mask = cv2.findHomography(x1, x2, cv2.RANSAC, thr, maxIters=500, confidence=0.999)
-    if H is not None and mask is not None and int(mask.sum()) >= cfg.min_matches:
-        inl = mask.ravel().astype(bool)
-        b1, b2 = _bearings(x1), _bearings(x2)
-        rot, _ = Rotation.align_vectors(b2[inl], b1[inl])          # b2 ~ R b1
-        R = rot.as_matrix()
-        # residual over ALL matches (not only the RANSAC inliers): parallax from translation
-        # shows up here, outlier tracks (a minority) do not move the median
-        res = np.arccos(np.clip(np.sum(b2 * (b1 @ R.T), axis=1), -1.0, 1.0))
-        if np.median(res) * focal_px <= cfg.rotation_only_px:
-            return R, int(inl.sum()), METHOD_ROTATION
-    else:
-        R = None
-    # translation not negligible: essential-matrix RANSAC for the inliers, then the rotation
-    # and translation direction refined together on the Sampson error (scipy least_squares,
-    # robust loss), started from the rotation-only fit. OpenCV's recoverPose alone is poorly
-    # conditioned at the small baselines of consecutive frames; it is kept as a fallback.
-    E, mask = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=thr)
-    if E is None or E.shape[0] < 3 or mask is None:
+    p1, p2 = x1 * focal_px, x2 * focal_px      # so that OpenCV's thresholds are in pixels
+    # rotation only: for a pure rotation the normalised-plane homography is R itself; the
+    # RANSAC homography gives the inliers, Procrustes on their bearings the rotation
+    H, hmask = cv2.findHomography(p1, p2, cv2.RANSAC, cfg.ransac_px, maxIters=500, confidence=0.999)
+    if H is None or hmask is None or int(hmask.sum()) < cfg.min_matches:
         return None, 0, METHOD_NONE
-    inl = mask.ravel().astype(bool)
-    if int(inl.sum()) < cfg.min_matches:
-        return None, int(inl.sum()), METHOD_NONE
-    if R is None:
-        _n, R, _t, _m = cv2.recoverPose(E[:3], x1, x2, np.eye(3), mask=mask.copy())
-    R = refine_rotation_translation(R, x1[inl], x2[inl], thr)
-    return R, int(inl.sum()), METHOD_ESSENTIAL
-
-
-def _sampson(params: np.ndarray, R0: np.ndarray, h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
-    R = Rotation.from_rotvec(params[:3]).as_matrix() @ R0
-    t = params[3:] / np.linalg.norm(params[3:])
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    E = tx @ R
-    Ex1 = h1 @ E.T
-    Etx2 = h2 @ E
-    num = np.sum(h2 * Ex1, axis=1)
-    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2) + 1e-15
-    return num / den
-
-
-def refine_rotation_translation(R0: np.ndarray, x1: np.ndarray, x2: np.ndarray, scale: float,
-                                rounds: int = 3) -> np.ndarray:
-    """Least-squares (R, t) on the Sampson error from R0; t starts at its linear solution
-    given R0 (x2^T [t]x R x1 = t . ((R x1) x x2) = 0). Returns the refined R.
-
-    Small baselines make (R, t) ill-conditioned (a sideways translation looks like a yaw),
-    so the few outliers that pass RANSAC pull R noticeably: each round drops observations
-    beyond 3 robust sigmas (MAD) of the residuals and refits from the current solution.
-    """
-    h1 = np.column_stack([x1, np.ones(len(x1))])
-    h2 = np.column_stack([x2, np.ones(len(x2))])
-    A = np.cross(h1 @ R0.T, h2)
-    params = np.concatenate([np.zeros(3), np.linalg.svd(A, full_matrices=False)[2][-1]])
-    keep = np.ones(len(h1), bool)
-    for _ in range(rounds):
-        sol = least_squares(_sampson, params, args=(R0, h1[keep], h2[keep]),
-                            loss="soft_l1", f_scale=scale, x_scale="jac", max_nfev=100)
-        params = sol.x
-        r = np.abs(_sampson(params, R0, h1, h2))
-        sigma = 1.4826 * np.median(r[keep])
-        new_keep = r <= max(3.0 * sigma, 1e-3 * scale)
-        if new_keep.sum() < 8 or np.array_equal(new_keep, keep):
-            break
-        keep = new_keep
-    return Rotation.from_rotvec(params[:3]).as_matrix() @ R0
+    hin = hmask.ravel().astype(bool)
+    b1, b2 = _bearings(x1), _bearings(x2)
+    R_rot = Rotation.align_vectors(b2[hin], b1[hin])[0].as_matrix()     # b2 ~ R b1
+    # essential matrix (OpenCV USAC_ACCURATE: RANSAC with local optimisation)
+    E, emask = cv2.findEssentialMat(p1, p2, np.diag([focal_px, focal_px, 1.0]), method=cv2.USAC_ACCURATE,
+                                    prob=0.999, threshold=cfg.ransac_px)
+    if E is None or E.shape[0] < 3 or emask is None or int(emask.sum()) < cfg.min_matches:
+        return R_rot, int(hin.sum()), METHOD_ROTATION
+    E = E[:3]
+    ein = emask.ravel().astype(bool)
+    res_rot = np.arccos(np.clip(np.sum(b2 * (b1 @ R_rot.T), axis=1), -1.0, 1.0)) * focal_px
+    ratio = float(np.median(res_rot[ein]) / max(np.median(_sampson_px(E, x1[ein], x2[ein], focal_px)), 1e-9))
+    if ratio <= cfg.max_residual_ratio:
+        return R_rot, int(hin.sum()), METHOD_ROTATION
+    # of E's two rotations (the twisted pair differs by 180 deg) take the one nearest the
+    # rotation-only fit; cv2.recoverPose's cheirality vote is unreliable at these baselines
+    Ra, Rb, _t = cv2.decomposeEssentialMat(E)
+    ang = [np.linalg.norm(Rotation.from_matrix(Rc.T @ R_rot).as_rotvec()) for Rc in (Ra, Rb)]
+    return (Ra, Rb)[int(np.argmin(ang))], int(ein.sum()), METHOD_ESSENTIAL
 
 
 def rate_from_rotation(R: np.ndarray, dt_s: float) -> np.ndarray:

@@ -47,7 +47,7 @@ def _text(res, seq_name: str) -> str:
             lines.append(f"  (the untrusted peak was at {res.td_candidate_s * 1e3:+.2f} ms; "
                          f"rho {res.rho:.2f}, prominence {res.prominence:.3f})")
     else:
-        lines.append(f"calib-td {seq_name}: {td_words(res.td_s)}")
+        lines.append(f"calib-td {seq_name}: {td_words(res.td_s, res.td_sigma_s)}")
         axis = f" (body axis {'xyz'[res.axis]})" if res.axis is not None else ""
         lines.append(f"  rho {res.rho:.3f}, prominence {res.prominence:.3f}, margin {res.margin:.3f}, "
                      f"peak width {res.width_ms:.0f} ms, signal {res.signal}{axis}; "

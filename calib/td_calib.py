@@ -15,8 +15,8 @@ Signal (``signal=``):
                T_BS cannot hurt it; the default choice when it is sharp enough.
   "best_axis"  the body axis with the largest angular-acceleration variance (the one whose
                correlation peak is sharpest), signed; needs a correct T_BS rotation.
-  "auto"       (default) both; the one that passes the gate with the higher prominence wins
-               (if neither passes, the refusal of the more prominent one is reported).
+  "auto"       (default) both; of those the gate accepts, the one with the smaller per-block
+               sigma wins (if neither passes, the refusal of the more prominent is reported).
 
 It must not change the sequence, run the estimator, or print (the CLI prints).
 """
@@ -36,11 +36,13 @@ SIGNALS = ("auto", "norm", "best_axis")
 
 @dataclass
 class CalibResult:
-    td_s: float | None            # None when refused
+    td_s: float | None            # None when refused; t_imu = t_cam + td
     rho: float                    # correlation at the (refined) peak
     prominence: float             # topographic prominence of the peak (correlation units)
     refused: bool
     reason: str                   # one sentence; "" when accepted
+    td_sigma_s: float | None = None   # 1-sigma of td from the per-block spread (None: too few blocks)
+    n_blocks: int = 0             # well-excited blocks behind td_sigma_s
     signal: str = ""              # "norm" | "best_axis" (the one used)
     axis: int | None = None       # body axis for best_axis
     margin: float = float("nan")  # lead over the highest other local maximum
@@ -64,7 +66,8 @@ class CalibResult:
         def f(x):
             return None if x is None or (isinstance(x, float) and not np.isfinite(x)) else x
         return {"td_s": f(self.td_s), "rho": f(self.rho), "prominence": f(self.prominence),
-                "refused": bool(self.refused), "reason": self.reason, "signal": self.signal,
+                "refused": bool(self.refused), "reason": self.reason,
+                "td_sigma_s": f(self.td_sigma_s), "n_blocks": int(self.n_blocks), "signal": self.signal,
                 "axis": self.axis, "margin": f(self.margin), "width_ms": f(self.width_ms),
                 "td_integer_s": f(self.td_integer_s), "td_candidate_s": f(self.td_candidate_s),
                 "lag_samples": f(self.lag_samples), "grid_hz": f(self.grid_hz),
@@ -93,10 +96,14 @@ def _one_signal(kind: str, grid: np.ndarray, gyro_g: np.ndarray, cam_g: np.ndarr
         g, c = gyro_g[:, axis], cam_g[:, axis]
     rate_std = float(np.std(g))
     x = xcorr.xcorr_peak(g, c, L)
-    reason = xcorr.gate(x, rate_std, dt, th)
+    block_len = max(int(round(th.block_s / dt)), 4 * L + 4)
+    blk, n_blk = xcorr.block_lags(g, c, L, block_len, th.min_rate_std_rad_s)
+    sigma = (float(np.std(blk, ddof=1)) * dt / np.sqrt(blk.size)) if blk.size >= max(2, th.min_blocks) else None
+    reason = xcorr.gate(x, rate_std, dt, th, sigma_s=sigma, n_blocks=(int(blk.size), int(n_blk)))
     td = xcorr.td_from_lag(x.lag, dt)
     return CalibResult(td_s=None if reason else td, rho=x.rho, prominence=x.prominence,
                        refused=reason is not None, reason=reason or "", signal=kind, axis=axis,
+                       td_sigma_s=sigma, n_blocks=int(blk.size),
                        margin=x.margin, width_ms=x.width * dt * 1e3,
                        td_integer_s=xcorr.td_from_lag(x.k_int, dt), td_candidate_s=td,
                        lag_samples=x.lag, n_window=x.n_window, rate_std_rad_s=rate_std,
@@ -136,7 +143,7 @@ def calibrate_td_from_rates(t_imu_s: np.ndarray, gyro_B: np.ndarray, cam: CamRat
     L = int(round(max_lag_ms * 1e-3 * grid_hz))
     overlap_s = float(grid[-1] - grid[0]) if grid.size else 0.0
     common["overlap_s"] = overlap_s
-    need_s = 2 * max_lag_ms * 1e-3 + 2.0
+    need_s = max(2 * max_lag_ms * 1e-3 + 2.0, thresholds.min_blocks * thresholds.block_s)
     if grid.size < 2 * L + 3 or overlap_s < need_s:
         return _refusal(f"the gyro and camera overlap only {overlap_s:.2f} s; need at least "
                         f"{need_s:.1f} s for a +-{max_lag_ms:g} ms search", **common)
@@ -148,7 +155,10 @@ def calibrate_td_from_rates(t_imu_s: np.ndarray, gyro_B: np.ndarray, cam: CamRat
     results = [_one_signal(k, grid, gyro_g, cam_g, L, dt, thresholds, common) for k in kinds]
     ok = [r for r in results if not r.refused]
     pool = ok if ok else results
-    best = max(pool, key=lambda r: (r.prominence if np.isfinite(r.prominence) else -1.0))
+    if ok:   # the most repeatable accepted value (smallest per-block sigma)
+        best = min(ok, key=lambda r: r.td_sigma_s if r.td_sigma_s is not None else np.inf)
+    else:    # report the refusal of the sharper of the two
+        best = max(pool, key=lambda r: (r.prominence if np.isfinite(r.prominence) else -1.0))
     for r in results:
         if r is not best:
             best.alternatives[r.signal] = {k: v for k, v in r.to_dict().items() if k != "alternatives"}

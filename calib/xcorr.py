@@ -181,6 +181,30 @@ def td_from_lag(lag_samples: float, dt_s: float) -> float:
     return -float(lag_samples) * float(dt_s)
 
 
+def block_lags(g: np.ndarray, c: np.ndarray, max_lag: int, block_len: int,
+               min_std: float) -> tuple[np.ndarray, int]:
+    """Refined peak lag of each disjoint block of `block_len` samples (each block with its
+    own guard band), keeping only blocks whose g varies by at least `min_std` (std) and whose
+    peak is not at the lag limit. Returns (lags of the kept blocks, number of blocks).
+
+    The spread of these lags measures how repeatable the offset is along the sequence; it
+    is the basis of the reported uncertainty (std / sqrt(kept)) and of the gate's
+    "too uncertain" refusal. (An analytic delay-variance formula from rho was tried and
+    over-estimates at high SNR, where the residual is the symmetric interpolation mismatch
+    rather than white noise.)
+    """
+    n = g.size // block_len
+    out = []
+    for k in range(n):
+        sl = slice(k * block_len, (k + 1) * block_len)
+        if np.std(g[sl]) < min_std:
+            continue
+        x = xcorr_peak(g[sl], c[sl], max_lag)
+        if not x.at_limit:
+            out.append(x.lag)
+    return np.asarray(out, float), n
+
+
 # ---------------------------------------------------------------------------- the gate
 @dataclass
 class GateThresholds:
@@ -194,17 +218,29 @@ class GateThresholds:
         lobe (correlation units); small margins mean an ambiguous (periodic) answer.
     max_width_s: maximum main-lobe width at half prominence (s); a wider lobe is a flat,
         poorly located peak (slow motion).
+    max_sigma_s: maximum uncertainty of td (s), from the spread of the per-block peaks.
+    block_s: length of one block for that spread (s); blocks with less rotation than
+        min_rate_std_rad_s are left out.
+    min_blocks: fewest well-excited blocks for an uncertainty (count).
     """
-    min_rate_std_rad_s: float = 0.1
+    min_rate_std_rad_s: float = 0.05
     min_rho: float = 0.6
     min_prominence: float = 0.15
     min_margin: float = 0.1
     max_width_s: float = 0.25
+    max_sigma_s: float = 1.0e-3
+    block_s: float = 1.5
+    min_blocks: int = 3
 
 
 def gate(x: XcorrResult, rate_std_rad_s: float, dt_s: float,
-         th: GateThresholds = GateThresholds()) -> str | None:
-    """The refusal gate: None when the value can be trusted, else one clear sentence why not."""
+         th: GateThresholds = GateThresholds(), sigma_s: float | None = None,
+         n_blocks: tuple[int, int] | None = None) -> str | None:
+    """The refusal gate: None when the value can be trusted, else one clear sentence why not.
+
+    sigma_s: the td uncertainty (s) from `block_lags`, None when it could not be formed;
+    n_blocks: (well-excited blocks used, blocks in the overlap).
+    """
     if not np.isfinite(rate_std_rad_s) or rate_std_rad_s < th.min_rate_std_rad_s:
         return (f"too little rotation to calibrate td: the gyro rate varies by only "
                 f"{rate_std_rad_s:.3f} rad/s (std) over the overlap, need at least "
@@ -224,6 +260,12 @@ def gate(x: XcorrResult, rate_std_rad_s: float, dt_s: float,
     if np.isfinite(x.width) and x.width * dt_s > th.max_width_s:
         return (f"the correlation peak is too broad ({x.width * dt_s * 1e3:.0f} ms wide at half "
                 f"prominence > {th.max_width_s * 1e3:.0f} ms); the motion is too slow to locate td")
+    if n_blocks is not None and n_blocks[0] < th.min_blocks:
+        return (f"only {n_blocks[0]} of {n_blocks[1]} blocks of {th.block_s:g} s have enough rotation "
+                f"(need {th.min_blocks}) to check that td is repeatable; record a longer shake")
+    if sigma_s is not None and not sigma_s <= th.max_sigma_s:
+        return (f"td is too uncertain: the per-block peaks scatter by sigma = {sigma_s * 1e3:.2f} ms "
+                f"> {th.max_sigma_s * 1e3:.2f} ms; rotate the sensor rig faster or longer")
     return None
 
 

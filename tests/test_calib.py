@@ -162,7 +162,7 @@ def _toy_camera():
                        distortion=np.array([-0.283, 0.074, 1.9e-4, 1.8e-5]), rate_hz=CAM_HZ)
 
 
-@pytest.mark.parametrize("trans_m, method", [(0.0, METHOD_ROTATION), (0.04, METHOD_ESSENTIAL)])
+@pytest.mark.parametrize("trans_m, method", [(0.0, METHOD_ROTATION), (0.12, METHOD_ESSENTIAL)])
 def test_fit_rotation_recovers_camera_rate(trans_m, method):
     cam = _toy_camera()
     model = CameraModel(cam)
@@ -196,8 +196,8 @@ def _synthetic_shake_sequence(late_s, duration=8.0, seed=0, amp=1.0):
     def omega_B(t, h=1e-4):
         return (R_WB(t - h / 2).inv() * R_WB(t + h / 2)).as_rotvec() / h
 
-    d = rng.normal(size=(1500, 3))
-    L = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(2.0, 6.0, (1500, 1))
+    d = rng.normal(size=(600, 3))
+    L = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(2.0, 6.0, (600, 1))
     tc = np.arange(0.0, duration, 1 / CAM_HZ)
     ti = np.arange(-0.2, duration + 0.2, 1 / IMU_HZ)
     t_rows, id_rows, uv_rows = [], [], []
@@ -265,6 +265,6 @@ def test_cli_json_and_exit_status(capsys, tmp_path):
     assert out["refused"] is True and out["td_s"] is None and out["reason"]
     assert run(seq, _args("x", json=False)) == 0
     text = capsys.readouterr().out
-    m = re.search(r"td = ([-+]\d+\.\d+) ms \(camera stamps are (\d+\.\d+) ms late\)", text)
+    m = re.search(r"td = ([-+]\d+\.\d+)(?: ± \d+\.\d+)? ms \(camera stamps are (\d+\.\d+) ms late\)", text)
     assert m, text                                          # the sign convention AND in words
     assert abs(float(m.group(1)) + 12.0) < 0.5 and float(m.group(2)) == -float(m.group(1))
