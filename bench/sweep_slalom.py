@@ -22,6 +22,26 @@ from vio_eval.compare import compare
 from vio_eval.sweep import make_grid, run_sweep
 
 
+def geometric_ceiling(out: Path, cells, td_s: float) -> dict:
+    """The slope a pure time shift would give: each sweep sequence's ground truth, shifted by
+    td (the estimate shows the truth of |td| earlier), evaluated exactly like the runs."""
+    import numpy as np
+    from vio_datasets.io import load_sequence
+    from vio_eval import metrics as M
+    v, e = [], []
+    for seq in sorted({c["seq"] for c in cells}):
+        s = load_sequence(out / "seqs" / seq)
+        gt = M.poses_from_groundtruth(s.gt)
+        lag = abs(td_s)
+        t = s.frames.t_ns.astype(float) * 1e-9 + td_s          # frame instants in the IMU clock
+        t = t[(t - lag >= gt.t_s[0]) & (t <= gt.t_s[-1])]
+        sh = M.interpolate_poses(gt, t - lag)
+        d = M.evaluate(M.Poses(t, sh.p, sh.q), gt).to_dict()
+        v.append(d["speed_mean_mps"])
+        e.append(d["ate_mean_m"])
+    return M.fit_error_vs_speed(np.array(v), np.array(e))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="bench_out/sweep_slalom")
@@ -48,6 +68,9 @@ def main() -> int:
 
     g = {x["mode"]: x for x in agg["groups"]}
     inj = abs(a.td_ms) * 1e-3
+    ceiling = geometric_ceiling(out, cells, a.td_ms * 1e-3)
+    print(f"geometric ceiling (truth shifted by exactly {a.td_ms:+g} ms, SE3-aligned, same sequences): "
+          f"slope {ceiling['slope_s'] * 1e3:.2f} ms, intercept {ceiling['intercept_m'] * 1e3:.2f} mm, r2 {ceiling['r2']:.3f}")
     lines = [f"Closing note (slalom, {', '.join(f'{v:g}' for v in speeds)} m/s, injected {td_words(a.td_ms * 1e-3)}):"]
     for mode in ("fixed", "online"):
         f = g.get(mode, {}).get("fit_ate_mean", {})
@@ -57,6 +80,10 @@ def main() -> int:
         lines.append(f"  td {mode}: slope {f['slope_s'] * 1e3:.2f} ms ({f['slope_s'] / inj * 100:.0f} % of the injected "
                      f"{inj * 1e3:.0f} ms), intercept {f['intercept_m'] * 1e3:.1f} mm, r2 {f['r2']:.3f}")
     fs = g.get("fixed", {}).get("fit_ate_mean", {}).get("slope_s")
+    if fs is not None and ceiling.get("slope_s"):
+        lines.append(f"  A perfect estimator whose poses were exactly {inj * 1e3:.0f} ms late would show a slope of "
+                     f"{ceiling['slope_s'] * 1e3:.2f} ms on these sequences (SE3 alignment absorbs the rest of v*td); "
+                     f"the fixed-td run reaches {fs / ceiling['slope_s'] * 100:.0f} % of that ceiling.")
     if fs is not None and fs < inj:
         lines.append("  The fixed-td slope is below the injected offset: only the visual share of the pose "
                      "correction carries the stamp error (the IMU propagates on the right clock), and the SE3 "
@@ -65,7 +92,7 @@ def main() -> int:
         lines.append("  The fixed-td slope exceeds the injected offset: the wrong stamps also bias velocity and "
                      "IMU biases, so the error grows faster than v*td alone.")
     print("\n".join(lines))
-    (out / "closing_note.json").write_text(json.dumps({"lines": lines, "sweep": str(out / "sweep.json"),
+    (out / "closing_note.json").write_text(json.dumps({"lines": lines, "ceiling": ceiling, "sweep": str(out / "sweep.json"),
                                                         "compare": str(out / "compare" / "compare.json")}, indent=2))
     return 0
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from vio_datasets.errors import VioError
 from vio_eval import metrics as M
-from vio_eval.tdreport import td_report, td_words
+from vio_eval.tdreport import td_report
 from vio_eval.tum import read_tum
 
 
@@ -159,6 +159,10 @@ def format_report(d: dict) -> str:
                      f"(r2 {evs['r2']:.3f}, {evs['n_segments']} segments of {evs['segment_s']:g} s)")
     else:
         lines.append(f"  error vs speed: no fit ({evs.get('reason')})")
+    lag = d.get("pose_lag") or {}
+    if lag.get("lag_s") is not None:
+        lines.append(f"  apparent pose lag {lag['lag_s'] * 1e3:+.2f} ms (estimate(t) ~ truth(t - lag); ATE at that lag "
+                     f"{lag['rmse_at_lag_m'] * 1e3:.2f} mm)")
     td = d.get("td")
     if td:
         lines.append(f"  {td['words']}; held {td['held_fraction'] * 100:.0f} % of frames")

@@ -68,6 +68,7 @@ def row_from_eval(mode: str, summary: dict, ev: dict) -> dict:
         "td_words": td_words(td_final, td_sigma) if td_final is not None else "td unknown",
         "held_fraction": td.get("held_fraction"),
         "evs_slope_s": evs.get("slope_s"), "evs_intercept_m": evs.get("intercept_m"), "evs_r2": evs.get("r2"),
+        "pose_lag_s": (ev.get("pose_lag") or {}).get("lag_s"),
         "speed_mean_mps": ev.get("speed_mean_mps"), "path_length_m": ev.get("path_length_m"),
         "wall_time_s": summary.get("wall_time_s"), "realtime_factor": summary.get("realtime_factor"),
         "frames": summary.get("frames"),
@@ -95,6 +96,7 @@ def format_table(rows: dict, title: str, td_true_s=None) -> str:
         ("error vs speed: slope [ms]", lambda r: _f(r["evs_slope_s"], 1e3)),
         ("error vs speed: intercept [mm]", lambda r: _f(r["evs_intercept_m"], 1e3)),
         ("error vs speed: r2", lambda r: _f(r["evs_r2"], 1, "{:.3f}")),
+        ("apparent pose lag [ms]", lambda r: _f(r["pose_lag_s"], 1e3, signed=True)),
         ("wall time [s]", lambda r: _f(r["wall_time_s"], 1, "{:.1f}")),
         ("realtime factor [x]", lambda r: _f(r["realtime_factor"], 1, "{:.2f}")),
     ]
@@ -111,6 +113,7 @@ def format_table(rows: dict, title: str, td_true_s=None) -> str:
     if td_true_s is not None:
         lines.append(f"injected  {td_words(td_true_s)}")
     lines.append("Sign convention: t_imu = t_cam + td; a negative td means the camera stamps are late.")
+    lines.append("Apparent pose lag: the shift that best explains the error, estimate(t) ~ truth(t - lag); > 0 = poses late.")
     return "\n".join(lines)
 
 

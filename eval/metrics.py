@@ -373,6 +373,41 @@ def fit_error_vs_speed(speed_mps, error_m, min_points: int = 3) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- apparent pose lag
+def pose_lag(est: Poses, gt: Poses, max_lag_s: float = 0.1, kind: str = "se3", step_s: float = 0.002) -> dict:
+    """The time shift that best explains the position error: lag_s minimising the aligned
+    RMSE of est(t) against gt(t - lag). lag_s > 0: the estimate shows where the body was lag_s
+    EARLIER (it lags the truth). A diagnostic extra, not part of the error-vs-speed fit: the
+    SE3 alignment absorbs the part of v*lag that is a rigid motion (on a route with a mean
+    forward velocity, a lot of it), this search does not. Coarse grid (step_s) then bounded
+    refinement (scipy); only estimate stamps at least max_lag_s inside the GT span are used."""
+    from scipy.optimize import minimize_scalar
+    t = est.t_s
+    use = (t - max_lag_s >= gt.t_s[0]) & (t + max_lag_s <= gt.t_s[-1])
+    if use.sum() < 10:
+        return {"lag_s": None, "reason": "too few poses inside the ground-truth span for the lag search"}
+    t, pe = t[use], est.p[use]
+
+    def cost(lag):
+        pg = np.column_stack([np.interp(t - lag, gt.t_s, gt.p[:, k]) for k in range(3)])
+        try:
+            A = align(pe, pg, kind)
+        except VioError:
+            return np.inf
+        return float(np.sqrt(np.mean(np.sum((A.apply(Poses(t, pe, np.tile([1.0, 0, 0, 0], (t.size, 1)))).p - pg) ** 2, axis=1))))
+
+    grid = np.arange(-max_lag_s, max_lag_s + 0.5 * step_s, step_s)
+    c = np.array([cost(x) for x in grid])
+    k = int(np.argmin(c))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    r = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+    lag = float(r.x) if r.fun <= c[k] else float(grid[k])
+    at_edge = abs(abs(lag) - max_lag_s) < step_s
+    return {"lag_s": None if at_edge else lag, "rmse_at_lag_m": float(min(r.fun, c[k])), "rmse_at_zero_m": cost(0.0),
+            "max_lag_s": float(max_lag_s), "n": int(t.size), "alignment": kind,
+            **({"reason": f"the best lag is at the search bound +-{max_lag_s:g} s"} if at_edge else {})}
+
+
 # --------------------------------------------------------------------------- one call
 @dataclass
 class Evaluation:
@@ -406,8 +441,8 @@ def evaluate(est: Poses, gt: Poses, *, alignment: str = "se3", rpe_lengths_m=Non
              segment_s: float = 2.0, max_gap_s: float = 0.1) -> Evaluation:
     """Associate, then ATE under every alignment (se3, 4dof, sim3; `alignment` is the one
     reported as ate_rmse_m), RPE over sub-trajectory lengths (default: rpe_lengths of the
-    ground-truth path length), and the error-vs-speed fit on segment_s windows of the
-    reported alignment's per-pose position error."""
+    ground-truth path length), the error-vs-speed fit on segment_s windows of the
+    reported alignment's per-pose position error, and the apparent pose lag (pose_lag)."""
     if alignment not in ALIGNMENTS:
         raise VioError(f"unknown alignment {alignment!r}; choose one of {', '.join(ALIGNMENTS)}")
     assoc = associate(est, gt, max_gap_s=max_gap_s)
@@ -429,6 +464,7 @@ def evaluate(est: Poses, gt: Poses, *, alignment: str = "se3", rpe_lengths_m=Non
     seg = segment_error_vs_speed(assoc.est.t_s, rep.trans_err_m, assoc.speed, segment_s)
     fit = fit_error_vs_speed(seg.speed_mps, seg.error_m)
     extras = {"segment_s": float(segment_s), "path_length_m": total,
+              "pose_lag": pose_lag(assoc.est, gt, kind=alignment),
               "duration_s": float(assoc.est.t_s[-1] - assoc.est.t_s[0]),
               "speed_mean_mps": float(np.mean(assoc.speed)), "speed_max_mps": float(np.max(assoc.speed))}
     return Evaluation(assoc, results, alignment, r, seg, fit, extras)

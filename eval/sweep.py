@@ -249,10 +249,11 @@ def aggregate(rows: list[dict]) -> dict:
         em = np.array([r["ate_mean_m"] for r in rs], float)
         er = np.array([r["ate_rmse_m"] for r in rs], float)
         tdf = [r.get("td_final_s") for r in rs]
+        lags = [r.get("pose_lag_s") for r in rs]
         label = f"{route}, injected td {td:+g} ms, td {mode}" + (f" (from {init:+g} ms)" if mode == "online" else f" at {init:+g} ms")
         out.append({"label": label, "route": route, "td_ms": td, "mode": mode, "td_init_ms": init, "n_runs": len(rs),
                     "speed_cmd_mps": [r["speed_mps"] for r in rs], "speed_mean_mps": v.tolist(),
-                    "ate_mean_m": em.tolist(), "ate_rmse_m": er.tolist(), "td_final_s": tdf,
+                    "ate_mean_m": em.tolist(), "ate_rmse_m": er.tolist(), "td_final_s": tdf, "pose_lag_s": lags,
                     "fit_ate_mean": fit_error_vs_speed(v, em), "fit_ate_rmse": fit_error_vs_speed(v, er)})
     return {"format": SWEEP_FORMAT, "groups": out, "n_runs": len(rows)}
 
@@ -262,13 +263,13 @@ def _ms(x, scale=1e3, fmt="{:.2f}"):
 
 
 def format_table(agg: dict, rows: list[dict]) -> str:
-    h = f"{'route':10s} {'v cmd':>6s} {'v mean':>7s} {'td inj':>7s} {'mode':>7s} {'ATE rmse':>9s} {'ATE mean':>9s} {'td final':>9s} {'slope run':>9s} {'wall':>7s}"
-    u = f"{'':10s} {'[m/s]':>6s} {'[m/s]':>7s} {'[ms]':>7s} {'':>7s} {'[mm]':>9s} {'[mm]':>9s} {'[ms]':>9s} {'[ms]':>9s} {'[s]':>7s}"
+    h = f"{'route':10s} {'v cmd':>6s} {'v mean':>7s} {'td inj':>7s} {'mode':>7s} {'ATE rmse':>9s} {'ATE mean':>9s} {'td final':>9s} {'pose lag':>9s} {'slope run':>9s} {'wall':>7s}"
+    u = f"{'':10s} {'[m/s]':>6s} {'[m/s]':>7s} {'[ms]':>7s} {'':>7s} {'[mm]':>9s} {'[mm]':>9s} {'[ms]':>9s} {'[ms]':>9s} {'[ms]':>9s} {'[s]':>7s}"
     lines = ["sweep: one row per run", h, u, "-" * len(h)]
     for r in sorted(rows, key=lambda r: (r["route"], r["td_ms"], r["mode"] != "fixed", r["speed_mps"], r["seed"])):
         lines.append(f"{r['route']:10s} {r['speed_mps']:6.2f} {_ms(r.get('speed_mean_mps'), 1):>7s} {r['td_ms']:+7.1f} "
                      f"{r['mode']:>7s} {_ms(r.get('ate_rmse_m')):>9s} {_ms(r.get('ate_mean_m')):>9s} "
-                     f"{_ms(r.get('td_final_s'), 1e3, '{:+.2f}'):>9s} {_ms(r.get('evs_slope_s')):>9s} {_ms(r.get('wall_time_s'), 1, '{:.1f}'):>7s}")
+                     f"{_ms(r.get('td_final_s'), 1e3, '{:+.2f}'):>9s} {_ms(r.get('pose_lag_s'), 1e3, '{:+.2f}'):>9s} {_ms(r.get('evs_slope_s')):>9s} {_ms(r.get('wall_time_s'), 1, '{:.1f}'):>7s}")
     lines += ["", "sweep: ATE mean = m * v + b across runs (m is a time offset)"]
     for g in agg["groups"]:
         f = g["fit_ate_mean"]
@@ -280,6 +281,8 @@ def format_table(agg: dict, rows: list[dict]) -> str:
             lines.append(f"  {g['label']}: slope {f['slope_s'] * 1e3:.2f} ms, intercept {f['intercept_m'] * 1e3:.2f} mm, "
                          f"r2 {f['r2']:.3f}, {g['n_runs']} runs{tdw}")
     lines.append("Sign convention: t_imu = t_cam + td; a negative td means the camera stamps are late.")
+    lines.append("pose lag: the shift that best explains a run's error, estimate(t) ~ truth(t - lag); slope run: "
+                 "that run's own per-segment error-vs-speed slope.")
     return "\n".join(lines)
 
 

@@ -77,6 +77,7 @@ def test_compare_fixed_vs_online(fake_seq, tmp_path):
     assert fx["td_mode"] == "fixed" and on["td_mode"] == "online"
     assert 0.009 < fx["evs_slope_s"] < 0.013 and abs(on["evs_slope_s"]) < 0.002
     assert fx["ate_rmse_m"] > 5 * on["ate_rmse_m"]
+    assert fx["pose_lag_s"] == pytest.approx(0.012, abs=5e-4) and abs(on["pose_lag_s"]) < 5e-4
     t = res["table"]
     assert "camera stamps are 11.80 ms late" in t          # online final td = -11.8 ms
     assert "camera and IMU stamps agree" in t              # fixed at 0
@@ -94,3 +95,36 @@ def test_compare_cli_dispatch(fake_seq, tmp_path, monkeypatch, capsys):
     assert vio_main(["compare", str(fake_seq), "--td-init-ms", "-5", "--out", str(tmp_path / "c2")]) == 0
     out = capsys.readouterr().out
     assert "td fixed at -5.00 ms" in out and "camera stamps are 5.00 ms late" in out
+
+
+def test_eval_on_a_simulated_sequence_folder(tmp_path):
+    """The real contract: simulator -> sequence folder -> vio_datasets.io -> vio eval, with a
+    stand-in run whose poses lag the truth by 12 ms and whose td.csv rows are stamped in the
+    IMU clock at each frame."""
+    sim = pytest.importorskip("vio_datasets.sim.core")
+    io = pytest.importorskip("vio_datasets.io")
+    from vio_eval.metrics import interpolate_poses, poses_from_groundtruth
+    seq_dir = tmp_path / "slalom"
+    sim.simulate(route="slalom", speed=2.2, duration=8.0, seed=0, effects=["time_offset:td_ms=-12"]).write(seq_dir)
+    seq = io.load_sequence(seq_dir)
+    gt = poses_from_groundtruth(seq.gt)
+    td_true = -0.012
+    t_frames = seq.frames.t_ns.astype(float) * 1e-9 + td_true          # frame instants, IMU clock
+    t = t_frames[(t_frames - 0.012 > gt.t_s[0]) & (t_frames < gt.t_s[-1])]
+    est = interpolate_poses(gt, t - 0.012)                               # 12 ms behind the truth
+    run = tmp_path / "run"
+    write_tum(run / "trajectory.tum", type(est)(t, est.p, est.q))
+    with open(run / "td.csv", "w") as fh:
+        fh.write("#t [s],td [s],sigma [s],excitation,status\n")
+        for x in t:
+            fh.write(f"{x:.9f},0.0,0.0,1.0,fixed\n")
+    (run / "summary.json").write_text(json.dumps({"sequence": str(seq_dir), "td_mode": "fixed", "td_final_s": 0.0}))
+    d = CE.evaluate_run(run, plots=False)
+    assert d["association"]["n_used"] == len(t) and d["association"]["n_outside_gt_span"] == 0
+    # SE3 alignment absorbs much of a pure lag on this forward-moving route (the slope is not
+    # asserted); the lag search recovers it exactly
+    assert d["pose_lag"]["lag_s"] == pytest.approx(0.012, abs=1e-4)
+    assert d["ate_mean_m"] < 0.8 * 0.012 * d["speed_mean_mps"]
+    # every td row found its frame (stamped t_cam + td), exposure came from cam0/exposure.csv
+    if seq.frames.exposure_ns is not None:
+        assert d["td"]["vs_exposure"]["n"] == len(t)

@@ -163,3 +163,17 @@ def test_error_vs_speed_recovers_injected_offset():
     est0 = estimate(camera_stamps(), td_err_s=0.0, noise_m=0.0005, seed=2, yaw_deg=20.0)
     f0 = M.evaluate(est0, gt, segment_s=1.0).error_vs_speed
     assert abs(f0["slope_s"]) < 0.001
+
+
+def test_pose_lag_recovers_a_pure_time_shift():
+    gt = slalom(gt_stamps())
+    # the estimate shows the truth of 12 ms earlier (poses late, as with camera stamps 12 ms
+    # late and td fixed at 0): lag = +12 ms, and the aligned error vanishes at that lag
+    est = estimate(camera_stamps(), td_err_s=-0.012, yaw_deg=25.0)
+    r = M.pose_lag(est, gt)
+    assert r["lag_s"] == pytest.approx(0.012, abs=2e-5)
+    assert r["rmse_at_lag_m"] < 1e-3 < 0.01 < r["rmse_at_zero_m"]
+    assert M.pose_lag(estimate(camera_stamps(), td_err_s=0.007), gt)["lag_s"] == pytest.approx(-0.007, abs=2e-5)
+    # beyond the search range: no value, and it says why
+    far = M.pose_lag(estimate(camera_stamps(), td_err_s=-0.3), gt, max_lag_s=0.05)
+    assert far["lag_s"] is None and "bound" in far["reason"]
