@@ -8,8 +8,10 @@ What is taken from a recording:
   auto-detected or named (``imu_topic`` / ``image_topic``);
 * the measurement time of every message is its ``header.stamp`` - NOT the time the recorder
   wrote it (the bag "log time"), which includes transport delays. Messages whose header stamp
-  is zero are dropped and counted; stamps that repeat or go backwards are counted, repeats
-  dropped, and the stream re-sorted by header stamp (``Sequence.counters`` names each kind);
+  is zero are dropped and counted; stamps that go backwards are counted and the stream
+  re-sorted by header stamp; exact repeats are dropped; IMU samples sharing a stamp with
+  different values (a burst stamped at arrival, the imu_batch effect) are kept in arrival
+  order, as vio_datasets.io keeps them (``Sequence.counters`` names each kind);
 * images are decoded to 8-bit grey (mono8, mono16 >> 8, bgr8/rgb8/bgra8/rgba8, bayer, yuv422,
   and CompressedImage via cv2.imdecode).
 
@@ -425,20 +427,38 @@ def _check_zero(topic: str, n_zero: int, n_total: int, what: str) -> None:
                        f"(more than {MAX_ZERO_STAMP_FRACTION:.0%}); refusing to guess their times")
 
 
-def _order(t: np.ndarray, topic: str, counters: dict) -> np.ndarray:
-    """Indices that sort by header stamp and drop repeated stamps; counts both."""
+def _order(t: np.ndarray, topic: str, counters: dict, values: np.ndarray | None = None,
+           gap_factor: float | None = None) -> np.ndarray:
+    """Indices that sort by header stamp (stable: arrival order kept among equal stamps) and
+    drop repeats; counts both. With ``values`` (IMU), messages sharing a stamp but not their
+    values are a burst stamped at arrival (the imu_batch effect): kept and counted as
+    ``<topic>:equal_stamp_samples``, as vio_datasets.io does for imu0/data.csv; only a
+    repeat of both stamp and values is a duplicate. Steps longer than gap_factor nominal
+    periods are counted as ``<topic>:gaps`` (io's rule)."""
+    def count(key, n):
+        if n:
+            counters[f"{topic}:{key}"] = counters.get(f"{topic}:{key}", 0) + int(n)
+
     if t.size > 1:
-        back = int(np.count_nonzero(np.diff(t) < 0))
-        if back:
-            counters[f"{topic}:non_monotonic_stamps_sorted"] = back
+        count("non_monotonic_stamps_sorted", np.count_nonzero(np.diff(t) < 0))
     idx = np.argsort(t, kind="stable")
     if idx.size > 1:
         st = t[idx]
-        keep = np.concatenate([[True], np.diff(st) > 0])
-        dup = int(np.count_nonzero(~keep))
-        if dup:
-            counters[f"{topic}:duplicate_stamps_dropped"] = dup
-        idx = idx[keep]
+        same_t = np.diff(st) == 0
+        if values is not None:
+            v = values[idx].reshape(idx.size, -1)
+            same_v = (v[1:] == v[:-1]).all(axis=1)
+        else:
+            same_v = np.ones_like(same_t)
+        dup = same_t & same_v
+        count("duplicate_stamps_dropped", np.count_nonzero(dup))
+        count("equal_stamp_samples", np.count_nonzero(same_t & ~same_v))
+        idx = idx[np.concatenate([[True], ~dup])]
+        if gap_factor:
+            d = np.diff(t[idx])
+            d = d[d > 0]
+            if d.size > 1:
+                count("gaps", np.count_nonzero(d > gap_factor * float(np.median(d))))
     return idx
 
 
@@ -548,12 +568,14 @@ def ingest(path: str | Path, data_dir: str | Path, imu_topic: str | None = None,
         counters[f"{img_t.name}:undecodable_dropped"] = n_bad
     if not ft:
         raise VioError(f"{path}: no decodable image on {img_t.name}")
+    from .io import CAM_GAP_FACTOR, IMU_GAP_FACTOR
     t_imu = np.asarray(it, np.int64)
-    idx = _order(t_imu, imu_t.name, counters)
+    gyro = np.asarray(gy, np.float64).reshape(-1, 3)
+    accel = np.asarray(ac, np.float64).reshape(-1, 3)
+    idx = _order(t_imu, imu_t.name, counters, np.hstack([gyro, accel]), IMU_GAP_FACTOR)
     t_fr = np.asarray(ft, np.int64)
-    fidx = _order(t_fr, img_t.name, counters)
-    return _Ingested(imu_t=t_imu[idx], gyro=np.asarray(gy, np.float64).reshape(-1, 3)[idx],
-                     accel=np.asarray(ac, np.float64).reshape(-1, 3)[idx], frame_t=t_fr[fidx],
+    fidx = _order(t_fr, img_t.name, counters, gap_factor=CAM_GAP_FACTOR)
+    return _Ingested(imu_t=t_imu[idx], gyro=gyro[idx], accel=accel[idx], frame_t=t_fr[fidx],
                      frame_files=[files[i] for i in fidx], counters=counters,
                      imu_topic=imu_t.name, image_topic=img_t.name, shape=shape)
 

@@ -214,7 +214,8 @@ def test_zero_stamps(sim, tmp_path):
     s.frames.t_ns[5] = 0
     rec = write_recording(s, tmp_path / "zero1.mcap", fmt="mcap")
     got = load_recording(rec, calib=root)
-    assert got.counters == {"/cam0/image_raw:zero_stamp_dropped": 1}
+    assert got.counters == {"/cam0/image_raw:zero_stamp_dropped": 1,
+                            "/cam0/image_raw:gaps": 1}       # the dropped frame leaves a gap
     assert np.array_equal(got.frames.t_ns, np.delete(seq.frames.t_ns, 5))
     # many zero-stamped frames are refused
     s.frames.t_ns[:20] = 0
@@ -518,3 +519,25 @@ def test_folder_and_recordings_run_identically(tmp_path):
         assert traj.shape == ref_traj.shape, src
         np.testing.assert_allclose(traj, ref_traj, rtol=0, atol=1e-9, err_msg=str(src))
         np.testing.assert_allclose(tdr, ref_td, rtol=0, atol=1e-9, err_msg=str(src))
+
+
+def test_imu_bursts_are_kept_like_the_folder_reader_keeps_them(sim, tmp_path):
+    """imu_batch: samples delivered in bursts of 4, all stamped at the burst's arrival (the
+    last sample's time). They share a stamp but not their values: not duplicates."""
+    root, seq = sim
+    s = copy.deepcopy(seq)
+    t = s.imu.t_ns.copy()
+    last = np.minimum((np.arange(t.size) // 4) * 4 + 3, t.size - 1)
+    s.imu.t_ns = t[last]
+    folder = write_sequence(s, tmp_path / "burst_seq", images=None)
+    for p in (root / "mav0" / "cam0" / "data").iterdir():          # same images
+        (folder / "mav0" / "cam0" / "data" / p.name).write_bytes(p.read_bytes())
+    via_io = load_sequence(folder)
+    rec = write_recording(via_io, tmp_path / "burst.db", fmt="ros2")
+    got = load_recording(rec, calib=folder)
+    assert np.array_equal(got.imu.t_ns, via_io.imu.t_ns)
+    assert np.array_equal(got.imu.gyro, via_io.imu.gyro)
+    n_equal = via_io.counters["imu0/data.csv:equal_stamp_samples"]
+    assert n_equal == np.count_nonzero(np.diff(s.imu.t_ns) == 0) > 0
+    assert got.counters["/imu0:equal_stamp_samples"] == n_equal
+    assert "/imu0:duplicate_stamps_dropped" not in got.counters
