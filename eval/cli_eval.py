@@ -25,6 +25,9 @@ from vio_eval.tdreport import td_report
 from vio_eval.tum import read_tum
 
 
+RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")
+
+
 @dataclass
 class Reference:
     gt: M.Poses
@@ -45,6 +48,9 @@ def _load_sequence(path: Path):
 def load_reference(gt: str | Path) -> Reference:
     """A TUM file, or a sequence folder (ground truth + frame stamps and exposure times)."""
     gt = Path(gt)
+    if gt.is_file() and gt.suffix.lower() in RECORDING_SUFFIXES:
+        raise VioError(f"{gt} is a recording, which carries no EuRoC ground truth; pass --gt with a sequence "
+                       f"folder (e.g. from `vio convert`) or a TUM file")
     if gt.is_file():
         return Reference(read_tum(gt), str(gt))
     if not gt.is_dir():

@@ -16,12 +16,7 @@ from scipy import stats
 
 from vio_datasets.errors import SequenceError, VioError
 
-try:  # the shared helper; a local one-liner if that module is not there
-    from vio_datasets.timefmt import td_words
-except ImportError:  # pragma: no cover
-    def td_words(td_s, sigma_s=None):
-        ms = td_s * 1e3
-        return f"td = {ms:+.2f} ms (camera stamps are {abs(ms):.2f} ms {'late' if ms < 0 else 'early'})"
+from vio_datasets.timefmt import td_words
 
 STATUSES = ("estimating", "held", "fixed")
 _SPLIT = re.compile(r"\s*,\s*")

@@ -128,3 +128,11 @@ def test_eval_on_a_simulated_sequence_folder(tmp_path):
     # every td row found its frame (stamped t_cam + td), exposure came from cam0/exposure.csv
     if seq.frames.exposure_ns is not None:
         assert d["td"]["vs_exposure"]["n"] == len(t)
+
+
+def test_eval_refuses_a_recording_as_ground_truth(tmp_path, fake_seq):
+    run = tmp_path / "run"
+    fake_run_sequence(fake_seq, run, td_mode="online")
+    (tmp_path / "x.mcap").write_bytes(b"\x89MCAP0\r\n")
+    with pytest.raises(CE.VioError, match="recording"):
+        CE.evaluate_run(run, tmp_path / "x.mcap", plots=False)
