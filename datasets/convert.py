@@ -29,19 +29,13 @@ from .timefmt import td_words
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .rosbag import STAMP_HELP
+    from .rosbag import add_recording_arguments
     p.add_argument("recording", metavar="BAG_OR_MCAP",
                    help="ROS1 .bag, ROS2 bag folder (metadata.yaml + .db3/.mcap), .mcap file, or "
                         "a TUM-VI folder (dso/ + mav0/)")
     p.add_argument("--out", required=True, metavar="SEQ", help="sequence folder to create")
-    p.add_argument("--calib", metavar="YAML",
-                   help="Kalibr camchain-imucam.yaml, EuRoC cam0/sensor.yaml or a sequence folder")
-    p.add_argument("--imu-calib", metavar="YAML", help="Kalibr imu.yaml or EuRoC imu0/sensor.yaml")
-    p.add_argument("--imu-topic", metavar="T", help="sensor_msgs/Imu topic (default: the only one)")
-    p.add_argument("--image-topic", metavar="T",
-                   help="sensor_msgs/Image or CompressedImage topic (default: the only one). "
-                        + STAMP_HELP)
     p.add_argument("--force", action="store_true", help="write into an existing --out folder")
+    add_recording_arguments(p)
 
 
 def _check_out(out: Path, force: bool) -> None:

@@ -33,6 +33,7 @@ import copy
 import hashlib
 import json
 import os
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -49,9 +50,30 @@ CACHE_VERSION = 1
 # a topic with more than this fraction of zero header stamps is refused rather than repaired
 MAX_ZERO_STAMP_FRACTION = 0.05
 
-STAMP_HELP = ("the measurement time of a message is its header.stamp (not the bag's receive "
-              "time); messages with a zero stamp are dropped, repeated or backward stamps are "
-              "counted and re-sorted (see summary.json counters)")
+STAMP_HELP = ("The measurement time of a message is its header.stamp (not the bag's receive "
+              "time); messages with a zero stamp are dropped, backward stamps re-sorted, exact "
+              "repeats dropped, each counted (summary.json counters)")
+
+
+def add_recording_arguments(p) -> None:
+    """The options of a command that reads recordings (vio run, vio convert): --calib,
+    --imu-calib, --imu-topic, --image-topic. Their values go to load_recording(calib=...,
+    imu_calib=..., imu_topic=..., image_topic=...)."""
+    import textwrap
+    g = p.add_argument_group("recordings (ROS1 .bag, ROS2 bag folder, .mcap)",
+                             textwrap.fill(STAMP_HELP + ".", 76))
+    g.add_argument("--calib", metavar="YAML",
+                   help="Kalibr camchain-imucam.yaml (its timeshift_cam_imu is the td prior; "
+                        "Kalibr's sign is ours: t_imu = t_cam + td), a EuRoC cam0/sensor.yaml "
+                        "or a sequence folder. Default: one *camchain-imucam*.yaml next to the "
+                        "recording")
+    g.add_argument("--imu-calib", metavar="YAML",
+                   help="Kalibr imu.yaml (noise densities, update_rate) or EuRoC imu0/sensor.yaml")
+    g.add_argument("--imu-topic", metavar="T",
+                   help="sensor_msgs/Imu topic (default: the only one in the recording)")
+    g.add_argument("--image-topic", metavar="T",
+                   help="sensor_msgs/Image or CompressedImage topic (default: the only one; "
+                        "an image_transport <topic>/compressed twin is the same camera)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -514,7 +536,7 @@ def ingest(path: str | Path, data_dir: str | Path, imu_topic: str | None = None,
     with Recording(path, imu_topic, image_topic, hints=hints) as rec, writer:
         imu_t, img_t = rec.imu, rec.image
         dup_key = f"{img_t.name}:duplicate_stamps_dropped"
-        it, gy, ac = [], [], []
+        it, gy, ac = array("q"), array("d"), array("d")      # 56 bytes per IMU sample
         ft, files = [], []
         seen_frames: set = set()
         n_imu_zero = n_img_zero = n_img = n_bad = 0
@@ -529,8 +551,8 @@ def ingest(path: str | Path, data_dir: str | Path, imu_topic: str | None = None,
                     n_imu_zero += 1
                     continue
                 it.append(t)
-                gy.append(m.gyro)
-                ac.append(m.accel)
+                gy.extend(m.gyro)
+                ac.extend(m.accel)
                 continue
             n_img += 1
             if t == 0:
@@ -569,9 +591,9 @@ def ingest(path: str | Path, data_dir: str | Path, imu_topic: str | None = None,
     if not ft:
         raise VioError(f"{path}: no decodable image on {img_t.name}")
     from .io import CAM_GAP_FACTOR, IMU_GAP_FACTOR
-    t_imu = np.asarray(it, np.int64)
-    gyro = np.asarray(gy, np.float64).reshape(-1, 3)
-    accel = np.asarray(ac, np.float64).reshape(-1, 3)
+    t_imu = np.frombuffer(it, np.int64).copy() if len(it) else np.zeros(0, np.int64)
+    gyro = np.frombuffer(gy, np.float64).reshape(-1, 3).copy() if len(gy) else np.zeros((0, 3))
+    accel = np.frombuffer(ac, np.float64).reshape(-1, 3).copy() if len(ac) else np.zeros((0, 3))
     idx = _order(t_imu, imu_t.name, counters, np.hstack([gyro, accel]), IMU_GAP_FACTOR)
     t_fr = np.asarray(ft, np.int64)
     fidx = _order(t_fr, img_t.name, counters, gap_factor=CAM_GAP_FACTOR)
