@@ -161,15 +161,18 @@ def test_motion_blur_degrades_gracefully(radtan_scene):
     assert _survival(res["frames"], 15) > 0.8
 
 
-def test_garbage_frame_loses_tracks_instead_of_corrupting_them(radtan_scene):
-    frames = render_run(radtan_scene, n=6)
+def test_noise_frame_loses_tracks_instead_of_corrupting_them(radtan_scene):
+    """A frame of pure noise (a glitch): the tracks are lost rather than moved onto noise, no
+    noise 'corners' are taken as features, and the next good frame restarts tracking."""
+    frames = render_run(radtan_scene, n=7)
     fe = KltFrontend(radtan_scene.camera, {})
     for t_ns, img, _, _ in frames[:5]:
         fe.process(t_ns, img)
-    noise = np.random.default_rng(7).integers(0, 256, img.shape).astype(np.uint8)
+    noise = np.random.default_rng(7).normal(128, 20, img.shape).clip(0, 255).astype(np.uint8)
     ft = fe.process(frames[5][0], noise)
-    assert (ft.age > 1).sum() < 0.1 * DEFAULTS["max_features"]
-    assert len(ft) >= 0.5 * DEFAULTS["max_features"]          # re-detected on the new image
+    assert len(ft) < 0.1 * DEFAULTS["max_features"]
+    ft = fe.process(frames[6][0], frames[6][1])
+    assert len(ft) >= 0.9 * DEFAULTS["max_features"]
 
 
 def test_ransac_rejects_wrong_matches(radtan_scene):
@@ -256,3 +259,37 @@ def test_missing_image_is_a_clear_error(radtan_scene, tmp_path):
     seq = _sequence(radtan_scene.camera.calib, [0, 50_000_000], [tmp_path / "nope.png", None])
     with pytest.raises(VioError, match="nope.png"):
         track_sequence(seq, {}, progress=False)
+
+
+def test_subpixel_refinement_finds_blob_centres_and_corners():
+    from vio.frontend import refine_subpixel
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:41, 0:41].astype(float)
+    for sigma in (1.2, 2.0, 3.5):                  # the simulator's blob sizes
+        for _ in range(5):
+            c = rng.uniform(18, 22, 2)
+            img = 90 + 60 * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2) / (2 * sigma ** 2))
+            img = np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+            uv, fit = refine_subpixel(img, np.round(c)[None] + rng.uniform(-1, 1, 2), max_shift=3)
+            assert np.linalg.norm(uv[0] - c) < 0.2
+            assert fit[0] < 1.0
+    # an axis-aligned corner at a known sub-pixel position (area-sampled), blurred
+    import cv2
+    c = np.array([20.3, 19.6])
+    up = ((np.mgrid[0:41 * 8, 0:41 * 8] + 0.5) / 8 - 0.5)
+    sq = ((up[1] > c[0]) & (up[0] > c[1])).astype(np.float32)
+    img = cv2.GaussianBlur(cv2.resize(sq, (41, 41), interpolation=cv2.INTER_AREA), (0, 0), 0.8)
+    img = np.clip(60 + 120 * img, 0, 255).astype(np.uint8)
+    uv, fit = refine_subpixel(img, np.array([[21.0, 19.0]]), radius=4, max_shift=3)
+    ocv = cv2.cornerSubPix(img, np.array([[[21.0, 19.0]]], np.float32), (4, 4), (-1, -1),
+                           (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-3)).ravel()
+    assert np.linalg.norm(uv[0] - ocv) < 0.05       # the same corner model as OpenCV's
+    assert np.linalg.norm(uv[0] - c) < 0.3          # (both carry the blurred-corner bias)
+
+
+def test_noise_sigma_estimate():
+    from vio.frontend import noise_sigma
+    rng = np.random.default_rng(1)
+    for s in (1.0, 3.0, 8.0):
+        img = np.clip(np.rint(120 + s * rng.standard_normal((240, 320))), 0, 255).astype(np.uint8)
+        assert abs(noise_sigma(img) - s) < 0.1 * s + 0.15

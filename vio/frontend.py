@@ -30,26 +30,35 @@ from vio_datasets.types import Tracks
 # Configuration (the ``frontend:`` section of configs/default.yaml). Units in the comments.
 DEFAULTS: dict = {
     "max_features": 150,       # [count] features kept per frame (tracked + newly detected)
-    "min_distance_px": 20,     # [px] minimum distance between features (detection + mask)
-    "klt_win_px": 21,          # [px] KLT window side (odd)
+    "min_distance_px": 15,     # [px] minimum distance between features (detection + mask)
+    "klt_win_px": 15,          # [px] KLT window side (odd); smaller drifts less on small
+                               #     features, larger copes better with blur and large motion
     "klt_levels": 3,           # [count] pyramid levels above the base image (0 = no pyramid)
     "fb_max_err_px": 1.0,      # [px] max forward-backward KLT round-trip error
     "ransac_thresh_px": 1.0,   # [px] RANSAC epipolar distance threshold (virtual pinhole, focal = camera mean focal)
-    "clahe": True,             # [bool] CLAHE (local contrast equalisation) before tracking
+    "clahe": False,            # [bool] CLAHE (local contrast equalisation) before tracking. Off by
+                               #     default: it amplifies sensor noise in texture-poor regions into
+                               #     spurious corners (measured: 2x pixel error on the simulator);
+                               #     the gain normalisation already handles auto-exposure
     "clahe_clip": 3.0,         # [-] CLAHE clip limit
     "clahe_tiles": 8,          # [count] CLAHE tiles per image side
-    "normalize": True,         # [bool] global photometric normalisation (mean/std) before CLAHE
+    "normalize": True,         # [bool] global gain normalisation (undoes exposure/gain changes) before CLAHE
     "quality_level": 0.01,     # [-] Shi-Tomasi quality, relative to the best corner of the frame
+    "noise_snr": 2.0,          # [-] corners must also be this many times stronger than the
+                               #     strongest corner pure sensor noise makes (99.9th percentile)
+                               #     at the image's estimated noise level; 0 disables
     "border_px": 3,            # [px] tracks closer than this to the image edge are dropped
-    "subpix": True,            # [bool] sub-pixel refinement of new corners (cv2.cornerSubPix)
+    "subpix": True,            # [bool] sub-pixel refinement of new features (Foerstner: corner
+                               #     or blob centre, whichever model fits the gradients)
     "detect_scale": 2,         # [-] 1: detect corners at full resolution, 2: at half resolution
                                #     (3x faster; corners are then refined at full resolution)
     "predict": True,           # [bool] constant-velocity prediction as KLT initial flow
     "ransac_min_tracks": 12,   # [count] below this many tracked pairs RANSAC is skipped
 }
 
-# The photometric normalisation maps each image to this mean and standard deviation [grey levels].
-_NORM_MEAN, _NORM_STD = 128.0, 48.0
+# Gain normalisation: the image is scaled so that its mean is _NORM_MEAN grey levels, or less if
+# that would push more than 0.5 % of the pixels above _NORM_TOP (no new saturation).
+_NORM_MEAN, _NORM_TOP = 110.0, 245.0
 
 
 def frontend_config(config: dict | None) -> dict:
@@ -72,6 +81,81 @@ def frontend_config(config: dict | None) -> dict:
     if int(cfg["klt_win_px"]) < 3:
         raise VioError("frontend klt_win_px must be at least 3")
     return cfg
+
+_BLOCK = 3          # Shi-Tomasi structure-tensor block size [px]
+_MAX_FIT_PX = 1.0   # sub-pixel refinement accepted when the lines fit the point to this RMS [px]
+
+
+def noise_sigma(img: np.ndarray) -> float:
+    """Sensor noise standard deviation [grey levels] of an image, by Immerkaer's method
+    (Laplacian-difference mask, mean absolute response; "Fast noise variance estimation",
+    CVIU 1996). Texture raises it a little; that errs on the safe side here."""
+    m = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    r = cv2.filter2D(img.astype(np.float32), -1, m, borderType=cv2.BORDER_REPLICATE)[1:-1, 1:-1]
+    return float(np.sqrt(np.pi / 2.0) * np.abs(r).mean() / 6.0)
+
+
+def _noise_corner_floor(shape, scale: int) -> float:
+    """99.9th percentile of the Shi-Tomasi response of pure Gaussian sensor noise, per unit
+    noise variance as estimated by noise_sigma, for a full-resolution image of this shape that
+    goes through the same pyramid step (scale 2: cv2.pyrDown) as the detector's input. (The
+    pyramid correlates the noise, which changes both the response and the estimate.)"""
+    rng = np.random.default_rng(12345)
+    n = np.clip(np.rint(128.0 + 8.0 * rng.standard_normal(shape)), 0, 255).astype(np.uint8)
+    if scale == 2:
+        n = cv2.pyrDown(n)
+    e = cv2.cornerMinEigenVal(n, _BLOCK)
+    return float(np.percentile(e, 99.9)) / noise_sigma(n) ** 2
+
+
+def refine_subpixel(img: np.ndarray, uv: np.ndarray, radius: int = 4, iters: int = 3,
+                    max_shift: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel feature positions by Foerstner's operator: for each point, the least-squares
+    point where image gradients are ORTHOGONAL to the ray from it (a corner: cv2.cornerSubPix's
+    model) and the one where they are PARALLEL to it (a blob / circular point, which
+    cornerSubPix cannot locate); the blob solution is taken when it fits at least 4x better.
+
+    Returns (uv (n,2), fit_px (n,)): fit_px is the gradient-weighted RMS distance [px] of the
+    edge (corner) or radial (blob) lines from the point, i.e. how well the point is defined;
+    inf where the solution is singular or moved more than max_shift [px] (uv is then the input).
+    Hand-written (vectorised over points) because OpenCV has only the corner model."""
+    I = np.asarray(img, np.float32)
+    H, W = I.shape
+    p0 = np.asarray(uv, np.float64).reshape(-1, 2)
+    if p0.shape[0] == 0:
+        return p0.copy(), np.zeros(0)
+    p = p0.copy()
+    fit = np.full(p0.shape[0], np.inf)
+    o = np.arange(-radius, radius + 1)
+    ox, oy = (a.ravel() for a in np.meshgrid(o, o))
+    sw2 = 2.0 * (0.6 * radius) ** 2
+    for _ in range(iters):
+        c = np.round(p).astype(np.int64)
+        c[:, 0] = np.clip(c[:, 0], radius + 1, W - radius - 2)
+        c[:, 1] = np.clip(c[:, 1], radius + 1, H - radius - 2)
+        X, Y = c[:, :1] + ox[None], c[:, 1:] + oy[None]                # (n, P) pixel grid
+        gx = 0.5 * (I[Y, X + 1] - I[Y, X - 1])
+        gy = 0.5 * (I[Y + 1, X] - I[Y - 1, X])
+        w = np.exp(-((X - p[:, :1]) ** 2 + (Y - p[:, 1:]) ** 2) / sw2)
+        sol, res = [], []
+        for a, b in ((gx, gy), (-gy, gx)):                            # corner, blob
+            sxx, sxy, syy = (w * a * a).sum(1), (w * a * b).sum(1), (w * b * b).sum(1)
+            proj = a * X + b * Y
+            bx, by = (w * a * proj).sum(1), (w * b * proj).sum(1)
+            det = sxx * syy - sxy * sxy
+            good = det > 1e-9 * np.maximum(sxx + syy, 1e-12) ** 2
+            det = np.where(good, det, 1.0)
+            q = np.stack([(syy * bx - sxy * by) / det, (sxx * by - sxy * bx) / det], 1)
+            r = (w * (a * (X - q[:, :1]) + b * (Y - q[:, 1:])) ** 2).sum(1)
+            sol.append(q)
+            res.append(np.where(good, r / np.maximum(sxx + syy, 1e-12), np.inf))
+        blob = res[1] * 4.0 < res[0]
+        q = np.where(blob[:, None], sol[1], sol[0])
+        r = np.where(blob, res[1], res[0])
+        ok = np.isfinite(r) & (np.linalg.norm(q - p0, axis=1) <= max_shift)
+        p = np.where(ok[:, None], q, p)
+        fit = np.where(ok, np.sqrt(r), np.inf)
+    return p, fit
 
 
 @dataclass
@@ -110,6 +194,7 @@ class KltFrontend:
         self._f_virtual = float(camera.focal)
         self._c_virtual = np.array([0.5 * self.width, 0.5 * self.height])
         self._next_id = 0
+        self._noise_floor: float | None = None
         self._prev_img: np.ndarray | None = None
         self._prev: FrameTracks | None = None
         self._prev_disp = np.zeros((0, 2))           # last pixel displacement per track
@@ -130,11 +215,15 @@ class KltFrontend:
             raise VioError(f"image is {img.shape[1]}x{img.shape[0]} px but the camera calibration "
                            f"says {self.width}x{self.height}")
         if self.cfg["normalize"]:
-            # A gain change (auto-exposure) scales intensities: an affine map to a fixed mean and
-            # standard deviation undoes it exactly (up to saturation and quantisation).
-            mean, std = cv2.meanStdDev(img)
-            s = _NORM_STD / max(float(std[0, 0]), 1.0)
-            img = cv2.convertScaleAbs(img, alpha=s, beta=_NORM_MEAN - s * float(mean[0, 0]))
+            # Exposure and gain multiply the intensities (I = g * radiance): one global scale,
+            # computed from statistics that scale with g themselves (mean, 99.5th percentile),
+            # undoes it exactly up to saturation and quantisation. An affine mean/std map would
+            # also stretch texture-poor images until their features clip.
+            alpha = _NORM_MEAN / max(float(cv2.mean(img)[0]), 1.0)
+            hist = cv2.calcHist([img], [0], None, [256], [0, 256]).ravel()
+            p995 = float(np.searchsorted(np.cumsum(hist), 0.995 * img.size)) + 1.0
+            alpha = min(alpha, _NORM_TOP / p995)
+            img = cv2.convertScaleAbs(img, alpha=alpha, beta=0.0)
         if self._clahe is not None:
             img = self._clahe.apply(img)
         return img
@@ -218,29 +307,49 @@ class KltFrontend:
         if n_want <= 0:
             return np.zeros((0, 2))
         s = int(self.cfg["detect_scale"])
-        q, dmin = float(self.cfg["quality_level"]), float(self.cfg["min_distance_px"])
+        dmin = float(self.cfg["min_distance_px"])
+        src = cv2.pyrDown(img) if s == 2 else img
         if s == 2:
-            small = cv2.pyrDown(img)
-            msmall = cv2.resize(mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
-            pts = cv2.goodFeaturesToTrack(small, maxCorners=int(n_want), qualityLevel=q,
-                                          minDistance=dmin / 2, mask=msmall, blockSize=3)
-            if pts is not None:
-                pts = pts * 2.0 + 0.5      # pyrDown pixel centres -> full-resolution pixels
+            mask_s = cv2.resize(mask, (src.shape[1], src.shape[0]), interpolation=cv2.INTER_NEAREST)
         else:
-            pts = cv2.goodFeaturesToTrack(img, maxCorners=int(n_want), qualityLevel=q,
-                                          minDistance=dmin, mask=mask, blockSize=3)
+            mask_s = mask
+        q = self._quality(src)
+        if q >= 1.0:                 # nothing in this image stands out of the noise
+            return np.zeros((0, 2))
+        pts = cv2.goodFeaturesToTrack(src, maxCorners=int(n_want), qualityLevel=q,
+                                      minDistance=dmin / s, mask=mask_s, blockSize=_BLOCK)
         if pts is None:
             return np.zeros((0, 2))
-        pts = pts.astype(np.float32)
-        if self.cfg["subpix"]:
-            w = 2 if s == 2 else 1      # half window: (2w+1)^2 px
-            pts = cv2.cornerSubPix(img, pts, (w + 1, w + 1), (-1, -1),
-                                   (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
         uv = pts.reshape(-1, 2).astype(np.float64)
+        if s == 2:
+            uv = uv * 2.0 + 0.5      # pyrDown pixel centres -> full-resolution pixels
+        if self.cfg["subpix"]:
+            ref, fit = refine_subpixel(img, uv, radius=4, max_shift=1.5 * s)
+            # a point-like feature (corner or blob centre) gets its refined position; others
+            # (edges of texture, flanks of wide blobs) keep the detector's: KLT tracks the patch
+            good = fit <= _MAX_FIT_PX
+            uv[good] = ref[good]
         ok = self._in_border(uv)
         ok &= mask[np.clip(np.round(uv[:, 1]).astype(int), 0, self.height - 1),
                    np.clip(np.round(uv[:, 0]).astype(int), 0, self.width - 1)] > 0
         return uv[ok]
+
+    def _quality(self, src: np.ndarray) -> float:
+        """goodFeaturesToTrack's relative quality level, raised so that no corner weaker than
+        noise_snr x the noise floor is accepted. (OpenCV only offers a threshold relative to
+        the strongest corner; on a texture-poor image that lets sensor noise in.)"""
+        q = float(self.cfg["quality_level"])
+        snr = float(self.cfg["noise_snr"])
+        if snr <= 0:
+            return q
+        if self._noise_floor is None:
+            self._noise_floor = _noise_corner_floor((self.height, self.width),
+                                                    int(self.cfg["detect_scale"]))
+        sigma = noise_sigma(src)
+        e_max = float(cv2.minMaxLoc(cv2.cornerMinEigenVal(src, _BLOCK))[1])
+        if e_max <= 0:
+            return 1.0
+        return max(q, snr * self._noise_floor * sigma ** 2 / e_max)
 
     # ------------------------------------------------------------------ main entry
     def process(self, t_ns: int, image: np.ndarray) -> FrameTracks:
