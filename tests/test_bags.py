@@ -90,7 +90,10 @@ def test_recording_reads_back_identical(sim, recordings, fmt, tmp_path):
 def test_measurement_time_is_header_stamp_not_log_time(sim, recordings, fmt):
     _, seq = sim
     n_imu = n_img = 0
-    for m in stream(recordings[1][fmt]):
+    last_log = 0
+    for m in stream(recordings[1][fmt]):            # a generator, in recording order
+        assert m.log_ns >= last_log
+        last_log = m.log_ns
         lat = m.log_ns - m.t_ns
         if hasattr(m, "gyro"):
             assert lat == IMU_LAT
@@ -541,3 +544,37 @@ def test_imu_bursts_are_kept_like_the_folder_reader_keeps_them(sim, tmp_path):
     assert n_equal == np.count_nonzero(np.diff(s.imu.t_ns) == 0) > 0
     assert got.counters["/imu0:equal_stamp_samples"] == n_equal
     assert "/imu0:duplicate_stamps_dropped" not in got.counters
+
+
+def test_plain_mcap_with_ros1_encoded_messages(sim, tmp_path):
+    """An MCAP written with the ros1 profile (e.g. by `mcap convert` of a ROS1 bag) is decoded
+    with a typestore built from the file's own ros1msg schemas."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+    from vio_datasets.bag_write import IMAGE_MSG, IMU_MSG, _Messages, _to_rosbags
+    root, seq = sim
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    build = _Messages(seq, "imu", "cam0")
+    out = tmp_path / "ros1.mcap"
+    with open(out, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros1")
+        ch = {}
+        for topic, typ in (("/imu0", IMU_MSG), ("/cam0/image_raw", IMAGE_MSG)):
+            name = typ.replace("/msg/", "/")
+            sid = w.register_schema(name, "ros1msg", ts.generate_msgdef(typ)[0].encode())
+            ch[topic] = w.register_channel(topic, "ros1", sid)
+        ev = [(int(t), 0, i) for i, t in enumerate(seq.imu.t_ns)]
+        ev += [(int(t), 1, i) for i, t in enumerate(seq.frames.t_ns)]
+        for t, kind, i in sorted(ev):
+            if kind == 0:
+                d, topic, typ = build.imu(i, True), "/imu0", IMU_MSG
+            else:
+                img = cv2.imread(str(seq.frames.paths[i]), cv2.IMREAD_GRAYSCALE)
+                d, topic, typ = build.image(i, img, False, True), "/cam0/image_raw", IMAGE_MSG
+            w.add_message(ch[topic], log_time=t, data=ts.serialize_ros1(_to_rosbags(ts, typ, d), typ),
+                          publish_time=t)
+        w.finish()
+    got = load_recording(out, calib=root)
+    assert np.array_equal(got.imu.t_ns, seq.imu.t_ns) and np.array_equal(got.imu.accel, seq.imu.accel)
+    _images_equal(got.frames.paths, seq.frames.paths)
