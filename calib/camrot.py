@@ -172,26 +172,34 @@ def pairs_from_tracks(tracks: Tracks, cam: CameraCalib):
         yield (stamps[k] * 1e-9, stamps[k + 1] * 1e-9, xy[a][ia], xy[b][ib])
 
 
-def pairs_from_images(frames: CameraFrames, cam: CameraCalib, max_corners: int = 300):
-    """Consecutive-frame matches from the images by pyramidal KLT with a forward-backward
-    check (OpenCV). A minimal stand-in for a front end, only for sequences without tracks."""
+def pairs_from_images(frames: CameraFrames, cam: CameraCalib, max_corners: int = 200):
+    """Consecutive-frame matches from the images by pyramidal KLT (OpenCV) with a
+    forward-backward check; points are carried from frame to frame and replenished with
+    goodFeaturesToTrack when fewer than half remain. A minimal stand-in for a front end,
+    only for sequences without tracks.csv."""
     model = CameraModel(cam)
-    prev = None
-    prev_t = None
+    win, levels = (21, 21), 3
+    prev, prev_t, pts = None, None, None
     for t_ns, path in zip(frames.t_ns, frames.paths):
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path is not None else None
         if img is None:
-            prev = None
+            prev, pts = None, None
             continue
-        if prev is not None:
-            p0 = cv2.goodFeaturesToTrack(prev, max_corners, 0.01, 8)
-            if p0 is not None and len(p0) >= 8:
-                p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, winSize=(21, 21), maxLevel=3)
-                p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, winSize=(21, 21), maxLevel=3)
-                ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(p0 - p0b, axis=2).ravel() < 0.5)
-                if ok.sum() >= 8:
-                    yield (prev_t * 1e-9, int(t_ns) * 1e-9,
-                           model.undistort(p0.reshape(-1, 2)[ok]), model.undistort(p1.reshape(-1, 2)[ok]))
+        if prev is not None and pts is not None and len(pts) >= 8:
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, pts, None, winSize=win, maxLevel=levels)
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, winSize=win, maxLevel=levels)
+            ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(pts - p0b, axis=2).ravel() < 0.5)
+            if ok.sum() >= 8:
+                yield (prev_t * 1e-9, int(t_ns) * 1e-9,
+                       model.undistort(pts.reshape(-1, 2)[ok]), model.undistort(p1.reshape(-1, 2)[ok]))
+            pts = p1[ok].reshape(-1, 1, 2)
+        if pts is None or len(pts) < max_corners // 2:
+            mask = np.full(img.shape, 255, np.uint8)
+            for u, v in (pts.reshape(-1, 2) if pts is not None else []):
+                cv2.circle(mask, (int(u), int(v)), 8, 0, -1)
+            new = cv2.goodFeaturesToTrack(img, max_corners - (0 if pts is None else len(pts)), 0.01, 8, mask=mask)
+            if new is not None:
+                pts = new.astype(np.float32) if pts is None else np.vstack([pts, new.astype(np.float32)])
         prev, prev_t = img, int(t_ns)
 
 

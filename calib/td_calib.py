@@ -124,7 +124,9 @@ def calibrate_td_from_rates(t_imu_s: np.ndarray, gyro_B: np.ndarray, cam: CamRat
     if not (np.isfinite(max_lag_ms) and max_lag_ms > 0):
         raise VioError(f"--max-lag-ms must be a positive number of milliseconds, got {max_lag_ms}")
     t_imu_s = np.asarray(t_imu_s, float)
-    imu_hz = 1.0 / float(np.median(np.diff(t_imu_s))) if t_imu_s.size > 1 else float("nan")
+    # the MEAN rate: a median of the stamp differences is 0 for burst-stamped IMUs (imu_batch)
+    span = float(t_imu_s[-1] - t_imu_s[0]) if t_imu_s.size > 1 else 0.0
+    imu_hz = (t_imu_s.size - 1) / span if span > 0 else float("nan")
     grid_hz = float(grid_hz) if grid_hz else imu_hz
     if not (np.isfinite(grid_hz) and grid_hz > 0):
         raise VioError("cannot choose a resampling grid: the IMU has fewer than two samples")

@@ -268,3 +268,54 @@ def test_cli_json_and_exit_status(capsys, tmp_path):
     m = re.search(r"td = ([-+]\d+\.\d+)(?: ± \d+\.\d+)? ms \(camera stamps are (\d+\.\d+) ms late\)", text)
     assert m, text                                          # the sign convention AND in words
     assert abs(float(m.group(1)) + 12.0) < 0.5 and float(m.group(2)) == -float(m.group(1))
+
+
+# ------------------------------------------------------------- simulated sequences
+sim = pytest.importorskip("vio_datasets.sim.core")
+
+
+@pytest.mark.parametrize("td_ms, cam_hz, imu_hz", [(-12.0, 20.0, 200.0), (7.5, 30.0, 400.0)])
+def test_simulated_shake_within_half_a_millisecond(td_ms, cam_hz, imu_hz):
+    s = sim.simulate(route="shake", speed=2.0, duration=10.0, seed=4, effects=[f"time_offset:td_ms={td_ms}"],
+                     camera_rate_hz=cam_hz, imu_rate_hz=imu_hz)
+    td_true = s.truth["td_true_s"]
+    assert td_true == pytest.approx(td_ms * 1e-3)
+    td, r = initial_td_from_calib(s.seq)
+    assert not r.refused, r.reason
+    assert abs(td - td_true) < 0.5e-3
+    assert r.td_sigma_s is not None and r.td_sigma_s < 1e-3
+
+
+@pytest.mark.parametrize("route, kw", [("corridor", {}), ("shake", {"still_start_s": 10.0})])
+def test_simulated_corridor_and_still_are_refused(route, kw):
+    s = sim.simulate(route=route, speed=1.5, duration=10.0, seed=1, effects=["time_offset:td_ms=-12"], **kw)
+    td, r = initial_td_from_calib(s.seq)
+    assert td is None and r.refused and r.td_s is None
+    assert "too little rotation" in r.reason
+
+
+def test_cli_main_on_written_folders(tmp_path, capsys):
+    from vio.cli import main as vio_main
+    shake = sim.simulate(route="shake", duration=8.0, seed=2, effects=["time_offset:td_ms=-12"]).write(tmp_path / "shake")
+    corr = sim.simulate(route="corridor", duration=8.0, seed=2, effects=["time_offset:td_ms=-12"]).write(tmp_path / "corr")
+    assert vio_main(["calib-td", str(shake), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["refused"] is False and abs(out["td_s"] + 0.012) < 0.5e-3
+    assert vio_main(["calib-td", str(corr), "--json"]) == 2
+    out = json.loads(capsys.readouterr().out)
+    assert out == {**out, "td_s": None, "refused": True} and "rotation" in out["reason"]
+    assert vio_main(["calib-td", str(corr)]) == 2
+    assert "REFUSED" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_simulated_shake_from_images_without_tracks(tmp_path):
+    """No tracks.csv: the pairwise KLT of camrot measures the rotation from the PNGs."""
+    from vio_datasets.io import load_sequence
+    s = sim.simulate(route="shake", duration=6.0, seed=2, effects=["time_offset:td_ms=-12"],
+                     images=True, still_start_s=0.0)
+    seq = load_sequence(s.write(tmp_path / "img"))
+    seq.tracks = None
+    r = calibrate_td(seq)
+    assert not r.refused, r.reason
+    assert abs(r.td_s - s.truth["td_true_s"]) < 1.0e-3
