@@ -2,6 +2,7 @@
 scene with known analytic motion (and, when present, the project simulator)."""
 from __future__ import annotations
 
+import vio  # noqa: F401  (first: single-threaded BLAS before numpy loads, see vio/__init__)
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -256,3 +257,82 @@ def test_motion_init_refuses_constant_velocity():
     m, t, res, _ = _run_motion(px_noise=0.5, imu_noise=True, sway=False)
     assert not res.success
     assert "conditioning" in res.reason
+
+
+def test_motion_init_refuses_too_few_features():
+    m = Motion()
+    t_frames = 0.5 + 0.05 * np.arange(20)
+    imu = make_imu(m, t_frames[-1] + 0.5)
+    obs, _ = make_frames(m, t_frames, n_land=40, px_noise=0.5)
+    res = motion_init(imu, np.round(t_frames * 1e9).astype(np.int64), obs, T_BS, focal_px=FOCAL)
+    assert not res.success
+    assert "too few features" in res.reason
+
+
+# --------------------------------------------------------------------- project simulator
+
+sim_core = pytest.importorskip("vio_datasets.sim.core")
+
+
+def _sim_obs(seq, n):
+    from vio_factors.camera import CameraModel
+    cam = CameraModel(seq.cam)
+    ft = seq.frames.t_ns[:n]
+    tr = seq.tracks
+    obs = [(tr.track_id[tr.t_ns == t], cam.undistort(tr.uv[tr.t_ns == t])) for t in ft]
+    return ft, obs, cam.focal
+
+
+def _sim_errors(seq, res):
+    gt = seq.gt
+    idx = np.searchsorted(gt.t_ns, res.frame_t_ns)
+    assert np.all(gt.t_ns[idx] == res.frame_t_ns)
+    Rg = Rotation.from_quat(gt.q[idx][:, [1, 2, 3, 0]]).as_matrix()
+    Rz = Rotation.from_euler("z", -Rotation.from_matrix(Rg[0]).as_euler("ZYX")[0]).as_matrix()
+    p_true = (gt.p[idx] - gt.p[idx[0]]) @ Rz.T
+    v_true = gt.v[idx] @ Rz.T
+    p_est = np.array(res.p_wb)
+    scale = float(np.sum(p_est * p_true) / np.sum(p_true * p_true)) - 1.0
+    grav = max(np.degrees(np.arccos(np.clip((a.T @ [0, 0, 1]) @ ((Rz @ b).T @ [0, 0, 1]), -1, 1)))
+               for a, b in zip(res.R_wb, Rg))
+    return dict(scale=scale, grav_deg=grav, v=float(np.abs(np.array(res.v_w) - v_true).max()),
+                bg=float(np.abs(res.bg - gt.bg[idx[0]]).max()))
+
+
+@pytest.mark.parametrize("route,speed,n", [("slalom", 3.4, 20), ("figure8", 3.4, 40)])
+def test_motion_init_on_simulator(route, speed, n):
+    sim = sim_core.simulate(route=route, speed=speed, duration=n / 20.0 + 1.0,
+                            still_start_s=0.0, seed=1)
+    seq = sim.seq
+    ft, obs, focal = _sim_obs(seq, n)
+    res = motion_init(seq.imu, ft, obs, seq.cam.T_BS, n_frames=n, focal_px=focal,
+                      gyro_noise_density=seq.imu_calib.gyroscope_noise_density,
+                      accel_noise_density=seq.imu_calib.accelerometer_noise_density)
+    assert res.success, res.reason
+    e = _sim_errors(seq, res)
+    print(route, e, res.scale_sigma / res.scale)
+    assert abs(e["scale"]) < 0.05
+    assert e["grav_deg"] < 1.0
+    assert e["v"] < 0.1
+    assert e["bg"] < 5e-3
+
+
+def test_static_init_on_simulator():
+    sim = sim_core.simulate(route="figure8", speed=2.0, duration=3.0, still_start_s=1.0, seed=2)
+    seq = sim.seq
+    t0, t1 = sim.truth["still_intervals_ns"][0]
+    res = static_init(seq.imu, t0, t1, seq.imu_calib.gyroscope_noise_density,
+                      seq.imu_calib.accelerometer_noise_density)
+    assert res is not None
+    gt = seq.gt
+    i = int(np.searchsorted(gt.t_ns, t0))
+    R_true = Rotation.from_quat(gt.q[i, [1, 2, 3, 0]]).as_matrix()
+    r, p = _roll_pitch(res.R_wb)
+    r0, p0 = _roll_pitch(R_true)
+    # the accel bias tilts the measured gravity by about |ba_xy| / g: allow that plus 0.05 deg
+    tilt = np.degrees(np.linalg.norm(gt.ba[i, :2]) / G) + 0.05
+    assert abs(np.degrees(r - r0)) < tilt and abs(np.degrees(p - p0)) < tilt
+    np.testing.assert_allclose(res.bg, gt.bg[i], atol=1e-3)
+    # and a moving stretch of the same sequence is refused
+    assert static_init(seq.imu, t1 + 10**9, t1 + 2 * 10**9, seq.imu_calib.gyroscope_noise_density,
+                       seq.imu_calib.accelerometer_noise_density) is None

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import cv2
 import gtsam
 import numpy as np
+import scipy.linalg
 from gtsam.symbol_shorthand import B, L, V, X
 from scipy.spatial.transform import Rotation
 
@@ -384,7 +385,7 @@ class _SfM:
                                      unit_distance))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iter)
-        params.setRelativeErrorTol(1e-10)
+        params.setRelativeErrorTol(1e-6)
         params.setAbsoluteErrorTol(1e-12)
         params.setDiagonalDamping(True)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
@@ -655,7 +656,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     def qcol(k):
         return slice(3 * (k - 1), 3 * k) if k > 0 else None
 
-    A_imu, C_imu = [], []
+    A_imu, M_ba = [], []
     for k in range(n - 1):
         dt = pims[k].deltaTij()
         Rk, Rk1 = R_c0_b[k], R_c0_b[k + 1]
@@ -672,37 +673,50 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         A[3:6, iu + 3 * k + 3:iu + 3 * k + 6] = Rkk1
         A[3:6, ig:ig + 3] = -dt * Rk.T
         A[3:6, il] = -pims[k].deltaVij()
-        A_imu.append(A)
-        C_imu.append(pims[k].preintMeasCov()[3:9, 3:9] + np.eye(6) * 1e-14)  # (dP, dV)
+        C = pims[k].preintMeasCov()[3:9, 3:9] + np.eye(6) * 1e-14    # (dP, dV) block
+        Wk = np.linalg.cholesky(np.linalg.inv(C)).T
+        A_imu.append(Wk @ A)
+        # sensitivity of (dP, dV) to the accel bias the alignment leaves out (finite
+        # differences: the Python wrapper hides GTSAM's bias Jacobians); used only to widen
+        # the reported scale sigma by the accel-bias prior below
+        Jba = np.zeros((6, 3))
+        for a in range(3):
+            d = np.zeros(3)
+            d[a] = 0.01
+            pp = preintegrate(imu, int(tk[k]), int(tk[k + 1]), params, bg, d)
+            Jba[:, a] = np.r_[pp.deltaPij() - pims[k].deltaPij(),
+                              pp.deltaVij() - pims[k].deltaVij()] / 0.01
+        M_ba.append(Wk @ Jba)
+
+    A_vis = Wq @ Aq
+    b_all = np.concatenate([Wq @ bq, np.zeros(6 * (n - 1))])
 
     def system(lam):
-        rows = [Wq @ Aq]
-        rhs = [Wq @ bq]
-        for A, C in zip(A_imu, C_imu):
-            W = np.linalg.cholesky(np.linalg.inv(C * lam * lam)).T
-            rows.append(W @ A)
-            rhs.append(np.zeros(6))
-        return np.vstack(rows), np.concatenate(rhs)
+        return np.vstack([A_vis] + [A / lam for A in A_imu]), b_all
 
     def solve(A, b):
+        # normal equations on unit-norm columns (small dense system; an SVD lstsq is ~10x
+        # slower here); a numerically singular system is a refusal, not a guess
         cn = np.linalg.norm(A, axis=0)
         cn[cn == 0] = 1.0
-        x, *_ = np.linalg.lstsq(A / cn, b, rcond=None)
-        x = x / cn
+        An = A / cn
+        N = An.T @ An
+        try:
+            cf = scipy.linalg.cho_factor(N)
+        except np.linalg.LinAlgError:
+            raise _Refuse("poor conditioning: the alignment system is singular") from None
+        x = scipy.linalg.cho_solve(cf, An.T @ b) / cn
         r = A @ x - b
         dof = max(A.shape[0] - A.shape[1], 1)
         chi2 = float(r @ r) / dof
-        try:
-            cov = np.linalg.inv(A.T @ A) * max(1.0, chi2)
-        except np.linalg.LinAlgError:
-            cov = np.full((A.shape[1], A.shape[1]), np.inf)
-        return x, cov
+        cov0 = scipy.linalg.cho_solve(cf, np.eye(len(cn))) / np.outer(cn, cn)
+        return x, cov0 * max(1.0, chi2), cov0
 
     # free solve (|g| unconstrained); lam enters the IMU weights, so iterate from the
     # scale of the SfM gauge (lam = 1) - the weights only balance IMU against vision rows
     lam = 1.0
     for _ in range(3):
-        x, _ = solve(*system(lam))
+        x, _, _ = solve(*system(lam))
         if not np.isfinite(x[il]) or x[il] <= 0:
             break
         lam = float(x[il])
@@ -727,7 +741,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         A, b = system(lam)
         Ag = A[:, ig:ig + 3]
         A2 = np.hstack([A[:, other], Ag @ B, (A[:, il] + Ag @ (g_norm * ghat))[:, None]])
-        y, cov = solve(A2, b)
+        y, cov, cov0 = solve(A2, b)
         lam = float(y[-1])
         if not np.isfinite(lam) or lam <= 0:
             raise _Refuse(f"poor conditioning: refined scale 1/{lam:.3g} <= 0")
@@ -735,7 +749,11 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         ghat = gam / np.linalg.norm(gam)
     g_c0 = g_norm * ghat
     s = 1.0 / lam
-    s_sigma = float(np.sqrt(cov[-1, -1])) / lam ** 2
+    # scale sigma: the LS covariance (inflated by the residual chi2) plus the effect of an
+    # accel bias of ba_prior_sigma per axis, which the linear model sets to zero
+    S_ba = cov0 @ A2.T @ np.vstack([np.zeros((nq, 3))] + M_ba)
+    var_s = cov[-1, -1] + ba_prior_sigma ** 2 * float(S_ba[-1] @ S_ba[-1])
+    s_sigma = float(np.sqrt(var_s)) / lam ** 2
     q = [np.zeros(3)] + list(y[:nq].reshape(n - 1, 3))
     v_b = y[iu:ig].reshape(n, 3) / lam
     if s_sigma / s > max_scale_rel_sigma:
@@ -811,7 +829,7 @@ def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
                                      gtsam.noiseModel.Gaussian.Information(info)))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
-    params.setRelativeErrorTol(1e-8)
+    params.setRelativeErrorTol(1e-6)
     try:
         e0 = graph.error(vals)
         out = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
