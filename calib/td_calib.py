@@ -82,8 +82,7 @@ def _refusal(reason: str, **kw) -> CalibResult:
                        reason=reason, **kw)
 
 
-def _one_signal(kind: str, grid: np.ndarray, gyro_g: np.ndarray, cam_g: np.ndarray,
-                L: int, dt: float, th: xcorr.GateThresholds, common: dict) -> CalibResult:
+def _one_signal(kind: str, gyro_g: np.ndarray, cam_g: np.ndarray, L: int, dt: float, th: xcorr.GateThresholds, common: dict) -> CalibResult:
     if kind == "norm":
         g = np.linalg.norm(gyro_g, axis=1)
         c = np.linalg.norm(cam_g, axis=1)
@@ -146,15 +145,15 @@ def calibrate_td_from_rates(t_imu_s: np.ndarray, gyro_B: np.ndarray, cam: CamRat
     overlap_s = float(grid[-1] - grid[0]) if grid.size else 0.0
     common["overlap_s"] = overlap_s
     need_s = max(2 * max_lag_ms * 1e-3 + 2.0, thresholds.min_blocks * thresholds.block_s)
+    if L < 2:
+        raise VioError(f"--max-lag-ms {max_lag_ms:g} is less than two grid samples at {grid_hz:g} Hz")
     if grid.size < 2 * L + 3 or overlap_s < need_s:
         return _refusal(f"the gyro and camera overlap only {overlap_s:.2f} s; need at least "
                         f"{need_s:.1f} s for a +-{max_lag_ms:g} ms search", **common)
-    if L < 2:
-        raise VioError(f"--max-lag-ms {max_lag_ms:g} is less than two grid samples at {grid_hz:g} Hz")
     gyro_g = np.column_stack([xcorr.resample(t_imu_s, gyro_f[:, i], grid) for i in range(3)])
     cam_g = np.column_stack([xcorr.resample(cam.t_mid_s, cam.omega_B[:, i], grid) for i in range(3)])
     kinds = ("norm", "best_axis") if signal == "auto" else (signal,)
-    results = [_one_signal(k, grid, gyro_g, cam_g, L, dt, thresholds, common) for k in kinds]
+    results = [_one_signal(k, gyro_g, cam_g, L, dt, thresholds, common) for k in kinds]
     ok = [r for r in results if not r.refused]
     pool = ok if ok else results
     if ok:   # the most repeatable accepted value (smallest per-block sigma)
