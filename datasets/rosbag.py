@@ -410,20 +410,42 @@ def decode_compressed(msg) -> np.ndarray | None:
 # ---------------------------------------------------------------------------------------------
 # recording -> Sequence
 
-def _recording_key(path: Path, imu_topic: str | None, image_topic: str | None) -> str:
+def _recording_key(path: Path, imu_topic: str | None, image_topic: str | None,
+                   hints: tuple = (None, None)) -> str:
     p = path.resolve()
     files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-    h = hashlib.sha1(f"v{CACHE_VERSION}|{p}|{imu_topic}|{image_topic}".encode())
+    h = hashlib.sha1(f"v{CACHE_VERSION}|{p}|{imu_topic}|{image_topic}|{hints}".encode())
     for f in files:
         st = f.stat()
         h.update(f"|{f.name}|{st.st_size}|{st.st_mtime_ns}".encode())
     return h.hexdigest()[:12]
 
 
-def default_cache_dir(path: str | Path, imu_topic=None, image_topic=None) -> Path:
+def default_cache_dir(path: str | Path, imu_topic=None, image_topic=None,
+                      hints: tuple = (None, None)) -> Path:
     base = os.environ.get("VIO_CACHE_DIR") or (Path.home() / ".cache" / "td-vio" / "recordings")
     p = Path(path)
-    return Path(base) / f"{p.stem or p.name}-{_recording_key(p, imu_topic, image_topic)}"
+    return Path(base) / f"{p.stem or p.name}-{_recording_key(p, imu_topic, image_topic, hints)}"
+
+
+def _read_cache(cache: Path, key: str) -> _Ingested | None:
+    done = cache / "recording.npz"
+    if not done.is_file():
+        return None
+    try:
+        with np.load(done, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            if meta.get("version") != CACHE_VERSION or meta.get("key") != key:
+                return None
+            ing = _Ingested(imu_t=z["imu_t"], gyro=z["gyro"], accel=z["accel"],
+                            frame_t=z["frame_t"], frame_files=list(meta["files"]),
+                            counters=meta["counters"], imu_topic=meta["imu_topic"],
+                            image_topic=meta["image_topic"],
+                            shape=tuple(meta["shape"]) if meta.get("shape") else None)
+    except (OSError, ValueError, KeyError):
+        return None
+    data_dir = cache / "mav0" / "cam0" / "data"
+    return ing if all((data_dir / f).is_file() for f in ing.frame_files) else None
 
 
 @dataclass
@@ -686,27 +708,50 @@ def load_recording(path: str | Path, calib=None, imu_calib=None, imu_topic: str 
     if not is_recording(path):
         raise VioError(f"{path} is not a ROS1 .bag, ROS2 bag folder or .mcap file")
     cal = _resolve_calibration(calib, imu_calib, path)
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(path, imu_topic, image_topic)
-    data_dir = cache / "mav0" / "cam0" / "data"
-    done = cache / "recording.npz"
-    if done.is_file():
-        z = np.load(done, allow_pickle=False)
-        meta = json.loads(str(z["meta"]))
-        if meta.get("version") == CACHE_VERSION and meta.get("key") == _recording_key(path, imu_topic, image_topic):
-            ing = _Ingested(imu_t=z["imu_t"], gyro=z["gyro"], accel=z["accel"], frame_t=z["frame_t"],
-                            frame_files=list(meta["files"]), counters=meta["counters"],
-                            imu_topic=meta["imu_topic"], image_topic=meta["image_topic"],
-                            shape=tuple(meta["shape"]) if meta.get("shape") else None)
-            if all((data_dir / f).is_file() for f in ing.frame_files):
-                return _build_sequence(path, ing, data_dir, cal)
-    ing = ingest(path, data_dir, imu_topic, image_topic, hints=(cal.imu_topic, cal.image_topic),
-                 progress=progress)
-    meta = {"version": CACHE_VERSION, "key": _recording_key(path, imu_topic, image_topic),
-            "files": ing.frame_files, "counters": ing.counters, "imu_topic": ing.imu_topic,
-            "image_topic": ing.image_topic, "shape": list(ing.shape) if ing.shape else None,
-            "source": str(path.resolve())}
-    tmp = cache / "recording.tmp.npz"
-    np.savez(tmp, imu_t=ing.imu_t, gyro=ing.gyro, accel=ing.accel, frame_t=ing.frame_t,
-             meta=np.array(json.dumps(meta)))
-    os.replace(tmp, done)
-    return _build_sequence(path, ing, data_dir, cal)
+    hints = (cal.imu_topic, cal.image_topic)
+    key = _recording_key(path, imu_topic, image_topic, hints)
+    cache = (Path(cache_dir) if cache_dir is not None
+             else default_cache_dir(path, imu_topic, image_topic, hints))
+    ing = _read_cache(cache, key)
+    if ing is None:
+        ing = _fill_cache(path, cache, key, imu_topic, image_topic, hints, progress)
+    return _build_sequence(path, ing, cache / "mav0" / "cam0" / "data", cal)
+
+
+def _fill_cache(path: Path, cache: Path, key: str, imu_topic, image_topic, hints,
+                progress: bool) -> _Ingested:
+    """Decode into a private sibling folder, then rename it into place, so that processes
+    reading the same recording at once (a sweep) never see each other's half-written PNGs.
+    A stale cache (another key) is replaced; a non-empty folder that is not a recording
+    cache is refused."""
+    import shutil
+    import uuid
+    if cache.exists() and any(cache.iterdir()) and not (cache / "recording.npz").is_file():
+        raise VioError(f"cache folder {cache} exists and is not a recording cache")
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    part = cache.with_name(f".{cache.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    try:
+        ing = ingest(path, part / "mav0" / "cam0" / "data", imu_topic, image_topic, hints=hints,
+                     progress=progress)
+        meta = {"version": CACHE_VERSION, "key": key, "files": ing.frame_files,
+                "counters": ing.counters, "imu_topic": ing.imu_topic,
+                "image_topic": ing.image_topic, "shape": list(ing.shape) if ing.shape else None,
+                "source": str(path.resolve())}
+        np.savez(part / "recording.npz", imu_t=ing.imu_t, gyro=ing.gyro, accel=ing.accel,
+                 frame_t=ing.frame_t, meta=np.array(json.dumps(meta)))
+        won = _read_cache(cache, key)
+        if won is not None:                 # another process finished first: use its copy
+            return won
+        if cache.exists():                  # stale (other key) or empty
+            shutil.rmtree(cache)
+        try:
+            os.rename(part, cache)
+        except OSError:                     # lost a race to a concurrent rename
+            won = _read_cache(cache, key)
+            if won is None:
+                raise
+            return won
+        return ing
+    finally:
+        if part.exists():
+            shutil.rmtree(part, ignore_errors=True)
