@@ -539,7 +539,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         par_px = par * focal_px
         if par_px > best[0]:
             best = (par_px, k, len(ia))
-    par_px, j, n_common = best
+    par_px, j, _ = best
     if j < 0:
         raise _Refuse(f"too few features: no frame shares {min_features} tracks with frame 0")
     if par_px < min_parallax_px:
@@ -556,7 +556,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     if E is None or E.shape[0] < 3:
         raise _Refuse("essential matrix estimation failed")
     E = E[:3]
-    n_good, R, t, mask2 = cv2.recoverPose(E, x0, xj, np.eye(3), mask=mask.copy())
+    n_good, R, t, _ = cv2.recoverPose(E, x0, xj, np.eye(3), mask=mask.copy())
     if n_good < min_features:
         raise _Refuse(f"too few features: {n_good} inliers of the essential matrix "
                       f"(need {min_features})")
@@ -573,195 +573,62 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
                       f"reference pair (need {min_features})")
 
     # --- 3. the other frames by PnP, outward from the pair, re-triangulating as we go
-    order = list(range(1, j)) + list(range(j + 1, m))
-    for k in order:
-        guess = max(p for p in sfm.posed() if p < k) if k > 0 else 0
-        if sfm.pnp(k, guess):
+    for k in list(range(1, j)) + list(range(j + 1, m)):
+        if sfm.pnp(k, max(p for p in sfm.posed() if p < k)):
             sfm.triangulate_new()
-    # --- 4. bundle adjustment; drop gross outliers, adjust again
-    errs = sfm.bundle_adjust(j)
-    bad = [(k, tid) for k, tid, e in errs if e > reproj_px / focal_px]
-    if bad:
-        badt = {tid for _, tid in bad}
-        for tid in badt:
-            sfm.points.pop(tid, None)
-        errs = sfm.bundle_adjust(j)
     posed = sfm.posed()
     if 0 not in posed or len(posed) < 4:
         raise _Refuse(f"reconstruction failed: only {len(posed)} frames posed")
+
+    # --- 4. early conditioning check on the raw SfM (PnP poses, isotropic, optimistic
+    # position noise: 0.5 px at the median depth over sqrt(points)); bundle adjustment costs
+    # most of the time, and an unobservable scale stays unobservable after it. Only a clear
+    # failure (3x the gate) is refused here.
+    tk = frame_t_ns[posed]
+    R_c0_b = [sfm.R[k].T @ R_bc.T for k in posed]
+    pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]
+    bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
+    depth = float(np.median(np.linalg.norm(np.array(list(sfm.points.values())), axis=1)))
+    sig0 = 0.5 / focal_px * depth / np.sqrt(len(sfm.points))
+    pre = _align(imu, tk, R_c0_b, pbar_c, np.eye(3 * (len(posed) - 1)) * sig0 ** 2, params,
+                 bg, p_bc, g_norm, ba_prior_sigma, 3.0 * max_g_norm_error)
+    if pre["s_sigma"] / pre["s"] > 3.0 * max_scale_rel_sigma:
+        raise _Refuse(f"poor conditioning (before bundle adjustment): scale relative sigma "
+                      f"{pre['s_sigma'] / pre['s']:.2f} > 3 x {max_scale_rel_sigma}; "
+                      f"too little acceleration")
+
+    # --- 5. bundle adjustment; drop gross outliers, adjust again
+    errs = sfm.bundle_adjust(j)
+    bad = {tid for _, tid, e in errs if e > reproj_px / focal_px}
+    if bad:
+        for tid in bad:
+            sfm.points.pop(tid, None)
+        errs = sfm.bundle_adjust(j)
     if len(sfm.points) < min_features:
         raise _Refuse(f"too few features: {len(sfm.points)} landmarks after bundle adjustment")
     e = np.array([x for _, _, x in errs])
     rms_px = float(np.sqrt(np.mean(e[np.isfinite(e)] ** 2)) * focal_px)
-
-    # body rotations in the c0 frame, camera positions (up to scale) in c0
-    R_c0_b = [sfm.R[k].T @ R_bc.T for k in posed]
-    pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]
-    tk = frame_t_ns[posed]
     n = len(posed)
+    R_c0_b = [sfm.R[k].T @ R_bc.T for k in posed]     # body rotations in c0
+    pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]  # camera centres in c0, SfM units
 
-    # --- 5. gyro bias: visual relative rotations vs preintegrated deltaRij (Gauss-Newton,
-    # Jacobian by finite differences of the re-preintegration: gtsam's Python wrapper does
-    # not expose the preintegration's bias Jacobians).
-    def rot_residuals(bg):
-        r = []
-        for i in range(n - 1):
-            p = preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg)
-            q = R_c0_b[i].T @ R_c0_b[i + 1]
-            r.append(_so3_log(p.deltaRij().matrix().T @ q))
-        return np.concatenate(r)
-
-    bg = bg0.copy()
-    for _ in range(3):
-        r = rot_residuals(bg)
-        J = np.zeros((len(r), 3))
-        h = 1e-4
-        for a in range(3):
-            d = np.zeros(3)
-            d[a] = h
-            J[:, a] = (rot_residuals(bg + d) - r) / h
-        delta = np.linalg.lstsq(J, -r, rcond=None)[0]
-        bg = bg + delta
-        if np.linalg.norm(delta) < 1e-7:
-            break
-    pims = [preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg) for i in range(n - 1)]
-
-    # --- 6. linear alignment. VINS-Mono's LinearAlignment (unknowns v_k, g_c0, s) puts the
-    # SfM positions, the noisiest input, into the regressor of s, which biases s towards zero
-    # (errors-in-variables attenuation: 0.5 px of noise over 50 ms frame intervals gave a
-    # scale 90x too small in the tests). The same model is solved here with the positions as
-    # unknowns and the SfM positions as measurements, divided through by s so it stays linear:
-    #   lam = 1/s,  q_k = camera centre in c0 (SfM units),  u_k = lam * v_k (body frame k),
-    #   gam = lam * g_c0 (gravity acceleration in c0).  With R_k = R_c0_bk, R_kk1 = R_k^T R_k+1
-    #   and body position p_bk = s q_k - R_k p_bc:
-    #   R_k^T (q_k+1 - q_k) - dt u_k - dt^2/2 R_k^T gam - lam (dP_k + R_kk1 p_bc - p_bc) = 0
-    #   -u_k + R_kk1 u_k+1 - dt R_k^T gam - lam dV_k                                     = 0
-    #   q_k = qbar_k (SfM),  whitened by the bundle adjustment's joint covariance
-    # IMU rows are whitened by GTSAM's preintegrated covariance (times lam: they were scaled).
-    # Unknown vector: [q_1..q_n-1, u_0..u_n-1, gam, lam]; q_0 = 0 by the SfM gauge.
-    nq = 3 * (n - 1)
-    iu, ig, il = nq, nq + 3 * n, nq + 3 * n + 3
-    nx = il + 1
+    # --- 6. gyro bias from the adjusted rotations, then the alignment with the bundle
+    # adjustment's joint covariance of the camera centres
+    bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
     Cq = sfm.centre_covariance(posed[1:])
     if Cq is None:
-        sig = max(rms_px, 0.3) / focal_px * np.median(np.linalg.norm(
-            np.array(list(sfm.points.values())), axis=1))
-        Cq = np.eye(nq) * sig ** 2
-    Cq = Cq + np.eye(nq) * (1e-6 * np.trace(Cq) / nq + 1e-18)
-    Wq = np.linalg.cholesky(np.linalg.inv(Cq)).T
-    Aq = np.zeros((nq, nx))
-    Aq[:, :nq] = np.eye(nq)
-    bq = np.concatenate(pbar_c[1:])
-
-    def qcol(k):
-        return slice(3 * (k - 1), 3 * k) if k > 0 else None
-
-    A_imu, M_ba = [], []
-    for k in range(n - 1):
-        dt = pims[k].deltaTij()
-        Rk, Rk1 = R_c0_b[k], R_c0_b[k + 1]
-        Rkk1 = Rk.T @ Rk1
-        A = np.zeros((6, nx))
-        if qcol(k + 1) is not None:
-            A[0:3, qcol(k + 1)] = Rk.T
-        if qcol(k) is not None:
-            A[0:3, qcol(k)] = -Rk.T
-        A[0:3, iu + 3 * k:iu + 3 * k + 3] = -dt * np.eye(3)
-        A[0:3, ig:ig + 3] = -0.5 * dt * dt * Rk.T
-        A[0:3, il] = -(pims[k].deltaPij() + Rkk1 @ p_bc - p_bc)
-        A[3:6, iu + 3 * k:iu + 3 * k + 3] = -np.eye(3)
-        A[3:6, iu + 3 * k + 3:iu + 3 * k + 6] = Rkk1
-        A[3:6, ig:ig + 3] = -dt * Rk.T
-        A[3:6, il] = -pims[k].deltaVij()
-        C = pims[k].preintMeasCov()[3:9, 3:9] + np.eye(6) * 1e-14    # (dP, dV) block
-        Wk = np.linalg.cholesky(np.linalg.inv(C)).T
-        A_imu.append(Wk @ A)
-        # sensitivity of (dP, dV) to the accel bias the alignment leaves out (finite
-        # differences: the Python wrapper hides GTSAM's bias Jacobians); used only to widen
-        # the reported scale sigma by the accel-bias prior below
-        Jba = np.zeros((6, 3))
-        for a in range(3):
-            d = np.zeros(3)
-            d[a] = 0.01
-            pp = preintegrate(imu, int(tk[k]), int(tk[k + 1]), params, bg, d)
-            Jba[:, a] = np.r_[pp.deltaPij() - pims[k].deltaPij(),
-                              pp.deltaVij() - pims[k].deltaVij()] / 0.01
-        M_ba.append(Wk @ Jba)
-
-    A_vis = Wq @ Aq
-    b_all = np.concatenate([Wq @ bq, np.zeros(6 * (n - 1))])
-
-    def system(lam):
-        return np.vstack([A_vis] + [A / lam for A in A_imu]), b_all
-
-    def solve(A, b):
-        # normal equations on unit-norm columns (small dense system; an SVD lstsq is ~10x
-        # slower here); a numerically singular system is a refusal, not a guess
-        cn = np.linalg.norm(A, axis=0)
-        cn[cn == 0] = 1.0
-        An = A / cn
-        N = An.T @ An
-        try:
-            cf = scipy.linalg.cho_factor(N)
-        except np.linalg.LinAlgError:
-            raise _Refuse("poor conditioning: the alignment system is singular") from None
-        x = scipy.linalg.cho_solve(cf, An.T @ b) / cn
-        r = A @ x - b
-        dof = max(A.shape[0] - A.shape[1], 1)
-        chi2 = float(r @ r) / dof
-        cov0 = scipy.linalg.cho_solve(cf, np.eye(len(cn))) / np.outer(cn, cn)
-        return x, cov0 * max(1.0, chi2), cov0
-
-    # free solve (|g| unconstrained); lam enters the IMU weights, so iterate from the
-    # scale of the SfM gauge (lam = 1) - the weights only balance IMU against vision rows
-    lam = 1.0
-    for _ in range(3):
-        x, _, _ = solve(*system(lam))
-        if not np.isfinite(x[il]) or x[il] <= 0:
-            break
-        lam = float(x[il])
-    if not np.isfinite(x[il]) or x[il] <= 0:
-        raise _Refuse(f"poor conditioning: free alignment gives scale 1/{x[il]:.3g} <= 0")
-    g_free = x[ig:ig + 3] / x[il]
-    g_free_norm = float(np.linalg.norm(g_free))
-    if not np.isfinite(g_free_norm) or abs(g_free_norm - g_norm) > max_g_norm_error:
-        raise _Refuse(f"poor conditioning: free alignment gives |g| = {g_free_norm:.2f} m/s^2 "
-                      f"(expected {g_norm:.2f}, tolerance {max_g_norm_error:.1f})")
-
-    # --- 7. gravity refinement on the sphere |g| = g_norm: gam = lam g_norm ghat + B w,
-    # B a tangent basis at ghat; re-linearised about the new direction each iteration
-    ghat = g_free / g_free_norm
-    other = np.r_[0:ig]
-    for _ in range(4):
-        tmp = np.array([1.0, 0.0, 0.0]) if abs(ghat[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        b1 = np.cross(ghat, tmp)
-        b1 /= np.linalg.norm(b1)
-        b2 = np.cross(ghat, b1)
-        B = np.stack([b1, b2], axis=1)
-        A, b = system(lam)
-        Ag = A[:, ig:ig + 3]
-        A2 = np.hstack([A[:, other], Ag @ B, (A[:, il] + Ag @ (g_norm * ghat))[:, None]])
-        y, cov, cov0 = solve(A2, b)
-        lam = float(y[-1])
-        if not np.isfinite(lam) or lam <= 0:
-            raise _Refuse(f"poor conditioning: refined scale 1/{lam:.3g} <= 0")
-        gam = lam * g_norm * ghat + B @ y[ig:ig + 2]
-        ghat = gam / np.linalg.norm(gam)
-    g_c0 = g_norm * ghat
-    s = 1.0 / lam
-    # scale sigma: the LS covariance (inflated by the residual chi2) plus the effect of an
-    # accel bias of ba_prior_sigma per axis, which the linear model sets to zero
-    S_ba = cov0 @ A2.T @ np.vstack([np.zeros((nq, 3))] + M_ba)
-    var_s = cov[-1, -1] + ba_prior_sigma ** 2 * float(S_ba[-1] @ S_ba[-1])
-    s_sigma = float(np.sqrt(var_s)) / lam ** 2
-    q = [np.zeros(3)] + list(y[:nq].reshape(n - 1, 3))
-    v_b = y[iu:ig].reshape(n, 3) / lam
+        Cq = np.eye(3 * (n - 1)) * (max(rms_px, 0.3) / focal_px * depth) ** 2
+    al = _align(imu, tk, R_c0_b, pbar_c, Cq, params, bg, p_bc, g_norm, ba_prior_sigma,
+                max_g_norm_error)
+    s, s_sigma, g_c0, q, v_b = al["s"], al["s_sigma"], al["g_c0"], al["q"], al["v_b"]
     if s_sigma / s > max_scale_rel_sigma:
         raise _Refuse(f"poor conditioning: scale {s:.3g} +- {s_sigma:.2g} "
                       f"(relative sigma {s_sigma / s:.2f} > {max_scale_rel_sigma}); "
                       f"too little acceleration")
+    pims = al["pims"]
+    g_free_norm = al["g_free_norm"]
 
-    # --- 8. into the gravity-aligned world frame, yaw of body 0 = 0, body 0 at the origin
+    # --- 7. into the gravity-aligned world frame, yaw of body 0 = 0, body 0 at the origin
     R_w_c0 = _rot_aligning(g_c0, np.array([0.0, 0.0, -1.0]))
     R_w_c0 = _rotz(-_yaw(R_w_c0 @ R_c0_b[0])) @ R_w_c0
     p_c0_b = [s * q[k] - R_c0_b[k] @ p_bc for k in range(n)]
@@ -780,6 +647,145 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
                    g_norm)
     return result
+
+
+def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
+    """Gyro bias from the visual body rotations: Gauss-Newton on the residuals
+    Log(deltaRij(bg)^T R_bi^T R_bj) over consecutive frames, with the Jacobian by finite
+    differences of the re-preintegration (GTSAM's Python wrapper does not expose the
+    preintegration's bias Jacobians)."""
+    n = len(tk)
+
+    def residuals(bg):
+        r = []
+        for i in range(n - 1):
+            p = preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg)
+            r.append(_so3_log(p.deltaRij().matrix().T @ (R_c0_b[i].T @ R_c0_b[i + 1])))
+        return np.concatenate(r)
+
+    bg = np.asarray(bg0, float).copy()
+    h = 1e-4
+    for _ in range(iterations):
+        r = residuals(bg)
+        J = np.stack([(residuals(bg + h * np.eye(3)[a]) - r) / h for a in range(3)], axis=1)
+        delta = np.linalg.lstsq(J, -r, rcond=None)[0]
+        bg = bg + delta
+        if np.linalg.norm(delta) < 1e-7:
+            break
+    return bg
+
+
+def _solve_ls(A, b):
+    """Dense least squares by the normal equations on unit-norm columns (the system is small;
+    an SVD lstsq is ~10x slower here). Returns x, the covariance inflated by the residual
+    chi2 per degree of freedom (when > 1), and the plain (A^T A)^-1. A numerically singular
+    system is a refusal, not a guess."""
+    cn = np.linalg.norm(A, axis=0)
+    cn[cn == 0] = 1.0
+    An = A / cn
+    try:
+        cf = scipy.linalg.cho_factor(An.T @ An)
+    except np.linalg.LinAlgError:
+        raise _Refuse("poor conditioning: the alignment system is singular") from None
+    x = scipy.linalg.cho_solve(cf, An.T @ b) / cn
+    r = A @ x - b
+    chi2 = float(r @ r) / max(A.shape[0] - A.shape[1], 1)
+    cov0 = scipy.linalg.cho_solve(cf, np.eye(len(cn))) / np.outer(cn, cn)
+    return x, cov0 * max(1.0, chi2), cov0
+
+
+def _align(imu, tk, R_c0_b, pbar_c, Cq, params, bg, p_bc, g_norm, ba_sigma,
+           max_g_norm_error) -> dict:
+    """Linear visual-inertial alignment: scale, gravity in c0 and body velocities.
+
+    VINS-Mono's LinearAlignment (unknowns v_k, g_c0, s) puts the SfM positions, the noisiest
+    input, into the regressor of s, which biases s towards zero (errors-in-variables
+    attenuation: 0.5 px of noise over 50 ms frame intervals gave a scale 90x too small in
+    the tests). The same model is solved here with the positions as unknowns and the SfM
+    positions as measurements, divided through by s so that it stays linear:
+      lam = 1/s, q_k = camera centre in c0 (SfM units), u_k = lam * v_k (body frame k),
+      gam = lam * g_c0 (gravity acceleration in c0). With R_k = R_c0_bk,
+      R_kk1 = R_k^T R_k+1 and the body position p_bk = s q_k - R_k p_bc:
+      R_k^T (q_k+1 - q_k) - dt u_k - dt^2/2 R_k^T gam - lam (dP_k + R_kk1 p_bc - p_bc) = 0
+      -u_k + R_kk1 u_k+1 - dt R_k^T gam - lam dV_k                                     = 0
+      q_k = qbar_k (SfM), whitened by Cq (joint covariance of the centres 1..n-1)
+    IMU rows are whitened by GTSAM's preintegrated covariance times lam (they were scaled);
+    lam enters those weights, so the free solve is iterated from lam = 1. Then gravity is
+    refined on the sphere |g| = g_norm (gam = lam g_norm ghat + B w, B a tangent basis at
+    ghat, 4 re-linearisations). Unknowns [q_1..q_n-1, u_0..u_n-1, gam, lam]; q_0 = 0 (gauge).
+    The scale sigma adds the effect of an accel bias of ba_sigma per axis (the model sets
+    it to zero). Raises _Refuse on a non-positive scale or a free |g| off by more than
+    max_g_norm_error."""
+    n = len(tk)
+    pims = [preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg) for i in range(n - 1)]
+    nq = 3 * (n - 1)
+    iu, ig, il = nq, nq + 3 * n, nq + 3 * n + 3
+    nx = il + 1
+    Cq = Cq + np.eye(nq) * (1e-6 * np.trace(Cq) / nq + 1e-18)
+    Wq = np.linalg.cholesky(np.linalg.inv(Cq)).T
+    A_vis = np.zeros((nq, nx))
+    A_vis[:, :nq] = Wq
+    b_all = np.concatenate([Wq @ np.concatenate(pbar_c[1:]), np.zeros(6 * (n - 1))])
+    A_imu, M_ba = [], []
+    for k in range(n - 1):
+        dt = pims[k].deltaTij()
+        Rk, Rk1 = R_c0_b[k], R_c0_b[k + 1]
+        Rkk1 = Rk.T @ Rk1
+        A = np.zeros((6, nx))
+        A[0:3, 3 * k:3 * k + 3] = Rk.T                  # q_{k+1} (column block k)
+        if k > 0:
+            A[0:3, 3 * (k - 1):3 * k] = -Rk.T           # q_k
+        A[0:3, iu + 3 * k:iu + 3 * k + 3] = -dt * np.eye(3)
+        A[0:3, ig:ig + 3] = -0.5 * dt * dt * Rk.T
+        A[0:3, il] = -(pims[k].deltaPij() + Rkk1 @ p_bc - p_bc)
+        A[3:6, iu + 3 * k:iu + 3 * k + 3] = -np.eye(3)
+        A[3:6, iu + 3 * k + 3:iu + 3 * k + 6] = Rkk1
+        A[3:6, ig:ig + 3] = -dt * Rk.T
+        A[3:6, il] = -pims[k].deltaVij()
+        C = pims[k].preintMeasCov()[3:9, 3:9] + np.eye(6) * 1e-14    # (dP, dV) block
+        Wk = np.linalg.cholesky(np.linalg.inv(C)).T
+        A_imu.append(Wk @ A)
+        # sensitivity of (dP, dV) to the accel bias (finite differences, see _gyro_bias)
+        Jba = np.zeros((6, 3))
+        for a in range(3):
+            pp = preintegrate(imu, int(tk[k]), int(tk[k + 1]), params, bg, 0.01 * np.eye(3)[a])
+            Jba[:, a] = np.r_[pp.deltaPij() - pims[k].deltaPij(),
+                              pp.deltaVij() - pims[k].deltaVij()] / 0.01
+        M_ba.append(Wk @ Jba)
+
+    def system(lam):
+        return np.vstack([A_vis] + [A / lam for A in A_imu]), b_all
+
+    lam = 1.0
+    for _ in range(3):
+        x, _, _ = _solve_ls(*system(lam))
+        if not np.isfinite(x[il]) or x[il] <= 0:
+            raise _Refuse(f"poor conditioning: free alignment gives scale 1/{x[il]:.3g} <= 0")
+        lam = float(x[il])
+    g_free_norm = float(np.linalg.norm(x[ig:ig + 3] / lam))
+    if not np.isfinite(g_free_norm) or abs(g_free_norm - g_norm) > max_g_norm_error:
+        raise _Refuse(f"poor conditioning: free alignment gives |g| = {g_free_norm:.2f} m/s^2 "
+                      f"(expected {g_norm:.2f}, tolerance {max_g_norm_error:.1f})")
+    ghat = x[ig:ig + 3] / np.linalg.norm(x[ig:ig + 3])
+    for _ in range(4):
+        tmp = np.array([1.0, 0.0, 0.0]) if abs(ghat[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        b1 = np.cross(ghat, tmp)
+        b1 /= np.linalg.norm(b1)
+        B = np.stack([b1, np.cross(ghat, b1)], axis=1)
+        A, b = system(lam)
+        Ag = A[:, ig:ig + 3]
+        A2 = np.hstack([A[:, :ig], Ag @ B, (A[:, il] + Ag @ (g_norm * ghat))[:, None]])
+        y, cov, cov0 = _solve_ls(A2, b)
+        lam = float(y[-1])
+        if not np.isfinite(lam) or lam <= 0:
+            raise _Refuse(f"poor conditioning: refined scale 1/{lam:.3g} <= 0")
+        gam = lam * g_norm * ghat + B @ y[ig:ig + 2]
+        ghat = gam / np.linalg.norm(gam)
+    S_ba = cov0 @ A2.T @ np.vstack([np.zeros((nq, 3))] + M_ba)
+    var_s = cov[-1, -1] + ba_sigma ** 2 * float(S_ba[-1] @ S_ba[-1])
+    return dict(s=1.0 / lam, s_sigma=float(np.sqrt(var_s)) / lam ** 2, g_c0=g_norm * ghat,
+                q=[np.zeros(3)] + list(y[:nq].reshape(n - 1, 3)),
+                v_b=y[iu:ig].reshape(n, 3) / lam, g_free_norm=g_free_norm, pims=pims)
 
 
 def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
