@@ -9,14 +9,18 @@ the estimator):
 * ``motion_init``  - the sequence starts moving (VINS-Mono style, Qin & Shen 2018): an
   up-to-scale structure from motion over the first 10..20 frames (OpenCV essential matrix,
   triangulation, PnP; GTSAM bundle adjustment), the gyro bias from visual rotations against
-  GTSAM-preintegrated IMU rotations, then the linear alignment of VINS-Mono (body-frame
-  velocities, gravity in the first camera frame, scale) by least squares, a refinement of
-  gravity on the sphere |g| = g_norm, and a rotation of everything into a gravity-aligned
-  world frame (z up, g_w = (0, 0, -g_norm), yaw of the first body frame 0, its position 0).
+  GTSAM-preintegrated IMU rotations, a linear alignment for body-frame velocities, gravity in
+  the first camera frame and scale (VINS-Mono's LinearAlignment, re-parameterised so that the
+  SfM positions are measurements rather than regressors, see ``_align``), a refinement of
+  gravity on the sphere |g| = g_norm, a rotation of everything into a gravity-aligned world
+  frame (z up, g_w = (0, 0, -g_norm), yaw of the first body frame 0, its position 0), and a
+  short visual-inertial bundle adjustment (GTSAM ImuFactor + projection factors) that polishes
+  poses, velocities, landmarks and the IMU bias (accel bias under a prior) together.
 
-Neither function estimates the accelerometer bias (returned as zero; it is weakly observable
-over one second and the smoother estimates it), the time offset (camera instants must already
-be in the IMU clock: t_imu = t_cam + td), or the camera-IMU extrinsic (T_BS is taken as given).
+Neither function estimates the time offset (camera instants must already be in the IMU
+clock: t_imu = t_cam + td) or the camera-IMU extrinsic (T_BS is taken as given). The static
+initialisation returns ba = 0 (or its component along gravity); the accel bias from motion is
+weakly observable over one second and comes out of the refinement close to its prior.
 Both fail honestly: ``static_init`` returns None (with a reason when asked) and
 ``motion_init`` returns ``success=False`` and a one-sentence reason rather than a guess.
 
@@ -844,6 +848,15 @@ def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
         log.info("visual-inertial refinement failed (%s); keeping the linear alignment", err)
         return
     if not np.isfinite(e1) or e1 > e0:
+        return
+    # a refinement that moves the scale far beyond the alignment's own uncertainty has found
+    # another minimum; keep the linear result then
+    c0 = out.atPose3(X(0)).transformFrom(T_BS[:3, 3])
+    j = posed.index(res.ref_pair[1])
+    scale_new = float(np.linalg.norm(out.atPose3(X(j)).transformFrom(T_BS[:3, 3]) - c0))
+    if abs(scale_new / res.linear_scale - 1.0) > max(0.3, 5.0 * res.scale_sigma / res.scale):
+        log.info("visual-inertial refinement moved the scale %.3g -> %.3g; keeping the "
+                 "linear alignment", res.linear_scale, scale_new)
         return
     R_wb = [out.atPose3(X(i)).rotation().matrix() for i in range(n)]
     p_wb = [np.asarray(out.atPose3(X(i)).translation()) for i in range(n)]
