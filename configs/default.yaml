@@ -27,6 +27,9 @@ window:
 
 vision:
   pixel_sigma_px: 1.0     # [px] observation noise (converted to normalised units with the focal)
+  velocity: predicted     # image velocity in the td Jacobian: predicted (from the state's velocity
+                          # and gyro: noise-free) | measured (finite differences of the
+                          # neighbouring frames, excluding the observation's own pixel noise)
   huber_px: 2.0           # [px] robust (Huber) threshold on the whitened residual
   chi2_gate: 9.21         # [-] per-observation chi-square gate (2 dof, 99 %) to reject outliers
   max_landmarks: 220      # [-] landmarks kept in the window (best-observed first)
@@ -40,9 +43,10 @@ imu:
   gravity: 9.81           # [m/s^2]
 
 static:                   # zero-velocity detection (a parked robot must not drift)
-  gyro_max_rad_s: 0.01    # [rad/s] max gyro deviation from its mean over the frame interval
-  accel_max_m_s2: 0.08    # [m/s^2] max accel-norm deviation from its mean over the interval
-  image_max_px: 1.5       # [px] max median feature displacement between frames (noise included)
+  gyro_max_rad_s: 0.005   # [rad/s] max |mean gyro - gyro bias| over the frame interval
+  accel_max_m_s2: 0.04    # [m/s^2] max |mean accel - accel bias - gravity in body| over the interval
+  max_velocity_m_s: 0.1   # [m/s] only a platform estimated slower than this can be declared static
+  image_max_px: 2.0       # [px] max median feature displacement between frames (noise included)
   zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint
   still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion pose constraint (rotation: /1 m)
 

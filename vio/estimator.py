@@ -318,19 +318,43 @@ class Estimator:
                 c = self._new_chunk(tid, kf.id, self.track_point.get(tid))
                 self.track_chunk[tid] = c
             kf.chunk[j] = c
-        # image velocity by central differences once the next frame is known (tracks input)
-        if len(self.window) >= 3 and getattr(self, "central_velocity", False):
-            self._central_velocity(self.window[-3], self.window[-2], kf)
+        # image velocity from the neighbouring frames, never from the observation itself
+        self._update_velocities()
 
-    def _central_velocity(self, a: Keyframe, b: Keyframe, c: Keyframe):
-        ia = {t: i for i, t in enumerate(a.track_ids.tolist())}
-        ic = {t: i for i, t in enumerate(c.track_ids.tolist())}
-        dt = c.t_cam - a.t_cam
-        for j, t in enumerate(b.track_ids.tolist()):
-            if t in ia and t in ic:
-                b.vel[j] = (c.xy[ic[t]] - a.xy[ia[t]]) / dt
-            elif t in ic:
-                b.vel[j] = (c.xy[ic[t]] - b.xy[j]) / (c.t_cam - b.t_cam)
+    def _update_velocities(self):
+        """Image velocity of each observation from the two nearest OTHER observations of its
+        track: central (k-1, k+1) when both exist, else lagged (k-2, k-1) or leading (k+1,
+        k+2). A difference that contains the observation's own pixel noise correlates with
+        its residual and biases td (errors in variables): measured +1.75 ms on a 0.7 px
+        slalom with backward differences, ~0 with this rule."""
+        win = self.window
+        n = len(win)
+        if n < 2:
+            return
+        lo = max(0, n - 4)
+        maps = [None] * n
+        for k in range(lo, n):
+            maps[k] = {t: i for i, t in enumerate(win[k].track_ids.tolist())}
+        for k in range(max(lo, n - 3), n):
+            kf = win[k]
+            vel = np.zeros_like(kf.xy)
+            def get(j, t):
+                if lo <= j < n and t in maps[j]:
+                    return win[j].xy[maps[j][t]], win[j].t_cam
+                return None
+            for i, t in enumerate(kf.track_ids.tolist()):
+                a, b = get(k - 1, t), get(k + 1, t)
+                if a is None or b is None:
+                    if a is not None:
+                        b, a = a, get(k - 2, t)
+                    elif b is not None:
+                        a, b = b, get(k + 2, t)
+                    if a is None or b is None:
+                        continue
+                dt = b[1] - a[1]
+                if dt != 0:
+                    vel[i] = (b[0] - a[0]) / dt
+            kf.vel = vel
 
     # ------------------------------------------------------------------ observations
     def _triangulate_pending(self):
@@ -338,7 +362,7 @@ class Estimator:
         slot = {kf.id: w for w, kf in enumerate(self.window)}
         obs = {}
         for w, kf in enumerate(self.window):
-            m = self.ch_state[kf.chunk] == 1
+            m = (kf.chunk >= 0) & (self.ch_state[kf.chunk] == 1)
             for j in np.nonzero(m)[0]:
                 obs.setdefault(int(kf.chunk[j]), []).append((w, j))
         if not obs:
@@ -377,7 +401,7 @@ class Estimator:
     def _build_obs(self):
         L = []
         for w, kf in enumerate(self.window):
-            m = self.ch_state[kf.chunk] == 2
+            m = (kf.chunk >= 0) & (self.ch_state[kf.chunk] == 2)
             js = np.nonzero(m)[0]
             L.append((np.full(js.shape[0], w), js, kf))
         ws = np.concatenate([a for a, _, _ in L])
@@ -390,8 +414,29 @@ class Estimator:
             coeff[:, k] = np.concatenate([kf.row_c[js] for _, js, kf in L])
         s_lin = np.concatenate([np.full(js.shape[0], kf.s_lin) for _, js, kf in L])
         uniq, lm = np.unique(cids, return_inverse=True)
+        if self.cfg["vision"].get("velocity", "measured") == "predicted" and ws.size:
+            v = self._predicted_velocity(ws, self.ch_P[uniq][lm])
         return dict(w=ws, cid=cids, lm=lm, uniq=uniq, z=z, v=v, coeff=coeff, s_lin=s_lin,
                     kf_obs=[(w, js) for w, js, _ in L])
+
+    def _predicted_velocity(self, ws, P_w):
+        """Image velocity predicted by the state (body velocity, gyro minus bias) at each
+        keyframe instant: d/dt pi(P_c). Free of pixel noise."""
+        Rs, ps = self._pose_arrays(self.values)
+        vw = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window])
+        om = np.zeros((len(self.window), 3))
+        for w, kf in enumerate(self.window):
+            gy, _ = self.imu.window(kf.t_state - 0.006, kf.t_state + 0.006)
+            if gy.shape[0]:
+                om[w] = gy.mean(0) - self.values.atConstantBias(B(kf.id)).gyroscope()
+        Tbc = self.T_bc()
+        Rbc = Tbc.rotation().matrix()
+        P_b = np.einsum("nji,nj->ni", Rs[ws], P_w - ps[ws])
+        dPb = -np.cross(om[ws], P_b) - np.einsum("nji,nj->ni", Rs[ws], vw[ws])
+        P_c = (P_b - Tbc.translation()) @ Rbc
+        dPc = dPb @ Rbc
+        z = P_c[:, 2:3]
+        return dPc[:, :2] / z - P_c[:, :2] * dPc[:, 2:3] / (z * z)
 
     def _pose_arrays(self, values):
         Rs = np.empty((len(self.window), 3, 3))
@@ -788,7 +833,7 @@ class Estimator:
                     self.ch_state[c] = 0
                     self.counters.chunks_consumed += 1
         # pending chunks anchored at kf0 lose that observation and stay pending
-        pend = self.ch_state[kf0.chunk] == 1
+        pend = (kf0.chunk >= 0) & (self.ch_state[kf0.chunk] == 1)
         self.counters.obs_unused_pending += int(pend.sum())
         for c in kf0.chunk[pend]:
             self.ch_first[c] = self.window[1].id

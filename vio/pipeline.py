@@ -21,6 +21,8 @@ from vio_datasets.types import Sequence
 from vio_factors.camera import CameraModel
 from vio_factors.imu import ImuBuffer
 
+from gtsam.symbol_shorthand import B, V, X
+
 from .estimator import Estimator
 from . import preprocess
 
@@ -83,15 +85,27 @@ def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dic
     return out
 
 
-def _is_static(imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg) -> bool:
+def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg) -> bool:
+    """Zero-velocity test over one frame interval (OpenVINS-style): the mean specific force
+    must equal gravity seen through the current attitude and bias estimate (a norm test
+    misses horizontal acceleration), the gyro must read its bias, the velocity estimate must
+    be small (an IMU cannot tell constant velocity from standstill) and the features must not
+    move more than the pixel noise explains."""
     sc = cfg["static"]
     gy, ac = imu.window(t0, t1)
-    if gy.shape[0] < 2:
+    n = gy.shape[0]
+    if n < 2:
         return False
-    if np.abs(gy - gy.mean(0)).max() > sc["gyro_max_rad_s"] * 3 or np.linalg.norm(gy.mean(0)) > 0.05:
+    kf = est.window[-1]
+    pose = est.values.atPose3(X(kf.id))
+    bias = est.values.atConstantBias(B(kf.id))
+    f_expected = pose.rotation().unrotate(-est.gravity)
+    acc_res = np.linalg.norm(ac.mean(0) - bias.accelerometer() - f_expected)
+    gyr_res = np.linalg.norm(gy.mean(0) - bias.gyroscope())
+    if acc_res > sc["accel_max_m_s2"] or gyr_res > sc["gyro_max_rad_s"]:
         return False
-    an = np.linalg.norm(ac, axis=1)
-    if np.abs(an - an.mean()).max() > sc["accel_max_m_s2"] * 3:
+    # constant-velocity motion reads like standstill on an IMU: also require a slow estimate
+    if np.linalg.norm(est.values.atVector(V(kf.id))) > sc["max_velocity_m_s"]:
         return False
     common, ia, ib = np.intersect1d(obs_cur[0], obs_prev[0], return_indices=True)
     if common.size < 10:
@@ -154,7 +168,6 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     est = Estimator(cfg, imu, seq.imu_calib, seq.cam.T_BS, cam.focal, theta_models,
                     "extrinsics" in models, td_init_ms * 1e-3, td_mode,
                     t_drift_ref=float(cam_t[0]))
-    est.central_velocity = frontend == "tracks"
 
     rows = []
     frames_used = 0
@@ -182,7 +195,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             init_kind = init
         else:
             kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
-            static = _is_static(imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
+            static = _is_static(est, imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
             est.add_keyframe(kf, static)
         prev_obs = obs[f]
         res = est.optimise()
