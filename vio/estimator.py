@@ -160,6 +160,7 @@ class Estimator:
         self._theta_prior_added = False
         self.finished_poses: list = []   # (t_state, Pose3) of keyframes that left the window
         self.lam = cfg["window"]["lm_lambda0"]
+        self.residual_log: list = []    # rows: t_cam, track, row-H/2, x, y, vx, vy, rx, ry, depth
 
     # ------------------------------------------------------------------ chunks
     def _new_chunk(self, track: int, first: int, P=None) -> int:
@@ -413,10 +414,14 @@ class Estimator:
             k = self.theta_models.index("rolling_shutter")
             coeff[:, k] = np.concatenate([kf.row_c[js] for _, js, kf in L])
         s_lin = np.concatenate([np.full(js.shape[0], kf.s_lin) for _, js, kf in L])
+        row = np.concatenate([kf.row_c[js] for _, js, kf in L])
+        tcam = np.concatenate([np.full(js.shape[0], kf.t_cam) for _, js, kf in L])
+        tids = np.concatenate([kf.track_ids[js] for _, js, kf in L])
         uniq, lm = np.unique(cids, return_inverse=True)
         if self.cfg["vision"].get("velocity", "measured") == "predicted" and ws.size:
             v = self._predicted_velocity(ws, self.ch_P[uniq][lm])
         return dict(w=ws, cid=cids, lm=lm, uniq=uniq, z=z, v=v, coeff=coeff, s_lin=s_lin,
+                    row=row, t_cam=tcam, track_id=tids,
                     kf_obs=[(w, js) for w, js, _ in L])
 
     def _predicted_velocity(self, ws, P_w):
@@ -828,6 +833,7 @@ class Estimator:
                 Hv, gv, _ = self._schur_vision(vis)
                 H[np.ix_(vidx, vidx)] += Hv
                 g[vidx] += gv
+                self._record_residuals(ob, P, consumed)
                 for c in ob["uniq"][consumed]:
                     self.track_point[int(self.ch_track[c])] = self.ch_P[c].copy()
                     self.ch_state[c] = 0
@@ -871,6 +877,20 @@ class Estimator:
             self.values.erase(key)
         self.window.pop(0)
         self.times.marginalise += time.perf_counter() - t0
+
+    def _record_residuals(self, ob, P, lm_mask):
+        """Final residuals of observations leaving the window, for `vio diagnose`."""
+        sel = lm_mask[ob["lm"]]
+        if not sel.any():
+            return
+        Rs, ps = self._pose_arrays(self.values)
+        Tbc = self.T_bc()
+        w = ob["w"][sel]
+        lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"][sel]],
+                           ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel], self.theta(),
+                           want_jacobians=False)
+        self.residual_log.append(np.column_stack([ob["t_cam"][sel], ob["track_id"][sel], ob["row"][sel],
+                                                  ob["z"][sel], ob["v"][sel], lin.r, lin.depth]))
 
     def flush(self):
         for kf in self.window:

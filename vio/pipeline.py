@@ -8,6 +8,7 @@ It owns files and the frame loop; the estimation itself is vio.estimator.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -31,28 +32,30 @@ MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_s
 THETA_MODELS = ("exposure", "clock_drift", "rolling_shutter")
 
 
-def load_source(source, repair: bool = True) -> Sequence:
+def load_source(source, repair: bool = True, recording: dict | None = None,
+                progress: bool = False) -> Sequence:
     p = Path(source)
     if not p.exists():
         raise VioError(f"{p} does not exist")
-    try:
-        from vio_datasets.rosbag import is_recording, load_recording
-        if is_recording(p):
-            return load_recording(p)
-    except ImportError:
-        pass
+    from vio_datasets.rosbag import is_recording, load_recording
+    if is_recording(p):
+        kw = {k: v for k, v in (recording or {}).items() if v is not None}
+        return load_recording(p, progress=progress, **kw)
     from vio_datasets.io import load_sequence
     return load_sequence(p, repair=repair)
 
 
-def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dict, progress: bool):
-    """Per frame: (track_ids, xy normalised, vel [1/s], row - H/2)."""
+def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dict, progress: bool,
+                        tracks_out=None, debug_dir=None, debug_every=0):
+    """Per frame: (track_ids, xy normalised, vel [1/s], row - H/2, raw uv)."""
     tracks = seq.tracks
     if frontend == "klt" or tracks is None:
         if not any(p is not None for p in seq.frames.paths):
             raise VioError("the sequence has neither cam0/tracks.csv nor images in cam0/data/")
         from .frontend import track_sequence
-        tracks = track_sequence(seq, cfg["frontend"], progress=progress)
+        tracks = track_sequence(seq, cfg["frontend"], progress=progress, debug_dir=debug_dir,
+                                debug_every=debug_every,
+                                tracks_csv=(Path(tracks_out) / "tracks.csv") if tracks_out is not None else None)
     ft = seq.frames.t_ns
     order = np.argsort(tracks.t_ns, kind="stable")
     tt = tracks.t_ns[order]
@@ -130,8 +133,12 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     if td_mode not in ("fixed", "online"):
         raise VioError(f"td mode must be fixed or online, not {td_mode!r}")
     td_init_ms = overrides.pop("td_init_ms", None)
-    td_init_ms = cfg["td"]["init_ms"] if td_init_ms is None else float(td_init_ms)
+    td_init_from = "config" if td_init_ms is None else "argument"
+    td_init_ms = cfg["td"]["init_ms"] if td_init_ms is None else td_init_ms
     frontend = overrides.pop("frontend", None) or "tracks"
+    recording = overrides.pop("recording", None)
+    write_tracks = bool(overrides.pop("write_tracks", False))
+    debug_frames = int(overrides.pop("debug_frames", 0) or 0)
     for k, v in overrides.items():
         if k in cfg and isinstance(cfg[k], dict) and isinstance(v, dict):
             cfg[k].update(v)
@@ -143,7 +150,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     out.mkdir(parents=True, exist_ok=True)
 
     t_io0 = time.perf_counter()
-    seq = load_source(source)
+    seq = load_source(source, recording=recording, progress=progress)
     if seq.gt is None and seq.imu is None:
         raise VioError(f"{source}: no IMU data")
     pre_report = {}
@@ -152,8 +159,20 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     if "frame_drops" in models:
         pre_report["frame_drops"] = preprocess.restamp_frames(seq, cfg["models"]["frame_drops_gap_ratio"])
     preprocess.check_imu_monotonic(seq)
+    calib_report = None
+    if td_init_ms == "calib":
+        from vio_calib.td_calib import initial_td_from_calib
+        td_s, cres = initial_td_from_calib(seq)
+        calib_report = {"td_s": td_s, "refused": bool(cres.refused), "reason": cres.reason}
+        if td_s is None:
+            print(f"vio run: calib-td refused ({cres.reason}); starting from td = 0", file=sys.stderr)
+            td_s = 0.0
+        td_init_ms = td_s * 1e3
+        td_init_from = "calib"
+    td_init_ms = float(td_init_ms)
     cam = CameraModel(seq.cam)
-    obs = _frame_observations(seq, cam, frontend, cfg, progress)
+    obs = _frame_observations(seq, cam, frontend, cfg, progress, out if write_tracks else None,
+                              out / "debug" if debug_frames else None, debug_frames)
     t_io = time.perf_counter() - t_io0
 
     t_ref_ns = int(seq.imu.t_ns[0])
@@ -222,6 +241,8 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
         "td_mode": td_mode,
         "models": models,
         "td_init_s": td_init_ms * 1e-3,
+        "td_init_from": td_init_from,
+        "calib_td": calib_report,
         "td_final_s": last.td,
         "td_sigma_s": last.sigma,
         "td_final_words": td_words(last.td, last.sigma),
@@ -302,6 +323,11 @@ def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models,
         for tr, r in rows:
             ts = (tr + r.t_state * 1e9) * 1e-9
             fh.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
+    if est.residual_log:
+        R = np.concatenate(est.residual_log)
+        np.savez_compressed(out / "residuals.npz", t_cam_s=(t_ref_ns * 1e-9 + R[:, 0]), track_id=R[:, 1].astype(np.int64),
+                            row_minus_half_px=R[:, 2], xy=R[:, 3:5], vel_xy=R[:, 5:7], residual_xy=R[:, 7:9],
+                            depth_m=R[:, 9], focal_px=est.focal, pixel_sigma_px=cfg["vision"]["pixel_sigma_px"])
     if len(est.theta_models) > 1:
         with open(out / "theta.csv", "w") as fh:
             fh.write("#t [s]," + ",".join(f"{m},{m}_sigma" for m in est.theta_models) + ",status\n")

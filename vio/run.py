@@ -1,0 +1,81 @@
+"""Run visual-inertial odometry on a sequence folder (EuRoC layout + tracks.csv), a ROS1 bag,
+a ROS2 bag folder or an MCAP file, with td fixed or estimated online, and write the run
+directory: trajectory.tum, td.csv, summary.json, residuals.npz (+ vio.mcap for Foxglove).
+
+Examples:
+  vio run SEQ --out RUN                         # td estimated online from td_init = 0
+  vio run SEQ --out RUN --td fixed --td-init-ms -12
+  vio run SEQ --out RUN --td-init calib         # initialise from `vio calib-td`
+  vio run SEQ --out RUN --model exposure        # add the exposure-coupled stamp model
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+from vio_datasets.errors import VioError
+from vio_datasets.timefmt import td_words
+
+MODELS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
+          "frame_drops", "extrinsics")
+
+
+def add_arguments(p):
+    p.add_argument("source", help="sequence folder, ROS1 .bag, ROS2 bag folder or .mcap")
+    p.add_argument("--out", required=True, help="run directory to write")
+    p.add_argument("--config", help="YAML overlaid on configs/default.yaml")
+    p.add_argument("--td", choices=("fixed", "online"), help="td fixed at --td-init-ms, or estimated online (default: config, online)")
+    p.add_argument("--td-init-ms", help="initial td [ms] (t_imu = t_cam + td; camera 12 ms late = -12), or 'calib' to take it from `vio calib-td`")
+    p.add_argument("--td-init", choices=("calib",), help="same as --td-init-ms calib")
+    p.add_argument("--model", action="append", default=[], choices=MODELS, metavar="NAME",
+                   help="add an effect model (repeatable): " + ", ".join(MODELS))
+    p.add_argument("--frontend", choices=("tracks", "klt"), help="use cam0/tracks.csv (default when present) or track the images with KLT")
+    p.add_argument("--write-tracks", action="store_true", help="with --frontend klt: write the tracks it produced to RUN/tracks.csv")
+    p.add_argument("--debug-frames", type=int, default=0, metavar="N", help="with --frontend klt: write every Nth frame with tracks and velocities as PNG in RUN/debug/")
+    p.add_argument("--window", type=int, help="sliding-window length [keyframes]")
+    p.add_argument("--no-mcap", action="store_true", help="do not write RUN/vio.mcap")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    try:
+        from vio_datasets.rosbag import add_recording_arguments
+        add_recording_arguments(p)
+    except ImportError:
+        pass
+
+
+def main(args) -> int:
+    from vio_configs import load_config
+    from .pipeline import run_sequence
+
+    cfg = load_config(args.config)
+    if args.no_mcap:
+        cfg["output"]["mcap"] = False
+    if args.window:
+        cfg["window"]["size"] = int(args.window)
+    td_init = args.td_init_ms
+    if args.td_init == "calib":
+        td_init = "calib"
+    if td_init is not None and td_init != "calib":
+        try:
+            td_init = float(td_init)
+        except ValueError:
+            raise VioError(f"--td-init-ms must be a number of milliseconds or 'calib', not {td_init!r}") from None
+    recording = {k: getattr(args, k, None) for k in ("calib", "imu_calib", "imu_topic", "image_topic")}
+    summary = run_sequence(args.source, args.out, config=cfg, progress=not args.no_progress,
+                           td_mode=args.td, td_init_ms=td_init, models=args.model or None,
+                           frontend=args.frontend, recording=recording,
+                           write_tracks=args.write_tracks, debug_frames=args.debug_frames)
+    print(f"run written to {args.out}")
+    print(f"  td mode {summary['td_mode']}, models {summary['models'] or 'none'}")
+    print(f"  final {td_words(summary['td_final_s'], summary['td_sigma_s'])}")
+    for name, th in summary.get("theta", {}).items():
+        if name != "td":
+            print(f"  {name}: {th['value']:.6g} ± {th['sigma']:.2g}")
+    st = summary["status_counts"]
+    print(f"  frames {summary['frames']} (estimating {st['estimating']}, held {st['held']}, fixed {st['fixed']}), "
+          f"{summary['duration_s']:.1f} s of data in {summary['wall_time_s']:.1f} s "
+          f"(realtime factor {summary['realtime_factor']:.2f})")
+    bad = {k: v for k, v in summary["counters"].items() if ":" in k and v
+           and not (k.endswith("missing_images") and summary.get("frontend") == "tracks")}
+    if bad:
+        print("  inputs repaired or rejected: " + json.dumps(bad))
+    return 0
