@@ -52,7 +52,8 @@ static:                   # zero-velocity detection (a parked robot must not dri
 
 init:
   still_s: 0.8            # [s] IMU span looked at for static initialisation
-  motion_frames: 12       # [frames] frames used by the visual-inertial initialisation from motion
+  motion_frames: 20       # [frames] frames used by the visual-inertial initialisation from motion
+  motion_retry_every: 5   # [frames] how often a failed initialisation from motion is retried
   bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias
   bias_accel_sigma: 0.2   # [m/s^2] prior sigma of the initial accel bias
   velocity_sigma: 0.05    # [m/s] prior sigma of the initial velocity (motion init: x10)

@@ -289,6 +289,9 @@ def _initialise(seq, est, kf, cfg, imu_t, t_ref_ns, f, obs, cam_t, td_init_ms):
         return "static"
     from .init import motion_init
     nfr = int(ic["motion_frames"])
+    if getattr(est, "_motion_tries", 0) and f % int(ic["motion_retry_every"]):
+        return None
+    est._motion_tries = getattr(est, "_motion_tries", 0) + 1
     if f + nfr > len(obs):
         return None
     ft = seq.frames.t_ns[f:f + nfr] + int(round(td_init_ms * 1e6))

@@ -1,0 +1,103 @@
+"""The back end on short simulated sequences with known truth: an injected td is recovered
+with the right sign (t_imu = t_cam + td), fixed mode leaves td alone, a park is `held`
+without td or position drifting, and a straight corridor (td unobservable) never yields a
+confident td. Sequences are short to keep CI fast; the long figures are in bench/."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vio.pipeline import run_sequence
+from vio_datasets.io import load_sequence
+from vio_datasets.sim import simulate
+
+
+def _td_csv(run):
+    rows = [l.strip().split(",") for l in open(run / "td.csv") if not l.startswith("#")]
+    t = np.array([float(r[0]) for r in rows])
+    td = np.array([float(r[1]) for r in rows])
+    sig = np.array([float(r[2]) for r in rows])
+    st = np.array([r[4] for r in rows])
+    return t, td, sig, st
+
+
+@pytest.fixture(scope="module")
+def slalom_late(tmp_path_factory):
+    """Camera stamps 30 ms late: td = -30 ms, found from td_init = 0 (needs re-cutting)."""
+    d = tmp_path_factory.mktemp("slalom") / "seq"
+    simulate(route="slalom", speed=3.4, duration=12.0, seed=3,
+             effects=["time_offset:td_ms=-30"]).write(d)
+    return d
+
+
+def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
+    s = run_sequence(slalom_late, tmp_path / "run", td_mode="online", td_init_ms=0.0, progress=False)
+    assert s["td_final_s"] < 0, "camera stamps are late: td must be negative"
+    assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
+    assert s["td_sigma_s"] < 1e-3
+    assert s["status_counts"]["estimating"] > 0.6 * s["frames"]
+    assert "12" not in s["td_final_words"] and "late" in s["td_final_words"]
+    t, td, sig, st = _td_csv(tmp_path / "run")
+    assert set(st) <= {"estimating", "held"}
+    assert len(t) == s["frames"]
+    traj = np.loadtxt(tmp_path / "run" / "trajectory.tum")
+    assert traj.shape == (s["frames"], 8)
+
+
+def test_fixed_mode_leaves_td_at_its_value(slalom_late, tmp_path):
+    s = run_sequence(slalom_late, tmp_path / "run", td_mode="fixed", td_init_ms=-7.5, progress=False)
+    t, td, sig, st = _td_csv(tmp_path / "run")
+    assert np.all(td == pytest.approx(-7.5e-3, abs=1e-12))
+    assert set(st) == {"fixed"}
+    assert s["td_final_s"] == pytest.approx(-7.5e-3, abs=1e-12)
+
+
+def test_park_is_held_and_does_not_drift(tmp_path):
+    seq = tmp_path / "dpd"
+    sim = simulate(route="drive_park_drive", speed=2.5, duration=18.0, seed=2,
+                   effects=["time_offset:td_ms=-10"])
+    sim.write(seq)
+    run_sequence(seq, tmp_path / "run", progress=False)
+    t, td, sig, st = _td_csv(tmp_path / "run")
+    (a, b), = [iv for iv in sim.truth["still_intervals_ns"] if iv[1] - iv[0] > 4e9 and iv[0] > sim.truth["t0_ns"] + 2e9]
+    # frames well inside the park (td.csv stamps are in the IMU clock)
+    m = (t > a * 1e-9 + 0.5) & (t < b * 1e-9 - 0.5)
+    assert m.sum() > 40
+    assert np.mean(st[m] == "held") > 0.95
+    assert np.ptp(td[m]) < 1e-4
+    # the held sigma grows (random walk), it is not frozen
+    assert sig[m][-1] > sig[m][0]
+    traj = np.loadtxt(tmp_path / "run" / "trajectory.tum")
+    mt = (traj[:, 0] > a * 1e-9 + 0.5) & (traj[:, 0] < b * 1e-9 - 0.5)
+    drift = np.linalg.norm(traj[mt, 1:4] - traj[mt][0, 1:4], axis=1).max()
+    assert drift < 0.05
+
+
+def test_corridor_never_confident_and_wrong(tmp_path):
+    seq = tmp_path / "corr"
+    simulate(route="corridor", speed=3.0, duration=10.0, seed=4, effects=["time_offset:td_ms=-12"]).write(seq)
+    s = run_sequence(seq, tmp_path / "run", progress=False)
+    t, td, sig, st = _td_csv(tmp_path / "run")
+    assert np.mean(st == "held") > 0.8
+    err = np.abs(td - (-0.012))
+    # either td stays at its initial value, or it is right within 1 ms and 3 sigma
+    stays = np.abs(td - 0.0) < 0.5e-3
+    right = (err < 1e-3) & (err < 3 * sig)
+    assert np.all(stays | right)
+
+
+def test_malformed_input_is_a_clear_error_not_a_traceback(slalom_late, tmp_path):
+    import shutil
+    bad = tmp_path / "bad"
+    shutil.copytree(slalom_late, bad)
+    p = bad / "mav0" / "imu0" / "data.csv"
+    lines = p.read_text().splitlines()
+    lines[5] = lines[5].replace(",", ",x", 1)
+    p.write_text("\n".join(lines) + "\n")
+    r = subprocess.run([sys.executable, "-m", "vio.cli", "run", str(bad), "--out", str(tmp_path / "r"), "--no-progress"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr
+    assert "data.csv" in r.stderr and ":6" in r.stderr
