@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+import scipy.linalg
 from gtsam.symbol_shorthand import B, C, T, V, X
 
 from vio_factors.imu import ImuBuffer, make_params
@@ -105,6 +106,31 @@ class StageTimes:
 
     def as_dict(self):
         return {k: round(v, 4) for k, v in self.__dict__.items()}
+
+
+def _segment_sum(A: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Sums of A[bounds[i]:bounds[i+1]] along axis 0 (empty segments give zeros)."""
+    cs = np.concatenate([np.zeros((1,) + A.shape[1:]), np.cumsum(A, axis=0)])
+    return cs[bounds[1:]] - cs[bounds[:-1]]
+
+
+def _inv3(A: np.ndarray) -> np.ndarray:
+    """Batched inverse of symmetric 3x3 matrices by the adjugate (much faster than
+    np.linalg.inv on many tiny matrices)."""
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    co00 = d * f - e * e
+    co01 = c * e - b * f
+    co02 = b * e - c * d
+    det = a * co00 + b * co01 + c * co02
+    inv = np.empty_like(A)
+    inv[:, 0, 0] = co00
+    inv[:, 0, 1] = inv[:, 1, 0] = co01
+    inv[:, 0, 2] = inv[:, 2, 0] = co02
+    inv[:, 1, 1] = a * f - c * c
+    inv[:, 1, 2] = inv[:, 2, 1] = b * c - a * e
+    inv[:, 2, 2] = a * d - b * b
+    return inv / det[:, None, None]
 
 
 class Estimator:
@@ -485,42 +511,38 @@ class Estimator:
         nL = P.shape[0]
         ng = self.n_glob
         D = 6 * nW + ng
-        # per-observation blocks of the full x = [poses(6 per slot), globals]
-        Hll = np.zeros((nL, 3, 3))
-        np.add.at(Hll, lm, np.einsum("nai,naj->nij", Jl, Jl))
-        gl = np.zeros((nL, 3))
-        np.add.at(gl, lm, -np.einsum("nai,na->ni", Jl, r_w))
+        # one batched outer product per observation of M = [J_pose | J_glob | J_point | r]
+        M = np.concatenate([Jp, Jg, Jl, r_w[:, :, None]], axis=2)   # (N,2,K)
+        O = np.matmul(M.transpose(0, 2, 1), M)                        # (N,K,K)
+        ip, ig, il, ir = slice(0, 6), slice(6, 6 + ng), slice(6 + ng, 9 + ng), 9 + ng
+        # per-landmark sums (segment sums in landmark order) and per-keyframe sums
+        order = np.argsort(lm, kind="stable")
+        lb = np.searchsorted(lm[order], np.arange(nL + 1))
+        Ol = _segment_sum(O[order], lb)
+        Hll = Ol[:, il, il]
+        gl = -Ol[:, il, ir]
         Bm = np.zeros((nL, D, 3))
-        bp = np.einsum("nai,naj->nij", Jp, Jl)                  # (N,6,3)
         rows = (6 * w)[:, None] + np.arange(6)[None]
-        Bm[lm[:, None], rows] = bp                               # one obs per (lm, slot)
-        bg = np.einsum("nai,naj->nij", Jg, Jl)
-        Bg = np.zeros((nL, ng, 3))
-        np.add.at(Bg, lm, bg)
-        Bm[:, 6 * nW:] = Bg
-        # direct (landmark-free) blocks
+        Bm[lm[:, None], rows] = O[:, ip, il]                      # one obs per (lm, slot)
+        Bm[:, 6 * nW:] = Ol[:, ig, il]
+        wb = np.searchsorted(w, np.arange(nW + 1))                 # obs are in keyframe order
+        Ow = _segment_sum(O, wb)
         Hxx = np.zeros((D, D))
         gx = np.zeros(D)
-        Jx_full_pose = np.einsum("nai,naj->nij", Jp, Jp)
-        Hpp = np.zeros((nW, 6, 6))
-        np.add.at(Hpp, w, Jx_full_pose)
-        for s in range(nW):
-            Hxx[6 * s:6 * s + 6, 6 * s:6 * s + 6] = Hpp[s]
-        Hpg = np.zeros((nW, 6, ng))
-        np.add.at(Hpg, w, np.einsum("nai,naj->nij", Jp, Jg))
-        for s in range(nW):
-            Hxx[6 * s:6 * s + 6, 6 * nW:] = Hpg[s]
-            Hxx[6 * nW:, 6 * s:6 * s + 6] = Hpg[s].T
-        Hxx[6 * nW:, 6 * nW:] = np.einsum("nai,naj->ij", Jg, Jg)
-        gp = np.zeros((nW, 6))
-        np.add.at(gp, w, -np.einsum("nai,na->ni", Jp, r_w))
-        gx[:6 * nW] = gp.reshape(-1)
-        gx[6 * nW:] = -np.einsum("nai,na->i", Jg, r_w)
+        for s_ in range(nW):
+            sl = slice(6 * s_, 6 * s_ + 6)
+            Hxx[sl, sl] = Ow[s_, ip, ip]
+            Hxx[sl, 6 * nW:] = Ow[s_, ip, ig]
+            Hxx[6 * nW:, sl] = Ow[s_, ig, ip]
+            gx[sl] = -Ow[s_, ip, ir]
+        Og = Ow.sum(0)
+        Hxx[6 * nW:, 6 * nW:] = Og[ig, ig]
+        gx[6 * nW:] = -Og[ig, ir]
         return cost, dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
 
     def _schur_vision(self, vis, lam_l=0.0):
         Hll = vis["Hll"] + lam_l * np.eye(3)[None] + 1e-9 * np.eye(3)[None]
-        Hinv = np.linalg.inv(Hll)
+        Hinv = _inv3(Hll)
         Bm = vis["Bm"]
         C_ = np.einsum("ldk,lkm->ldm", Bm, Hinv)                 # (L,D,3)
         D = Bm.shape[1]
@@ -639,6 +661,7 @@ class Estimator:
                     free[th0:th0 + self.n_theta] = False
             last = (H, g)
             accepted = False
+            converged = False
             for _ in range(6):
                 dx, dP = self._solve(H, g, vis, free, lam, vidx, N)
                 if dx is None:
@@ -651,9 +674,10 @@ class Estimator:
                     values, P = new_values, new_P
                     lam = max(lam / 10, 1e-8)
                     accepted = True
+                    converged = (cost0 - cost1) < 1e-4 * max(cost0, 1.0)
                     break
                 lam *= 10
-            if not accepted or np.abs(dx).max() < 1e-7:
+            if not accepted or converged or np.abs(dx).max() < 1e-7:
                 break
         self.values = values
         self.lam = min(max(lam, 1e-8), 1e-2)
@@ -722,16 +746,15 @@ class Estimator:
         Hd = H + lam * np.diag(np.maximum(np.diag(H), 1e-6))
         fi = np.nonzero(free)[0]
         try:
-            c = np.linalg.cholesky(Hd[np.ix_(fi, fi)])
+            cf = scipy.linalg.cho_factor(Hd[np.ix_(fi, fi)], check_finite=False)
         except np.linalg.LinAlgError:
             return None, None
         dx = np.zeros(N)
-        y = np.linalg.solve(c, g[fi])
-        dx[fi] = np.linalg.solve(c.T, y)
+        dx[fi] = scipy.linalg.cho_solve(cf, g[fi], check_finite=False)
         # landmark back-substitution with the same damping
         Hll = vis["Hll"] + lam * np.einsum("lii->li", vis["Hll"])[:, :, None] * np.eye(3)[None] + 1e-9 * np.eye(3)[None]
         rhs = vis["gl"] - np.einsum("ldm,d->lm", vis["Bm"], dx[vidx])
-        dP = np.linalg.solve(Hll, rhs[:, :, None])[:, :, 0]
+        dP = np.einsum("lij,lj->li", _inv3(Hll), rhs)
         return dx, dP
 
     def _to_vv(self, dx, off):
