@@ -94,6 +94,8 @@ class Sequence:
     name: str = ""
     # rejected or repaired inputs by kind, e.g. {"imu0/data.csv:duplicate_stamps_dropped": 3}
     counters: dict = field(default_factory=dict)
+    # a td prior carried by the calibration (Kalibr timeshift_cam_imu, same sign as ours), s
+    td_prior_s: float | None = None
 
     def count(self, kind: str, n: int = 1) -> None:
         self.counters[kind] = self.counters.get(kind, 0) + int(n)

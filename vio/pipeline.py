@@ -37,7 +37,10 @@ def load_source(source, repair: bool = True, recording: dict | None = None,
     p = Path(source)
     if not p.exists():
         raise VioError(f"{p} does not exist")
+    from vio_datasets.kalibr import is_tumvi, load_tumvi
     from vio_datasets.rosbag import is_recording, load_recording
+    if is_tumvi(p):
+        return load_tumvi(p)
     if is_recording(p):
         kw = {k: v for k, v in (recording or {}).items() if v is not None}
         return load_recording(p, progress=progress, **kw)
@@ -169,6 +172,9 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             td_s = 0.0
         td_init_ms = td_s * 1e3
         td_init_from = "calib"
+    if td_init_from == "config" and getattr(seq, "td_prior_s", None) is not None:
+        td_init_ms = float(seq.td_prior_s) * 1e3      # Kalibr timeshift_cam_imu
+        td_init_from = "calibration (timeshift_cam_imu)"
     td_init_ms = float(td_init_ms)
     cam = CameraModel(seq.cam)
     obs = _frame_observations(seq, cam, frontend, cfg, progress, out if write_tracks else None,
