@@ -293,3 +293,86 @@ def test_noise_sigma_estimate():
     for s in (1.0, 3.0, 8.0):
         img = np.clip(np.rint(120 + s * rng.standard_normal((240, 320))), 0, 255).astype(np.uint8)
         assert abs(noise_sigma(img) - s) < 0.1 * s + 0.15
+
+
+# ----------------------------------------------------------------------------- simulator
+def _simulate(**kw):
+    core = pytest.importorskip("vio_datasets.sim.core")
+    pytest.importorskip("vio_datasets.sim.images")
+    return core.simulate(seed=1, images=True, duration=4.0, still_start_s=0.3, **kw)
+
+
+def _run_on_sim(sim, config=None):
+    from vio.frontend_eval import score_against_simulation
+    fe = KltFrontend(CameraModel(sim.seq.cam), config or {})
+    frames = [fe.process(int(sim.seq.frames.t_ns[k]), sim.images[k]) for k in range(len(sim.seq.frames))]
+    return frames, score_against_simulation(frames, sim)
+
+
+@pytest.fixture(scope="module")
+def sim_slalom():
+    """Ground robot weaving at 2 m/s under auto-exposure (1 -> 20 -> 1 ms within 3.6 s)."""
+    return _simulate(route="slalom", speed=2.0, exposure="auto")
+
+
+@pytest.fixture(scope="module")
+def sim_figure8():
+    return _simulate(route="figure8", speed=1.5, exposure="auto")
+
+
+@pytest.fixture(scope="module")
+def sim_scores(sim_slalom, sim_figure8):
+    return {"slalom": _run_on_sim(sim_slalom)[1], "figure8": _run_on_sim(sim_figure8)[1]}
+
+
+@pytest.mark.parametrize("route", ["slalom", "figure8"])
+def test_sim_tracks_match_true_projections(sim_scores, route):
+    s = sim_scores[route]
+    assert s["obs_associated"] > 0.8, s          # tracked observations tied to a landmark
+    assert s["px_err_median"] < 0.5, s
+    assert s["px_err_p90"] < 2.5, s
+
+
+@pytest.mark.parametrize("route", ["slalom", "figure8"])
+def test_sim_velocity_matches_true_image_velocity(sim_scores, route):
+    s = sim_scores[route]
+    assert s["n_vel"] > 1000
+    assert s["vel_rel_err_median"] < 0.10, s
+
+
+@pytest.mark.parametrize("route", ["slalom", "figure8"])
+def test_sim_ids_are_stable(sim_scores, route):
+    s = sim_scores[route]
+    assert s["id_switch_rate"] < 0.03, s         # an id stays on its landmark
+    assert s["duplicate_rate"] < 0.01, s         # a landmark is not tracked twice
+    assert s["features_per_frame"] > 90, s
+
+
+@pytest.mark.parametrize("route", ["slalom", "figure8"])
+def test_sim_front_end_adds_no_time_offset(sim_scores, route):
+    """Tracking lag would look like a td of its own: the pixel errors projected on the true
+    image motion must not amount to a time shift (|bias| well below a millisecond)."""
+    assert abs(sim_scores[route]["time_bias_ms"]) < 0.6, sim_scores[route]
+
+
+def test_sim_auto_exposure_needs_the_gain_normalisation(sim_slalom, sim_scores):
+    """Under the simulator's auto-exposure swing the default front end stays accurate; the same
+    tracker without gain normalisation is measurably worse (so the normalisation is doing it)."""
+    raw = _run_on_sim(sim_slalom, {"normalize": False})[1]
+    s = sim_scores["slalom"]
+    assert s["px_err_median"] < 0.7 * raw["px_err_median"], (s, raw)
+    assert s["id_switch_rate"] < raw["id_switch_rate"], (s, raw)
+
+
+@pytest.mark.slow
+def test_full_run_with_klt_recovers_injected_td_sign(tmp_path):
+    """simulate (td = -12 ms: camera stamps 12 ms late) -> write images -> vio run with the KLT
+    front end -> td has the right sign and size."""
+    pipeline = pytest.importorskip("vio.pipeline")
+    core = pytest.importorskip("vio_datasets.sim.core")
+    sim = core.simulate(route="figure8", speed=2.0, duration=8.0, seed=0, images=True,
+                        exposure="auto", effects=["time_offset:td_ms=-12"])
+    root = sim.write(tmp_path / "seq")
+    summary = pipeline.run_sequence(root, tmp_path / "run", frontend="klt", progress=False)
+    td = summary["td_final_s"]
+    assert -0.018 < td < -0.006, summary.get("td_final_words", td)

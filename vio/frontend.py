@@ -43,6 +43,7 @@ DEFAULTS: dict = {
     "clahe_clip": 3.0,         # [-] CLAHE clip limit
     "clahe_tiles": 8,          # [count] CLAHE tiles per image side
     "normalize": True,         # [bool] global gain normalisation (undoes exposure/gain changes) before CLAHE
+    "highpass_px": 0,          # [px] subtract the local mean over this box (0 = off)
     "quality_level": 0.01,     # [-] Shi-Tomasi quality, relative to the best corner of the frame
     "noise_snr": 2.0,          # [-] corners must also be this many times stronger than the
                                #     strongest corner pure sensor noise makes (99.9th percentile)
@@ -226,6 +227,11 @@ class KltFrontend:
             img = cv2.convertScaleAbs(img, alpha=alpha, beta=0.0)
         if self._clahe is not None:
             img = self._clahe.apply(img)
+        hp = int(self.cfg["highpass_px"])
+        if hp > 0:
+            # subtract the local mean: slow shading (vignetting, lighting gradients) carries no
+            # position information but pulls a KLT window towards zero motion
+            img = cv2.addWeighted(img, 1.0, cv2.blur(img, (hp | 1, hp | 1)), -1.0, 128.0)
         return img
 
     def _in_border(self, uv: np.ndarray) -> np.ndarray:
@@ -253,10 +259,10 @@ class KltFrontend:
             init = p0 + self._prev_disp
         p1, ok = self._klt(self._prev_img, img, p0, init)
         if init is not None:
-            # a wrong prediction (sudden stop or turn) must not lose the track: retry from zero
-            # flow. (Leaving the image is no reason to retry; each KLT call costs ~1 ms.)
+            # a wrong prediction (sudden stop or turn) must not lose the tracks: when many fail,
+            # retry those from zero flow. (Each KLT call costs ~1 ms, so not for a few.)
             bad = ~ok
-            if bad.any():
+            if bad.sum() > max(3, 0.1 * n):
                 p1b, okb = self._klt(self._prev_img, img, p0[bad], None)
                 p1[bad], ok[bad] = p1b, okb
         self.counters["lost_klt"] += int((~ok).sum())
@@ -313,8 +319,8 @@ class KltFrontend:
             mask_s = cv2.resize(mask, (src.shape[1], src.shape[0]), interpolation=cv2.INTER_NEAREST)
         else:
             mask_s = mask
-        q = self._quality(src)
-        if q >= 1.0:                 # nothing in this image stands out of the noise
+        q = self._quality(src, mask_s)
+        if q >= 1.0:                 # nothing left in the free area stands out
             return np.zeros((0, 2))
         pts = cv2.goodFeaturesToTrack(src, maxCorners=int(n_want), qualityLevel=q,
                                       minDistance=dmin / s, mask=mask_s, blockSize=_BLOCK)
@@ -334,22 +340,24 @@ class KltFrontend:
                    np.clip(np.round(uv[:, 0]).astype(int), 0, self.width - 1)] > 0
         return uv[ok]
 
-    def _quality(self, src: np.ndarray) -> float:
-        """goodFeaturesToTrack's relative quality level, raised so that no corner weaker than
-        noise_snr x the noise floor is accepted. (OpenCV only offers a threshold relative to
-        the strongest corner; on a texture-poor image that lets sensor noise in.)"""
-        q = float(self.cfg["quality_level"])
-        snr = float(self.cfg["noise_snr"])
-        if snr <= 0:
-            return q
-        if self._noise_floor is None:
-            self._noise_floor = _noise_corner_floor((self.height, self.width),
-                                                    int(self.cfg["detect_scale"]))
-        sigma = noise_sigma(src)
-        e_max = float(cv2.minMaxLoc(cv2.cornerMinEigenVal(src, _BLOCK))[1])
-        if e_max <= 0:
+    def _quality(self, src: np.ndarray, mask: np.ndarray | None = None) -> float:
+        """goodFeaturesToTrack's qualityLevel for this image and mask. OpenCV takes it relative
+        to the strongest corner INSIDE the mask, so once tracks mask the strong features it
+        would accept ever weaker ones; here the threshold is absolute: quality_level x the
+        strongest corner of the whole frame, and at least noise_snr x the noise floor."""
+        eig = cv2.cornerMinEigenVal(src, _BLOCK)
+        e_all = float(cv2.minMaxLoc(eig)[1])
+        e_in = float(cv2.minMaxLoc(eig, mask)[1]) if mask is not None else e_all
+        if e_in <= 0:
             return 1.0
-        return max(q, snr * self._noise_floor * sigma ** 2 / e_max)
+        thr = float(self.cfg["quality_level"]) * e_all
+        snr = float(self.cfg["noise_snr"])
+        if snr > 0:
+            if self._noise_floor is None:
+                self._noise_floor = _noise_corner_floor((self.height, self.width),
+                                                        int(self.cfg["detect_scale"]))
+            thr = max(thr, snr * self._noise_floor * noise_sigma(src) ** 2)
+        return thr / e_in
 
     # ------------------------------------------------------------------ main entry
     def process(self, t_ns: int, image: np.ndarray) -> FrameTracks:

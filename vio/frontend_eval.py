@@ -33,10 +33,14 @@ def true_projections(sim) -> tuple[list, list]:
 
 
 def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
-                             min_vel: float = 0.05) -> dict:
+                             min_vel: float = 0.05, min_vel_px: float = 40.0) -> dict:
     """frames[k] = FrameTracks of written frame k. Returns median/p90 pixel error [px], median
     relative velocity error (true |v| > min_vel [1/s]), fraction of ids associated, id-switch
-    rate (observations whose nearest true landmark is another one), track lengths."""
+    rate (observations whose nearest true landmark is another one), duplicate rate (two live
+    ids on one landmark; counted in the frame after the second id starts), track lengths, and the
+    apparent time bias [ms]: the least-squares time shift that best explains the pixel errors
+    along the true image motion (|v| > min_vel_px [px/s]); positive = the tracks show the
+    scene later than the frame's capture instant. A front end must not add a td of its own."""
     from vio_factors.camera import CameraModel
 
     cam = CameraModel(sim.extras["calib_true"])
@@ -50,7 +54,11 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
     lm_of: dict = {}           # track id -> landmark index, or -1 (not associated)
     length: dict = {}
     errs, ages, vrel, switches, n_old = [], [], [], 0, 0
+    tb_num = tb_den = 0.0
+    dup = 0
     for k, ft in enumerate(frames):
+        lms_here = [lm_of[t] for t in ft.track_id.tolist() if lm_of.get(t, -1) >= 0]
+        dup += len(lms_here) - len(set(lms_here))
         vis = np.flatnonzero(oks[k])
         tree = cKDTree(uvs[k][vis]) if vis.size else None
         if tree is not None and len(ft):
@@ -72,7 +80,14 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
                 errs.append(np.inf)                # tracked a landmark that is out of view
                 switches += 1
                 continue
-            errs.append(float(np.linalg.norm(ft.uv[i] - uvs[k][lm])))
+            err_vec = ft.uv[i] - uvs[k][lm]
+            errs.append(float(np.linalg.norm(err_vec)))
+            if 0 < k < len(frames) - 1 and oks[k - 1][lm] and oks[k + 1][lm]:
+                # true pixel velocity (central difference): the error along it is a time shift
+                v_px = (uvs[k + 1][lm] - uvs[k - 1][lm]) / ((frames[k + 1].t_ns - frames[k - 1].t_ns) * 1e-9)
+                if np.linalg.norm(v_px) > min_vel_px and errs[-1] < 1.5:   # not id switches
+                    tb_num += float(err_vec @ v_px)
+                    tb_den += float(v_px @ v_px)
             if int(nearest[i]) != lm:
                 switches += 1
             if k > 0 and oks[k - 1][lm] and ft.age[i] > 1:
@@ -93,7 +108,9 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
             "vel_rel_err_median": float(np.median(vrel)) if vrel else float("nan"),
             "n_vel": len(vrel), "associated": float(assoc.mean()),
             "id_switch_rate": switches / max(n_old, 1), "n_obs": n_old,
+            "duplicate_rate": dup / max(n_old, 1),
             "obs_associated": n_old / max(sum(len(f) - int((f.age == 1).sum()) for f in frames), 1),
             "px_err_median_by_age": by_age,
+            "time_bias_ms": 1e3 * tb_num / tb_den if tb_den > 0 else float("nan"),
             "track_len_median": float(np.median(lens)),
             "features_per_frame": float(np.mean([len(f) for f in frames])) if frames else 0.0}
