@@ -730,7 +730,13 @@ class Estimator:
         H = Hf + Hp
         H[np.ix_(vidx, vidx)] += Hv
         th0 = 15 * len(self.window)
-        # extrinsic and other theta are nuisance: keep them in (marginalised by the inverse)
+        # The other time parameters (exposure slope, drift rate, line time) are conditioned
+        # on, not marginalised: inside one window they are collinear with td (exposure and
+        # t - t_ref barely change in half a second), and the question the gate asks is how
+        # well this window pins the CURRENT time shift. Their own information accumulates
+        # in the prior as exposure and time vary. The extrinsic stays in (marginalised).
+        keep = np.setdiff1d(np.arange(H.shape[0]), np.arange(th0 + 1, th0 + self.n_theta))
+        H = H[np.ix_(keep, keep)]
         n = H.shape[0]
         reg = 1e-10 * max(1.0, float(np.trace(H)) / n)
         e = np.zeros(n)
