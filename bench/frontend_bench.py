@@ -32,7 +32,9 @@ def machine() -> str:
     except OSError:
         pass
     import cv2
-    return f"{cpu}, {os.cpu_count()} cores, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads)"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{cpu}, {os.cpu_count()} cores, OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads), "
+            f"load average {load:.1f} at start")
 
 
 def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
@@ -44,16 +46,18 @@ def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
     scene = PlaneScene(cam, seed=11)
     rng = np.random.default_rng(0)
     fe = KltFrontend(cam, config)
-    start, errs, verr, vtrue, per_frame = {}, [], [], [], []
+    start, errs, verr, vtrue, per_frame, n_feat, cpu = {}, [], [], [], [], [], []
     prev = None
     for k in range(n_frames):
         t = k / 20.0
         R, C = scene.pose(t, speed=speed)
         gain = 0.35 + 0.75 * (0.5 + 0.5 * np.sin(2 * np.pi * t / 6.0))   # x3 brightness swing, 6 s
         img = scene.render(R, C, gain=gain, rng=rng)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ft = fe.process(int(round(t * 1e9)), img)
         per_frame.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        n_feat.append(len(ft))
         for i, tid in enumerate(ft.track_id.tolist()):
             if tid not in start:
                 start[tid] = scene.plane_point(R, C, ft.uv[i:i + 1])[0]
@@ -71,11 +75,12 @@ def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
     big = vt > 0.05
     ms = 1e3 * np.array(per_frame[1:])
     return {"frames": n_frames, "ms_per_frame_mean": float(ms.mean()),
+            "cpu_ms_per_frame_mean": 1e3 * float(np.mean(cpu[1:])),
             "ms_per_frame_median": float(np.median(ms)), "ms_per_frame_p95": float(np.percentile(ms, 95)),
             "ms_by_stage": {k: round(v, 3) for k, v in fe.ms_per_frame().items()},
             "px_err_median": float(np.median(e)), "px_err_p90": float(np.percentile(e, 90)),
             "vel_rel_err_median": float(np.median(ve[big] / vt[big])),
-            "features_per_frame": float(np.mean([len(ft)])), "counters": dict(fe.counters)}
+            "features_per_frame": float(np.mean(n_feat)), "counters": dict(fe.counters)}
 
 
 def bench_sim(route: str, speed: float, duration: float, config: dict) -> dict:
@@ -89,17 +94,19 @@ def bench_sim(route: str, speed: float, duration: float, config: dict) -> dict:
                    exposure="auto", effects=["time_offset:td_ms=-12"], progress=True)
     t_sim = time.perf_counter() - t0
     fe = KltFrontend(CameraModel(sim.seq.cam), config)
-    frames, per_frame = [], []
+    frames, per_frame, cpu = [], [], []
     from tqdm import tqdm
     for k in tqdm(range(len(sim.seq.frames)), desc=f"front end {route}", unit="frame"):
         img = sim.images[k]
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         frames.append(fe.process(int(sim.seq.frames.t_ns[k]), img))
         per_frame.append(time.perf_counter() - t1)
+        cpu.append(time.process_time() - c1)
     score = score_against_simulation(frames, sim)
     ms = 1e3 * np.array(per_frame[1:])
     return {"route": route, "speed": speed, "duration_s": duration, "frames": len(frames),
             "simulate_s": round(t_sim, 1), "ms_per_frame_mean": float(ms.mean()),
+            "cpu_ms_per_frame_mean": 1e3 * float(np.mean(cpu[1:])),
             "ms_per_frame_median": float(np.median(ms)), "ms_per_frame_p95": float(np.percentile(ms, 95)),
             "ms_by_stage": {k: round(v, 3) for k, v in fe.ms_per_frame().items()},
             **score, "counters": dict(fe.counters)}
@@ -118,7 +125,8 @@ def main() -> int:
     print(f"machine: {result['machine']}")
     p = result["plane"]
     print(f"plane 752x480, {p['frames']} frames, x3 brightness swing: {p['ms_per_frame_mean']:.2f} ms/frame "
-          f"(median {p['ms_per_frame_median']:.2f}, p95 {p['ms_per_frame_p95']:.2f}); by stage {p['ms_by_stage']}")
+          f"(median {p['ms_per_frame_median']:.2f}, p95 {p['ms_per_frame_p95']:.2f}, CPU {p['cpu_ms_per_frame_mean']:.2f}); "
+          f"by stage {p['ms_by_stage']}")
     print(f"   pixel error median {p['px_err_median']:.3f} px (p90 {p['px_err_p90']:.3f}), "
           f"velocity error median {100 * p['vel_rel_err_median']:.1f} %")
     if not args.no_sim:
@@ -132,12 +140,13 @@ def main() -> int:
                 s = bench_sim(route, speed, args.duration, config)
                 result["sim"].append(s)
                 print(f"sim {route} {speed} m/s {s['frames']} frames: {s['ms_per_frame_mean']:.2f} ms/frame "
-                      f"(median {s['ms_per_frame_median']:.2f}, p95 {s['ms_per_frame_p95']:.2f}); "
+                      f"(median {s['ms_per_frame_median']:.2f}, p95 {s['ms_per_frame_p95']:.2f}, CPU {s['cpu_ms_per_frame_mean']:.2f}); "
                       f"by stage {s['ms_by_stage']}")
                 print(f"   pixel error median {s['px_err_median']:.3f} px, velocity error median "
-                      f"{100 * s['vel_rel_err_median']:.1f} %, associated {100 * s['associated']:.1f} %, "
+                      f"{100 * s['vel_rel_err_median']:.1f} %, observations associated {100 * s['obs_associated']:.1f} %, "
                       f"id switches {100 * s['id_switch_rate']:.2f} %, track length median "
-                      f"{s['track_len_median']:.0f} frames, features/frame {s['features_per_frame']:.0f}")
+                      f"{s['track_len_median']:.0f} frames, features/frame {s['features_per_frame']:.0f}, "
+                      f"apparent time bias {s['time_bias_ms']:+.3f} ms")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {args.out}")

@@ -109,7 +109,7 @@ def _noise_corner_floor(shape, scale: int) -> float:
     return float(np.percentile(e, 99.9)) / noise_sigma(n) ** 2
 
 
-def refine_subpixel(img: np.ndarray, uv: np.ndarray, radius: int = 4, iters: int = 3,
+def refine_subpixel(img: np.ndarray, uv: np.ndarray, radius: int = 4, iters: int = 2,
                     max_shift: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel feature positions by Foerstner's operator: for each point, the least-squares
     point where image gradients are ORTHOGONAL to the ray from it (a corner: cv2.cornerSubPix's
@@ -220,9 +220,10 @@ class KltFrontend:
             # computed from statistics that scale with g themselves (mean, 99.5th percentile),
             # undoes it exactly up to saturation and quantisation. An affine mean/std map would
             # also stretch texture-poor images until their features clip.
-            alpha = _NORM_MEAN / max(float(cv2.mean(img)[0]), 1.0)
-            hist = cv2.calcHist([img], [0], None, [256], [0, 256]).ravel()
-            p995 = float(np.searchsorted(np.cumsum(hist), 0.995 * img.size)) + 1.0
+            sub = img[::4, ::4]                       # statistics from 1/16 of the pixels
+            alpha = _NORM_MEAN / max(float(cv2.mean(sub)[0]), 1.0)
+            hist = np.bincount(sub.ravel(), minlength=256)
+            p995 = float(np.searchsorted(np.cumsum(hist), 0.995 * sub.size)) + 1.0
             alpha = min(alpha, _NORM_TOP / p995)
             img = cv2.convertScaleAbs(img, alpha=alpha, beta=0.0)
         if self._clahe is not None:
@@ -271,7 +272,9 @@ class KltFrontend:
         ok &= inb
         idx = np.flatnonzero(ok)
         if idx.size:
-            pb, okb = self._klt(img, self._prev_img, p1[idx], p0[idx])
+            # backward from zero flow, NOT initialised at the old points (VINS-Fusion does that):
+            # started at the answer, a wrong forward match can come back "consistent"
+            pb, okb = self._klt(img, self._prev_img, p1[idx], None)
             fb = okb & (np.linalg.norm(pb - p0[idx], axis=1) <= float(self.cfg["fb_max_err_px"]))
             self.counters["lost_fb"] += int((~fb).sum())
             ok[idx[~fb]] = False
@@ -432,7 +435,7 @@ class KltFrontend:
 
 # ---------------------------------------------------------------------- debug drawing
 def draw_tracks(image: np.ndarray, ft: FrameTracks, focal_px: float, arrow_s: float = 0.1,
-                history: dict | None = None) -> np.ndarray:
+                history: dict | None = None, label: str = "") -> np.ndarray:
     """BGR picture of a frame: features (green = tracked, red = new), their velocity vectors
     (the image motion over ``arrow_s`` seconds, drawn in yellow) and a one-line header."""
     img = np.asarray(image)
@@ -451,7 +454,7 @@ def draw_tracks(image: np.ndarray, ft: FrameTracks, focal_px: float, arrow_s: fl
             d = ft.vel_xy[i] * focal_px * arrow_s
             q = (int(round(u + d[0])), int(round(v + d[1])))
             cv2.arrowedLine(vis, p, q, (0, 230, 255), 1, cv2.LINE_AA, tipLength=0.25)
-    txt = (f"t={ft.t_ns * 1e-9:.3f}s  tracks={len(ft)}  new={int((ft.age == 1).sum())}  "
+    txt = (f"{label or f't={ft.t_ns * 1e-9:.3f}s'}  tracks={len(ft)}  new={int((ft.age == 1).sum())}  "
            f"arrows=motion over {arrow_s * 1e3:.0f} ms")
     cv2.putText(vis, txt, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(vis, txt, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
@@ -530,7 +533,9 @@ def track_sequence(seq, config: dict | None = None, progress: bool = True,
             for i, p in zip(ft.track_id.tolist(), ft.uv):
                 history.setdefault(i, []).append(p)
             if k % debug_every == 0:
-                vis = draw_tracks(get(k), ft, focal, history=history)
+                t_rel = (ft.t_ns - int(seq.frames.t_ns[0])) * 1e-9
+                vis = draw_tracks(get(k), ft, focal, history=history,
+                                  label=f"frame {k}  t={t_rel:.2f}s")
                 cv2.imwrite(str(debug_dir / f"frame_{k:06d}.png"), vis)
     tracks = Tracks(t_ns=np.concatenate(t_list) if t_list else np.zeros(0, np.int64),
                     track_id=np.concatenate(id_list) if id_list else np.zeros(0, np.int64),
