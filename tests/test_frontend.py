@@ -306,7 +306,7 @@ def _run_on_sim(sim, config=None):
     from vio.frontend_eval import score_against_simulation
     fe = KltFrontend(CameraModel(sim.seq.cam), config or {})
     frames = [fe.process(int(sim.seq.frames.t_ns[k]), sim.images[k]) for k in range(len(sim.seq.frames))]
-    return frames, score_against_simulation(frames, sim)
+    return fe, score_against_simulation(frames, sim)
 
 
 @pytest.fixture(scope="module")
@@ -322,12 +322,12 @@ def sim_figure8():
 
 @pytest.fixture(scope="module")
 def sim_scores(sim_slalom, sim_figure8):
-    return {"slalom": _run_on_sim(sim_slalom)[1], "figure8": _run_on_sim(sim_figure8)[1]}
+    return {"slalom": _run_on_sim(sim_slalom), "figure8": _run_on_sim(sim_figure8)}
 
 
 @pytest.mark.parametrize("route", ["slalom", "figure8"])
 def test_sim_tracks_match_true_projections(sim_scores, route):
-    s = sim_scores[route]
+    s = sim_scores[route][1]
     assert s["obs_associated"] > 0.8, s          # tracked observations tied to a landmark
     assert s["px_err_median"] < 0.5, s
     assert s["px_err_p90"] < 2.5, s
@@ -335,14 +335,14 @@ def test_sim_tracks_match_true_projections(sim_scores, route):
 
 @pytest.mark.parametrize("route", ["slalom", "figure8"])
 def test_sim_velocity_matches_true_image_velocity(sim_scores, route):
-    s = sim_scores[route]
+    s = sim_scores[route][1]
     assert s["n_vel"] > 1000
     assert s["vel_rel_err_median"] < 0.10, s
 
 
 @pytest.mark.parametrize("route", ["slalom", "figure8"])
 def test_sim_ids_are_stable(sim_scores, route):
-    s = sim_scores[route]
+    s = sim_scores[route][1]
     assert s["id_switch_rate"] < 0.03, s         # an id stays on its landmark
     assert s["duplicate_rate"] < 0.01, s         # a landmark is not tracked twice
     assert s["features_per_frame"] > 90, s
@@ -352,16 +352,19 @@ def test_sim_ids_are_stable(sim_scores, route):
 def test_sim_front_end_adds_no_time_offset(sim_scores, route):
     """Tracking lag would look like a td of its own: the pixel errors projected on the true
     image motion must not amount to a time shift (|bias| well below a millisecond)."""
-    assert abs(sim_scores[route]["time_bias_ms"]) < 0.6, sim_scores[route]
+    s = sim_scores[route][1]
+    assert abs(s["time_bias_ms"]) < 0.3, s
 
 
 def test_sim_auto_exposure_needs_the_gain_normalisation(sim_slalom, sim_scores):
-    """Under the simulator's auto-exposure swing the default front end stays accurate; the same
-    tracker without gain normalisation is measurably worse (so the normalisation is doing it)."""
-    raw = _run_on_sim(sim_slalom, {"normalize": False})[1]
-    s = sim_scores["slalom"]
-    assert s["px_err_median"] < 0.7 * raw["px_err_median"], (s, raw)
-    assert s["id_switch_rate"] < raw["id_switch_rate"], (s, raw)
+    """Under the simulator's auto-exposure swing the default front end keeps its tracks; the
+    same tracker without gain normalisation loses them (forward-backward failures, re-detected
+    under new ids), so the normalisation is doing the work."""
+    fe_raw, raw = _run_on_sim(sim_slalom, {"normalize": False})
+    fe, s = sim_scores["slalom"]
+    assert fe.counters["lost_fb"] < 0.5 * fe_raw.counters["lost_fb"], (fe.counters, fe_raw.counters)
+    assert fe.counters["detected"] < 0.7 * fe_raw.counters["detected"]
+    assert s["track_len_median"] > 2 * raw["track_len_median"], (s, raw)
 
 
 @pytest.mark.slow

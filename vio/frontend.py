@@ -4,13 +4,15 @@ per-feature image velocity in undistorted normalised coordinates (what the td fa
 One frame at a time (``KltFrontend.process``) or a whole sequence (``track_sequence``), with
 optional tracks.csv output (FORMATS.md) and debug PNGs (tracks + velocity vectors drawn).
 
-Pipeline per frame (all heavy lifting is OpenCV):
-  photometric normalisation (global mean/std, then CLAHE) so auto-exposure swings do not
-  break the brightness-constancy assumption of KLT -> forward KLT (constant-velocity
-  prediction as initial flow) -> backward KLT, forward-backward consistency check -> border
-  check -> RANSAC fundamental matrix on undistorted points (pixels of a virtual pinhole) ->
-  velocity (xy_k - xy_{k-1}) / (t_k - t_{k-1}) like VINS-Mono -> new corners
-  (Shi-Tomasi, minimum distance, mask around existing tracks, sub-pixel refinement).
+Pipeline per frame (the heavy lifting is OpenCV):
+  gain normalisation (one global scale, so auto-exposure swings do not break KLT's
+  brightness constancy; optional CLAHE and local-mean high-pass) -> forward KLT
+  (constant-velocity prediction as initial flow) -> independent backward KLT and
+  forward-backward consistency check -> border check -> RANSAC fundamental matrix on
+  undistorted points (pixels of a virtual pinhole) -> velocity (xy_k - xy_{k-1}) /
+  (t_k - t_{k-1}) as VINS-Mono -> new features (Shi-Tomasi at half resolution with an
+  absolute, noise-aware threshold, minimum distance, mask around existing tracks, Foerstner
+  sub-pixel refinement that locates both corners and blob centres).
 
 This module does not estimate anything (no poses, no td), does not read configuration files
 (it takes a dict) and does not parse command-line flags (the lead's CLI wires them).
@@ -51,6 +53,8 @@ DEFAULTS: dict = {
     "border_px": 3,            # [px] tracks closer than this to the image edge are dropped
     "subpix": True,            # [bool] sub-pixel refinement of new features (Foerstner: corner
                                #     or blob centre, whichever model fits the gradients)
+    "refine_tracks": True,     # [bool] also re-locate tracked point-like features every frame
+                               #     (Foerstner, <= 1 px): stops KLT drift from accumulating
     "detect_scale": 2,         # [-] 1: detect corners at full resolution, 2: at half resolution
                                #     (3x faster; corners are then refined at full resolution)
     "predict": True,           # [bool] constant-velocity prediction as KLT initial flow
@@ -272,12 +276,21 @@ class KltFrontend:
         ok &= inb
         idx = np.flatnonzero(ok)
         if idx.size:
-            # backward from zero flow, NOT initialised at the old points (VINS-Fusion does that):
-            # started at the answer, a wrong forward match can come back "consistent"
-            pb, okb = self._klt(img, self._prev_img, p1[idx], None)
+            # backward, initialised by the motion PREDICTION (not at the old points, as
+            # VINS-Fusion does: started at the answer, a wrong forward match can come back
+            # "consistent"; and not from zero flow, which fails beyond ~20 px per frame)
+            back_init = p1[idx] - self._prev_disp[idx] if self.cfg["predict"] else None
+            pb, okb = self._klt(img, self._prev_img, p1[idx], back_init)
             fb = okb & (np.linalg.norm(pb - p0[idx], axis=1) <= float(self.cfg["fb_max_err_px"]))
             self.counters["lost_fb"] += int((~fb).sum())
             ok[idx[~fb]] = False
+        if self.cfg["refine_tracks"] and self.cfg["subpix"]:
+            # KLT drifts a little every frame; a point-like feature (corner or blob centre)
+            # is re-located on its own gradients instead, so the drift cannot accumulate
+            idx = np.flatnonzero(ok)
+            ref, fit = refine_subpixel(img, p1[idx], radius=4, max_shift=1.0)
+            good = fit <= _MAX_FIT_PX
+            p1[idx[good]] = ref[good]
         return p1, ok
 
     def _ransac(self, xy0: np.ndarray, xy1: np.ndarray) -> np.ndarray:
