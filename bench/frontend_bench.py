@@ -144,7 +144,7 @@ def main() -> int:
                       f"by stage {s['ms_by_stage']}")
                 print(f"   pixel error median {s['px_err_median']:.3f} px, velocity error median "
                       f"{100 * s['vel_rel_err_median']:.1f} %, observations associated {100 * s['obs_associated']:.1f} %, "
-                      f"id switches {100 * s['id_switch_rate']:.2f} %, track length median "
+                      f"id switches {100 * s['id_switch_rate']:.2f} %, off track {100 * s['off_track_rate']:.1f} %, track length median "
                       f"{s['track_len_median']:.0f} frames, features/frame {s['features_per_frame']:.0f}, "
                       f"apparent time bias {s['time_bias_ms']:+.3f} ms")
     args.out.parent.mkdir(parents=True, exist_ok=True)

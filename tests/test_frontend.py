@@ -343,7 +343,8 @@ def test_sim_velocity_matches_true_image_velocity(sim_scores, route):
 @pytest.mark.parametrize("route", ["slalom", "figure8"])
 def test_sim_ids_are_stable(sim_scores, route):
     s = sim_scores[route][1]
-    assert s["id_switch_rate"] < 0.03, s         # an id stays on its landmark
+    assert s["id_switch_rate"] < 0.03, s         # an id does not jump to another landmark
+    assert s["off_track_rate"] < 0.15, s         # ... nor drift off its own
     assert s["duplicate_rate"] < 0.01, s         # a landmark is not tracked twice
     assert s["features_per_frame"] > 90, s
 

@@ -36,8 +36,9 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
                              min_vel: float = 0.05, min_vel_px: float = 40.0) -> dict:
     """frames[k] = FrameTracks of written frame k. Returns median/p90 pixel error [px], median
     relative velocity error (true |v| > min_vel [1/s]), fraction of ids associated, id-switch
-    rate (observations whose nearest true landmark is another one), duplicate rate (two live
-    ids on one landmark; counted in the frame after the second id starts), track lengths, and the
+    rate (observations more than assoc_px from their own landmark and within it of another
+    one), off-track rate (more than assoc_px from their own landmark, or it is out of view),
+    duplicate rate (two live ids on one landmark), track lengths, and the
     apparent time bias [ms]: the least-squares time shift that best explains the pixel errors
     along the true image motion (|v| > min_vel_px [px/s]); positive = the tracks show the
     scene later than the frame's capture instant. A front end must not add a td of its own."""
@@ -53,7 +54,7 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
         xys.append(xy)
     lm_of: dict = {}           # track id -> landmark index, or -1 (not associated)
     length: dict = {}
-    errs, ages, vrel, switches, n_old = [], [], [], 0, 0
+    errs, ages, vrel, switches, off, n_old = [], [], [], 0, 0, 0
     tb_num = tb_den = 0.0
     dup = 0
     for k, ft in enumerate(frames):
@@ -78,7 +79,7 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
             ages.append(int(ft.age[i]))
             if not oks[k][lm]:
                 errs.append(np.inf)                # tracked a landmark that is out of view
-                switches += 1
+                off += 1
                 continue
             err_vec = ft.uv[i] - uvs[k][lm]
             errs.append(float(np.linalg.norm(err_vec)))
@@ -88,8 +89,10 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
                 if np.linalg.norm(v_px) > min_vel_px and errs[-1] < 1.5:   # not id switches
                     tb_num += float(err_vec @ v_px)
                     tb_den += float(v_px @ v_px)
-            if int(nearest[i]) != lm:
-                switches += 1
+            if errs[-1] > assoc_px:
+                off += 1
+                if int(nearest[i]) != lm and dist[i] <= assoc_px:
+                    switches += 1                  # left its landmark for another one
             if k > 0 and oks[k - 1][lm] and ft.age[i] > 1:
                 v = (xys[k][lm] - xys[k - 1][lm]) / ((ft.t_ns - frames[k - 1].t_ns) * 1e-9)
                 nv = float(np.linalg.norm(v))
@@ -108,6 +111,7 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
             "vel_rel_err_median": float(np.median(vrel)) if vrel else float("nan"),
             "n_vel": len(vrel), "associated": float(assoc.mean()),
             "id_switch_rate": switches / max(n_old, 1), "n_obs": n_old,
+            "off_track_rate": off / max(n_old, 1),
             "duplicate_rate": dup / max(n_old, 1),
             "obs_associated": n_old / max(sum(len(f) - int((f.age == 1).sum()) for f in frames), 1),
             "px_err_median_by_age": by_age,
