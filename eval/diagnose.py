@@ -1,0 +1,420 @@
+"""`vio diagnose RUN`: which timing (or geometric) effect is this run's model missing?
+
+For every effect of shared/FORMATS.md one discriminating measurement, ranked by confidence,
+printed as a report and written to RUN/diagnosis.json with one PNG of its evidence per
+finding in RUN/diagnosis/ and ``fix``, the exact `vio run` command line that adds the missing
+model (null when the run already has it):
+
+  imu_batch        the IMU stamp-difference histogram of the input (bimodal at 0 and at the
+                   burst period = burst stamping)
+  frame_drops      camera stamps against the sensor frame counter (cam0/sequence.csv): counter
+                   gaps the stamps do not show; without a counter, td steps of a frame period
+  exposure         k of td = td0 + k * exposure, with its sigma            } estimated by the
+  clock_drift      the td drift rate (ppm)                                 } probe run (below)
+  rolling_shutter  the line time                                           }
+  extrinsics       the camera-IMU rotation / lever-arm correction          }
+  time_offset      (td fixed runs) td online against the fixed value, and the run's
+                   error-vs-speed slope
+
+Why a probe run: measured on simulated sequences, the run's own outputs do not carry these
+effects. The td random walk (0.05 ms/sqrt(s)) is too stiff for td.csv to follow an exposure-
+or drift-driven td (k came out -0.05 for a true +0.5; -170 ppm for a true -500 ppm), and the
+per-frame poses and landmarks absorb >98 % of a rolling shutter or td error from the
+reprojection residuals (a 30 us line time left 0.4 us in residuals.npz). So the diagnosis
+re-runs the estimator once on the same sequence with td online and every continuous model
+switched on together (RUN/diagnosis/probe/, reused while newer than the run), and scores each
+parameter by how far it is from its no-model value in its own sigma, AND by how much it moves
+td (see vio_eval.diagnose_checks for the calibration). The run's own numbers (td against
+exposure and time, residuals against image row, the residual pattern over the image,
+error against speed) are reported beside it as the checkable evidence. ``--no-probe`` keeps
+to the run's own files (input-side checks and, for td-fixed runs, error against speed).
+
+Sign convention: t_imu = t_cam + td (camera stamps 12 ms late => td = -12 ms).
+This module reads files, calls the checks and writes results; it does not change the run.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shlex
+from pathlib import Path
+
+import numpy as np
+
+from vio_datasets.errors import VioError
+from vio_datasets.timefmt import td_words
+from vio_eval import diagnose_checks as C
+
+EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics")
+PROBE_MODELS = ("exposure", "clock_drift", "rolling_shutter", "extrinsics")
+INPUT_MODELS = ("imu_batch", "frame_drops")
+DIAG_DIR = "diagnosis"
+PROBE_SUBDIR = "probe"
+CLEAN_THRESHOLD = 0.5
+
+
+# ------------------------------------------------------------------ small readers
+def _json(p: Path) -> dict | None:
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise VioError(f"{p}: not valid JSON ({err})") from None
+
+
+def read_theta_csv(path: Path) -> dict | None:
+    """RUN/theta.csv ('#t [s],name,name_sigma,...,status') -> {t_s, name, name_sigma, ..., status}."""
+    if not path.is_file():
+        return None
+    lines = path.read_text().splitlines()
+    head = [h.strip() for h in lines[0].lstrip("#").split(",")]
+    rows = [ln.split(",") for ln in lines[1:] if ln.strip() and not ln.startswith("#")]
+    if not rows:
+        return None
+    out = {"t_s": np.array([float(r[0]) for r in rows])}
+    for j, name in enumerate(head[1:-1], start=1):
+        out[name] = np.array([float(r[j]) for r in rows])
+    out["status"] = np.array([r[-1].strip() for r in rows], dtype=object)
+    return out
+
+
+def _theta(summary: dict | None, name: str):
+    th = (summary or {}).get("theta", {}).get(name)
+    if not th:
+        return None, None
+    return float(th["value"]), float(th["sigma"])
+
+
+def fix_command(sequence: str, run_dir: Path, models: list, effect: str) -> str:
+    """`vio run SEQ --out RUN_<effect> --td online --model ...`: the run's own models plus
+    the missing one (time_offset adds --td online only)."""
+    new = list(models) + ([effect] if effect != "time_offset" and effect not in models else [])
+    parts = ["vio", "run", str(sequence), "--out", f"{Path(run_dir).resolve()}_{effect}", "--td", "online"]
+    for m in new:
+        parts += ["--model", m]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+# ------------------------------------------------------------------ evaluation (optional)
+def _error_vs_speed(run_dir: Path, seq) -> tuple[dict | None, tuple | None]:
+    """(fit, (speeds, errors)) from RUN/eval.json when it is newer than the trajectory,
+    otherwise computed with vio_eval.metrics against the sequence's ground truth (nothing
+    written); (None, None) without ground truth."""
+    traj = run_dir / "trajectory.tum"
+    ej = run_dir / "eval.json"
+    if ej.is_file() and traj.is_file() and ej.stat().st_mtime >= traj.stat().st_mtime:
+        d = _json(ej) or {}
+        evs = d.get("error_vs_speed")
+        if evs:
+            seg = evs.get("segments") or {}
+            return evs, ((seg.get("speed_mps"), seg.get("error_m")) if seg.get("speed_mps") else None)
+    if seq is None or seq.gt is None or not traj.is_file():
+        return None, None
+    from vio_eval import metrics as M
+    from vio_eval.tum import read_tum
+    try:
+        ev = M.evaluate(read_tum(traj), M.poses_from_groundtruth(seq.gt))
+    except VioError:
+        return None, None
+    return ev.error_vs_speed, (ev.segments.speed_mps.tolist(), ev.segments.error_m.tolist())
+
+
+# ------------------------------------------------------------------ the probe run
+def probe_models(run_models: list, seq, burst: dict, drops: dict) -> list:
+    """The run's models, every continuous model (exposure only when exposure.csv varies)
+    and the input-side models whose input check fires (a probe on burst-stamped IMU or
+    counter-shifted frames would otherwise fail for the wrong reason)."""
+    m = list(run_models)
+    has_exp = seq.frames.exposure_ns is not None and np.ptp(seq.frames.exposure_ns) > 1e5
+    for name in PROBE_MODELS:
+        if name == "exposure" and not has_exp:
+            continue
+        if name not in m:
+            m.append(name)
+    if burst.get("confidence", 0) > CLEAN_THRESHOLD and "imu_batch" not in m:
+        m.append("imu_batch")
+    if drops.get("confidence", 0) > CLEAN_THRESHOLD and drops.get("has_counter") and "frame_drops" not in m:
+        m.append("frame_drops")
+    return m
+
+
+def run_probe(sequence: str, run_dir: Path, models: list, td_init_ms: float, reuse: bool, progress: bool) -> dict:
+    """Run (or reuse) RUN/diagnosis/probe; returns {'summary', 'theta', 'td', 'dir'} or {'error'}."""
+    from vio_eval.tdreport import read_td_csv
+    pdir = run_dir / DIAG_DIR / PROBE_SUBDIR
+    ps = pdir / "summary.json"
+    rs = run_dir / "summary.json"
+    summ = None
+    if reuse and ps.is_file() and ps.stat().st_mtime >= rs.stat().st_mtime:
+        old = _json(ps)
+        if old and sorted(old.get("models", [])) == sorted(models) and old.get("sequence") == str(Path(sequence).resolve()):
+            summ = old
+    if summ is None:
+        from vio.pipeline import run_sequence
+        try:
+            summ = run_sequence(sequence, pdir, td_mode="online", td_init_ms=td_init_ms, models=models,
+                                progress=progress, output={"mcap": False, "progress": progress})
+        except VioError as err:
+            return {"error": f"the probe run failed: {err}", "models": models}
+    return {"summary": summ, "theta": read_theta_csv(pdir / "theta.csv"), "td": read_td_csv(pdir / "td.csv"),
+            "dir": str(pdir), "models": models}
+
+
+# ------------------------------------------------------------------ the diagnosis
+def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: bool = True, plots: bool = True,
+                 progress: bool = False) -> dict:
+    """Diagnose RUN (see the module docstring); writes RUN/diagnosis.json and the figures,
+    returns the diagnosis dict."""
+    from vio.pipeline import load_source
+    from vio_eval.tdreport import exposure_rows, read_td_csv
+
+    run_dir = Path(run_dir).resolve()
+    summary = _json(run_dir / "summary.json")
+    if summary is None:
+        raise VioError(f"{run_dir}: no summary.json (is this a run directory written by `vio run`?)")
+    seq_path = str(sequence or summary.get("sequence") or "")
+    if not seq_path:
+        raise VioError(f"{run_dir}: summary.json names no sequence; pass --sequence SEQ")
+    seq = load_source(seq_path)
+    models = list(summary.get("models") or [])
+    td_mode = summary.get("td_mode", "online")
+    td_series = read_td_csv(run_dir / "td.csv") if (run_dir / "td.csv").is_file() else None
+    res = np.load(run_dir / "residuals.npz") if (run_dir / "residuals.npz").is_file() else None
+    evs, segments = _error_vs_speed(run_dir, seq)
+    ddir = run_dir / DIAG_DIR
+    ddir.mkdir(parents=True, exist_ok=True)
+
+    frames_t = np.asarray(seq.frames.t_ns, np.int64)
+    exposure_ns = seq.frames.exposure_ns
+    period_s = float(np.median(np.diff(frames_t))) * 1e-9 if frames_t.size > 1 else 0.0
+    span_s = float(frames_t[-1] - frames_t[0]) * 1e-9 if frames_t.size > 1 else 0.0
+    H = int(seq.cam.resolution[1])
+
+    # ---- the run's own td: rows, exposure-matched rows, joint fit against time and exposure
+    own_fit, own_exp = None, None
+    est_rows = None
+    if td_series is not None:
+        est_rows = np.nonzero(td_series.status == "estimating")[0]
+        if exposure_ns is not None and len(td_series) >= 3:
+            rows, ex, used = exposure_rows(td_series, frames_t, exposure_ns)
+            keep = td_series.status[rows] == "estimating"
+            own_exp = (ex[keep], td_series.td_s[rows][keep])
+            own_fit = C.td_fit_time_exposure(td_series.t_s[rows][keep], td_series.td_s[rows][keep], ex[keep])
+        elif est_rows.size:
+            own_fit = C.td_fit_time_exposure(td_series.t_s[est_rows], td_series.td_s[est_rows], None)
+    row_fit = grid = None
+    if res is not None and res["residual_xy"].shape[0] > 50:
+        f = float(res["focal_px"])
+        row_fit = C.residual_row_fit(res["residual_xy"], res["vel_xy"], res["row_minus_half_px"], f)
+        grid = C.residual_grid(res["xy"], res["residual_xy"], f, seq.cam.intrinsics[2:4], seq.cam.resolution)
+
+    # ---- input-side checks
+    burst = C.imu_burst_check(seq.imu.t_ns, getattr(seq.imu_calib, "rate_hz", None))
+    steps = C.td_steps(td_series.t_s, td_series.td_s, td_series.status, period_s) if td_series is not None else None
+    drops = C.frame_drop_check(frames_t, seq.frames.counter, steps)
+
+    # ---- the probe (or the run itself when it already has every probe model)
+    pm = probe_models(models, seq, burst, drops)
+    self_probe = td_mode == "online" and set(pm) <= set(models)
+    pr = None
+    if self_probe:
+        pr = {"summary": summary, "theta": read_theta_csv(run_dir / "theta.csv"), "td": td_series,
+              "dir": str(run_dir), "models": models, "self": True}
+    elif probe:
+        pr = run_probe(seq_path, run_dir, pm, float(summary.get("td_init_s") or 0.0) * 1e3, reuse_probe, progress)
+    psum = pr.get("summary") if pr and "summary" in pr else None
+
+    def src(name):   # the run's own estimate when it has the model, else the probe's
+        return summary if name in models else psum
+
+    # ---- parameter checks
+    k, ks = _theta(src("exposure"), "exposure")
+    exp_s = exposure_ns * 1e-9 if exposure_ns is not None else None
+    checks = {}
+    checks["exposure"] = C.exposure_check(k, ks, exp_s, own_fit)
+    rate, rs_ = _theta(src("clock_drift"), "clock_drift")
+    checks["clock_drift"] = C.drift_check(rate, rs_, span_s, own_fit)
+    lt, lts = _theta(src("rolling_shutter"), "rolling_shutter")
+    checks["rolling_shutter"] = C.rolling_shutter_check(lt, lts, H, row_fit)
+    ext_src = src("extrinsics") or {}
+    ext = ext_src.get("extrinsics") or {}
+    checks["extrinsics"] = C.extrinsics_check(ext.get("T_BS_written"), ext.get("T_BS_estimated"), evs, grid)
+    checks["imu_batch"] = burst
+    checks["frame_drops"] = drops
+    if td_mode == "fixed":
+        td_fixed = float(summary.get("td_final_s") or 0.0)
+        td_p = tds_p = None
+        if psum is not None:
+            td0, tds_p = _theta(psum, "td")
+            kk = _theta(psum, "exposure")[0] or 0.0
+            rr = _theta(psum, "clock_drift")[0] or 0.0
+            e_mean = float(np.mean(exp_s)) if exp_s is not None and "exposure" in pr["models"] else 0.0
+            td_p = td0 + kk * e_mean + rr * 0.5 * span_s   # the probe's td averaged over the run
+        checks["time_offset"] = C.time_offset_check(td_fixed, td_p, tds_p, evs)
+    else:
+        tdv = summary.get("td_final_s")
+        checks["time_offset"] = {"effect": "time_offset", "testable": True, "confidence": 0.0,
+                                 "evidence": f"td was estimated online: {td_words(tdv, summary.get('td_sigma_s'))}"}
+
+    # ---- findings
+    findings = []
+    for name in EFFECTS:
+        c = checks[name]
+        modelled = (name in models) or (name == "time_offset" and td_mode == "online")
+        if not c.get("testable", False):
+            continue
+        if name == "time_offset" and td_mode == "online":
+            continue
+        f = {"effect": name, "confidence": round(float(c["confidence"]), 4), "evidence": c["evidence"],
+             "fix": None if modelled else fix_command(seq_path, run_dir, models, name),
+             "modelled": modelled, "plot": None}
+        findings.append(f)
+    findings.sort(key=lambda f: -f["confidence"])
+    clean = not any(f["confidence"] > CLEAN_THRESHOLD and not f["modelled"] for f in findings)
+
+    if plots:
+        _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, pr)
+
+    diag = {
+        "findings": findings, "clean": clean, "run": str(run_dir.resolve()), "sequence": str(Path(seq_path).resolve()),
+        "models": models, "td_mode": td_mode,
+        "td_final_s": summary.get("td_final_s"), "td_words": td_words(summary.get("td_final_s"), summary.get("td_sigma_s")),
+        "probe": None if pr is None else {k: v for k, v in pr.items() if k in ("dir", "models", "error", "self")},
+        "checks": _clean_json(checks), "error_vs_speed": _clean_json({k: v for k, v in (evs or {}).items()
+                                                                       if k in ("slope_s", "intercept_m", "r2")}) or None,
+        "confidence_threshold": CLEAN_THRESHOLD,
+    }
+    (run_dir / "diagnosis.json").write_text(json.dumps(_clean_json(diag), indent=2) + "\n")
+    _append_mcap(run_dir, diag)
+    return diag
+
+
+def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, pr):
+    from vio_eval import diagnose_plots as P
+    psum = (pr or {}).get("summary")
+    track = (pr or {}).get("theta")
+    for f in findings:
+        name = f["effect"]
+        c = checks[name]
+        path = ddir / f"{name}.png"
+        try:
+            if name == "exposure":
+                line = None
+                if psum:
+                    line = (_theta(psum, "td")[0], c["k"])
+                P.plot_exposure(path, c, own_exp[0] if own_exp else None, own_exp[1] if own_exp else None, line, track)
+            elif name == "clock_drift":
+                t = td_series.t_s[est_rows] if td_series is not None else None
+                td = td_series.td_s[est_rows] if td_series is not None else None
+                line = None
+                if psum and t is not None and len(t):
+                    line = (_theta(psum, "td")[0], c["drift_ppm"] * 1e-6, float(t[0]))
+                P.plot_clock_drift(path, c, t, td, line, track)
+            elif name == "rolling_shutter":
+                P.plot_rolling_shutter(path, c, row_fit, track)
+            elif name == "extrinsics":
+                P.plot_extrinsics(path, c, grid, segments, evs, seq.cam.resolution)
+            elif name == "imu_batch":
+                P.plot_imu_batch(path, c, seq.imu.t_ns)
+            elif name == "frame_drops":
+                P.plot_frame_drops(path, c, seq.frames.t_ns, seq.frames.counter,
+                                   td_series.t_s if td_series is not None else None,
+                                   td_series.td_s if td_series is not None else None)
+            elif name == "time_offset":
+                ptd = (pr or {}).get("td")
+                P.plot_time_offset(path, c, None if ptd is None else ptd.t_s, None if ptd is None else ptd.td_s,
+                                   None if ptd is None else ptd.sigma_s, segments, evs)
+            f["plot"] = str(path)
+        except (KeyError, TypeError, ValueError) as err:   # a figure must never sink the diagnosis
+            f["plot"] = None
+            f["plot_error"] = f"{type(err).__name__}: {err}"
+
+
+def _clean_json(o):
+    if isinstance(o, dict):
+        return {str(k): _clean_json(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean_json(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _clean_json(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        x = float(o)
+        return x if math.isfinite(x) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
+def _append_mcap(run_dir: Path, diag: dict) -> None:
+    """Add /vio/diagnostics to RUN/vio.mcap when the run wrote one (vio.mcap_out)."""
+    if not (run_dir / "vio.mcap").is_file():
+        return
+    try:
+        from vio import mcap_out
+    except ImportError:
+        return
+    fn = getattr(mcap_out, "append_diagnostics", None)
+    if fn is None:
+        return
+    try:
+        fn(run_dir, _clean_json(diag))
+    except Exception as err:   # the MCAP copy is a convenience; the JSON is the result
+        diag["mcap_error"] = f"{type(err).__name__}: {err}"
+
+
+# ------------------------------------------------------------------ report and CLI
+def format_report(d: dict) -> str:
+    lines = [f"vio diagnose {d['run']}",
+             f"  sequence   {d['sequence']}",
+             f"  model      td {d['td_mode']}, models: {', '.join(d['models']) or 'none'}",
+             f"  td         {d['td_words']}"]
+    pr = d.get("probe") or {}
+    if pr.get("error"):
+        lines.append(f"  probe      {pr['error']}")
+    elif pr.get("dir") and not pr.get("self"):
+        lines.append(f"  probe      {pr['dir']} (td online, models: {', '.join(pr['models'])})")
+    lines.append("")
+    lines.append(f"  {'rank':<5}{'effect':<17}{'confidence':>10}")
+    for i, f in enumerate(d["findings"], 1):
+        tag = "  (modelled in this run)" if f["modelled"] else ""
+        lines.append(f"  {i:<5}{f['effect']:<17}{f['confidence']:>10.2f}{tag}")
+        lines.append(f"       evidence: {f['evidence']}")
+        if f.get("plot"):
+            lines.append(f"       plot:     {f['plot']}")
+        if f["fix"] and f["confidence"] > CLEAN_THRESHOLD:
+            lines.append(f"       fix:      {f['fix']}")
+    lines.append("")
+    missing = [f for f in d["findings"] if f["confidence"] > CLEAN_THRESHOLD and not f["modelled"]]
+    if not missing:
+        lines.append(f"  clean: no missing effect above confidence {CLEAN_THRESHOLD:g}")
+    else:
+        top = missing[0]
+        lines.append(f"  most likely missing: {top['effect']} (confidence {top['confidence']:.2f})")
+        lines.append(f"  try:  {top['fix']}")
+    return "\n".join(lines)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("run", help="run directory written by `vio run` (summary.json, td.csv, residuals.npz, trajectory.tum)")
+    p.add_argument("--sequence", default=None, help="the run's input (default: the sequence named in RUN/summary.json)")
+    p.add_argument("--no-probe", action="store_true",
+                   help="do not run the probe (td online + exposure, clock_drift, rolling_shutter, extrinsics); "
+                        "only input-side checks and error against speed are then scored")
+    p.add_argument("--rerun-probe", action="store_true", help="run the probe again even if RUN/diagnosis/probe is current")
+    p.add_argument("--no-plots", action="store_true", help="write diagnosis.json only")
+    p.add_argument("--json", action="store_true", help="print diagnosis.json instead of the report")
+    p.add_argument("--progress", action="store_true", help="progress bar for the probe run")
+
+
+def main(args) -> int:
+    d = diagnose_run(args.run, sequence=args.sequence, probe=not args.no_probe, reuse_probe=not args.rerun_probe,
+                     plots=not args.no_plots, progress=args.progress)
+    if args.json:
+        print(json.dumps(d, indent=2))
+    else:
+        print(format_report(d))
+        print(f"wrote {Path(args.run) / 'diagnosis.json'}")
+    return 0
