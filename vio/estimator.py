@@ -775,7 +775,13 @@ class Estimator:
         lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
                            ob["z"], ob["v"], ob["coeff"], ob["s_lin"], self.theta(), want_jacobians=False)
         e2 = ((lin.r / self.sigma_n) ** 2).sum(1)
-        bad = (e2 > self.cfg["vision"]["chi2_gate"]) | (lin.depth < self.cfg["vision"]["min_depth_m"])
+        # The gate scales with the window's robust residual spread (median of a 2-dof
+        # chi-square is 1.386): a systematic model error, e.g. a wrong fixed td at speed,
+        # inflates every residual, and a fixed gate would then reject most of the good
+        # observations and let the IMU drift away - an outlier gate is for outliers.
+        scale = max(1.0, float(np.median(e2)) / 1.386) if e2.size else 1.0
+        self.residual_scale = scale
+        bad = (e2 > self.cfg["vision"]["chi2_gate"] * scale) | (lin.depth < self.cfg["vision"]["min_depth_m"])
         if not bad.any():
             return
         self.counters.obs_rejected_chi2 += int(bad.sum())

@@ -217,7 +217,11 @@ class Weave(PathRoute):
 
 
 class Slalom(Weave):
+    """Cones 8 m apart: peak lateral acceleration 0.18 g and yaw rate 0.5 rad/s at 3.4 m/s
+    (0.39 g, 0.8 rad/s at 5 m/s) - hard driving for a delivery robot, not a rally car."""
     name = "slalom"
+    amplitude = 1.0
+    wavelength = 16.0
 
 
 class Corridor(Weave):
