@@ -6,7 +6,7 @@ td:
   mode: online            # fixed | online: estimate td (and enabled time models) in the window
   init_ms: 0.0            # [ms] initial td (or the fixed value in fixed mode)
   prior_sigma_ms: 30.0    # [ms] sigma of the initial td prior (>= 30 ms so 30 ms offsets are found)
-  random_walk_ms_per_sqrt_s: 0.05  # [ms/sqrt(s)] td random walk: lets a drifting offset be tracked
+  random_walk_ms_per_sqrt_s: 0.01  # [ms/sqrt(s)] td random walk: lets a slowly drifting offset be tracked (use --model clock_drift for ppm-level drift)
   gate_sigma_ms: 6.0      # [ms] td is updated only when the window alone pins it to better than this
   recut_threshold_ms: 0.1 # [ms] re-cut the preintegration intervals when td moves more than this
 

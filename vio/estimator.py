@@ -84,6 +84,7 @@ class StepResult:
     status: str
     theta: np.ndarray
     theta_sigma: np.ndarray
+    pose_cov: np.ndarray | None = None   # (6,6) newest keyframe, [rot, trans], body frame
 
 
 @dataclass
@@ -346,7 +347,9 @@ class Estimator:
                 self.track_chunk[tid] = c
             kf.chunk[j] = c
         # image velocity from the neighbouring frames, never from the observation itself
-        self._update_velocities()
+        # (only needed when the td Jacobian uses measured velocities)
+        if self.cfg["vision"].get("velocity", "measured") == "measured":
+            self._update_velocities()
 
     def _update_velocities(self):
         """Image velocity of each observation from the two nearest OTHER observations of its
@@ -558,9 +561,12 @@ class Estimator:
         idx.append(np.arange(15 * nW, 15 * nW + self.n_glob))
         return np.concatenate(idx)
 
-    def _factor_system(self, values, off, N, factor_sel=None, exclude_tags=()):
+    def _factor_system(self, values, off, N, factor_sel=None, exclude_tags=(), split_tag=None):
+        """Normal equations of the GTSAM factors (linearised in C++). With split_tag, the
+        Hessian of the factors with that tag is also returned on its own."""
         H = np.zeros((N, N))
         g = np.zeros(N)
+        Hs = np.zeros((N, N)) if split_tag else None
         cost = 0.0
         for i, (f, _, tag) in enumerate(self.factors):
             if factor_sel is not None and not factor_sel[i]:
@@ -570,9 +576,14 @@ class Estimator:
             jf = f.linearize(values)
             A, b = jf.jacobian()
             idx = self._idx(off, list(jf.keys()))
-            H[np.ix_(idx, idx)] += A.T @ A
+            AtA = A.T @ A
+            H[np.ix_(idx, idx)] += AtA
+            if split_tag and tag == split_tag:
+                Hs[np.ix_(idx, idx)] += AtA
             g[idx] += A.T @ b
             cost += 0.5 * float(b @ b)
+        if split_tag:
+            return H, g, cost, Hs
         return H, g, cost
 
     def _factor_cost(self, values):
@@ -645,7 +656,7 @@ class Estimator:
             self.counters.lm_iterations += 1
             cost_v, vis = self._vision(ob, values, P, theta_free=True)
             Hv, gv, _ = self._schur_vision(vis)
-            Hf, gf, cost_f = self._factor_system(values, off, N)
+            Hf, gf, cost_f, Hth = self._factor_system(values, off, N, split_tag="theta_prior")
             Hp, gp, cost_p = self._prior_system(values, off, N)
             H = Hf + Hp
             g = gf + gp
@@ -653,7 +664,7 @@ class Estimator:
             g[vidx] += gv
             cost0 = cost_v + cost_f + cost_p
             if it == 0:
-                sigma_win = self._window_td_sigma(values, off, N, Hv, vidx)
+                sigma_win = self._window_td_sigma(values, off, N, Hv, vidx, Hf - Hth)
                 excitation = (self.gate_sigma / sigma_win) ** 2 if np.isfinite(sigma_win) else 0.0
                 if status is None:
                     status = "estimating" if sigma_win < self.gate_sigma else "held"
@@ -688,12 +699,18 @@ class Estimator:
         th = self.theta()
         H, _ = last
         cov_idx = np.arange(th0, th0 + self.n_theta)
-        if status == "estimating":
-            Hf = H + 1e-12 * np.eye(N)
-            try:
-                Sig = np.linalg.inv(Hf)[np.ix_(cov_idx, cov_idx)]
-            except np.linalg.LinAlgError:
-                Sig = np.full((self.n_theta, self.n_theta), np.nan)
+        # marginal covariances: newest pose (GTSAM tangent [rot, trans], body frame) and,
+        # when estimating, the time parameters (when held they come from the prior alone)
+        pose_idx = np.arange(th0 - 15, th0 - 9)
+        fi = np.nonzero(free)[0]
+        try:
+            Hinv = np.linalg.inv(H[np.ix_(fi, fi)] + 1e-12 * np.eye(fi.size))
+            pos = {int(k): i for i, k in enumerate(fi)}
+            pose_cov = Hinv[np.ix_([pos[i] for i in pose_idx], [pos[i] for i in pose_idx])]
+        except np.linalg.LinAlgError:
+            Hinv, pose_cov = None, np.full((6, 6), np.nan)
+        if status == "estimating" and Hinv is not None:
+            Sig = Hinv[np.ix_([pos[i] for i in cov_idx], [pos[i] for i in cov_idx])]
             self.last_good_td = float(th[0])
         else:
             Sig = self._prior_theta_cov()
@@ -702,7 +719,8 @@ class Estimator:
             sig[0] = 0.0
         self.status = status
         self._maybe_recut()
-        return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig)
+        return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
+                          pose_cov)
 
     def _prior_theta_cov(self):
         if self.prior is None or T(0) not in self.prior.keys:
@@ -720,12 +738,11 @@ class Estimator:
         E[o:o + self.n_theta] = np.eye(self.n_theta)
         return np.linalg.solve(Hr, E)[o:o + self.n_theta]
 
-    def _window_td_sigma(self, values, off, N, Hv, vidx):
+    def _window_td_sigma(self, values, off, N, Hv, vidx, Hf):
         """Marginal sigma of td from the window's own information: vision + IMU + static
         factors + the prior with its theta information removed. It sees td's correlation
         with poses and landmarks, so a straight constant-speed drive (where a time shift is
         a position shift) gives a large sigma however fast the features move."""
-        Hf, _, _ = self._factor_system(values, off, N, exclude_tags=("theta_prior",))
         Hp, _, _ = self._prior_system(values, off, N, drop_theta=True)
         H = Hf + Hp
         H[np.ix_(vidx, vidx)] += Hv

@@ -332,6 +332,10 @@ def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models,
         for tr, r in rows:
             ts = (tr + r.t_state * 1e9) * 1e-9
             fh.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
+    covs = [(tr * 1e-9 + r.t_state, r.pose_cov) for tr, r in rows if r.pose_cov is not None]
+    if covs:
+        np.savez_compressed(out / "cov.npz", t_s=np.array([c[0] for c in covs]),
+                            pose_cov=np.array([c[1] for c in covs]), order="rot_trans", frame="body")
     if est.residual_log:
         R = np.concatenate(est.residual_log)
         np.savez_compressed(out / "residuals.npz", t_cam_s=(t_ref_ns * 1e-9 + R[:, 0]), track_id=R[:, 1].astype(np.int64),
