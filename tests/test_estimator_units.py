@@ -1,0 +1,76 @@
+"""Unit checks of the estimator's small pieces against analytic truth: the td random walk
+on the dense prior (Woodbury), the batched 3x3 inverse and segment sums, IMU-burst
+back-dating and frame re-stamping from the sensor counter."""
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import T, X
+
+from vio import preprocess
+from vio.estimator import Estimator, Prior, _inv3, _segment_sum
+from vio_datasets.types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
+
+
+def test_prior_td_random_walk_adds_exactly_q_to_the_td_variance():
+    rng = np.random.default_rng(0)
+    n = 9
+    A = rng.normal(size=(n, n))
+    H = A @ A.T + np.eye(n)
+    g = rng.normal(size=n)
+    pr = Prior([X(1), T(0)], [6, 3], H.copy(), g.copy(), gtsam.Values())
+    est = Estimator.__new__(Estimator)
+    est.prior = pr
+    q = 2.5e-3
+    est._inflate_prior_theta(q)
+    o = 6                                  # td is the first entry of T(0)
+    C0 = np.linalg.inv(H)
+    C1 = np.linalg.inv(pr.H)
+    E = np.zeros((n, n)); E[o, o] = q
+    np.testing.assert_allclose(C1, C0 + E, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.solve(pr.H, pr.g), np.linalg.solve(H, g), rtol=1e-9)
+
+
+def test_inv3_and_segment_sum():
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(50, 3, 3))
+    S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    np.testing.assert_allclose(_inv3(S), np.linalg.inv(S), rtol=1e-8, atol=1e-10)
+    x = rng.normal(size=(10, 2, 2))
+    b = np.array([0, 3, 3, 7, 10])        # includes an empty segment
+    s = _segment_sum(x, b)
+    np.testing.assert_allclose(s[0], x[0:3].sum(0))
+    np.testing.assert_allclose(s[1], 0)
+    np.testing.assert_allclose(s[2], x[3:7].sum(0))
+    np.testing.assert_allclose(s[3], x[7:10].sum(0))
+
+
+def _seq(imu_t, frame_t, counter=None):
+    n = len(imu_t)
+    return Sequence(root=None, imu=ImuData(np.asarray(imu_t, np.int64), np.zeros((n, 3)), np.zeros((n, 3))),
+                    frames=CameraFrames(np.asarray(frame_t, np.int64), [None] * len(frame_t),
+                                        counter=None if counter is None else np.asarray(counter, np.int64)),
+                    cam=CameraCalib(np.eye(4), (752, 480), np.array([460.0, 460, 376, 240])),
+                    imu_calib=ImuCalib(rate_hz=200.0))
+
+
+def test_imu_bursts_backdated_by_index_at_the_nominal_rate():
+    period = 5_000_000
+    true = 10**18 + np.arange(96, dtype=np.int64) * period
+    stamped = true.copy()
+    for b in range(3):
+        stamped[32 * b:32 * (b + 1)] = true[32 * b + 31]      # all stamped at arrival
+    seq = _seq(stamped, [true[0]])
+    rep = preprocess.backdate_imu_bursts(seq)
+    np.testing.assert_array_equal(seq.imu.t_ns, true)
+    assert rep["bursts"] == 3 and rep["samples_backdated"] == 96
+
+
+def test_frames_restamped_from_the_sensor_counter():
+    period = 50_000_000
+    counter = np.array([0, 1, 2, 4, 5, 6, 9, 10])           # frames 3, 7, 8 dropped
+    n_local = np.arange(len(counter))
+    written = 10**18 + n_local * period                        # driver's local counter
+    seq = _seq(np.arange(10) * 10**8, written, counter)
+    rep = preprocess.restamp_frames(seq)
+    np.testing.assert_array_equal(seq.frames.t_ns, 10**18 + counter * period)
+    assert rep["dropped_frames"] == 3
