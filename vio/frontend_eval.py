@@ -32,6 +32,22 @@ def true_projections(sim) -> tuple[list, list]:
     return uvs, oks
 
 
+def _bias_by_exposure(sim, ks, num, den) -> dict:
+    """Apparent time bias [ms] per exposure band: a front end whose bias moves with exposure
+    (e.g. through motion blur) would fake the 'exposure' timing effect."""
+    exp = getattr(sim.seq.frames, "exposure_ns", None)
+    if exp is None or not ks:
+        return {}
+    e_ms = np.asarray(exp, float)[np.asarray(ks)] * 1e-6
+    num, den = np.asarray(num), np.asarray(den)
+    out = {}
+    for lo, hi in ((0, 2), (2, 5), (5, 10), (10, 1e9)):
+        m = (e_ms >= lo) & (e_ms < hi)
+        if m.sum() > 50:
+            out[f"{lo:g}-{hi:g} ms" if hi < 1e9 else f">{lo:g} ms"] = round(float(1e3 * num[m].sum() / den[m].sum()), 3)
+    return out
+
+
 def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
                              min_vel: float = 0.05, min_vel_px: float = 40.0) -> dict:
     """frames[k] = FrameTracks of written frame k. Returns median/p90 pixel error [px], median
@@ -56,6 +72,7 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
     length: dict = {}
     errs, ages, vrel, switches, off, n_old = [], [], [], 0, 0, 0
     tb_num = tb_den = 0.0
+    tb_k, tb_n, tb_d = [], [], []
     dup = 0
     for k, ft in enumerate(frames):
         lms_here = [lm_of[t] for t in ft.track_id.tolist() if lm_of.get(t, -1) >= 0]
@@ -89,6 +106,9 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
                 if np.linalg.norm(v_px) > min_vel_px and errs[-1] < 1.5:   # not id switches
                     tb_num += float(err_vec @ v_px)
                     tb_den += float(v_px @ v_px)
+                    tb_k.append(k)
+                    tb_n.append(float(err_vec @ v_px))
+                    tb_d.append(float(v_px @ v_px))
             if errs[-1] > assoc_px:
                 off += 1
                 if int(nearest[i]) != lm and dist[i] <= assoc_px:
@@ -116,5 +136,6 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
             "obs_associated": n_old / max(sum(len(f) - int((f.age == 1).sum()) for f in frames), 1),
             "px_err_median_by_age": by_age,
             "time_bias_ms": 1e3 * tb_num / tb_den if tb_den > 0 else float("nan"),
+            "time_bias_by_exposure": _bias_by_exposure(sim, tb_k, tb_n, tb_d),
             "track_len_median": float(np.median(lens)),
             "features_per_frame": float(np.mean([len(f) for f in frames])) if frames else 0.0}
