@@ -19,6 +19,11 @@ def _fig(ncols=2, size=(11.0, 4.5)):
     return fig, fig.subplots(1, ncols, squeeze=False)[0]
 
 
+def _legend(ax, size):
+    if ax.get_legend_handles_labels()[0]:   # a legend only where something is labelled
+        ax.legend(loc="best", fontsize=size)
+
+
 def _save(fig, path, title) -> str:
     fig.suptitle(title, fontsize=10)
     path = Path(path)
@@ -33,16 +38,20 @@ def _param_track(ax, track, name, scale, unit, neutral=0.0, label=None):
     if track is None or name not in track:
         ax.text(0.5, 0.5, "no probe track", ha="center", va="center", transform=ax.transAxes)
         return
-    t = track["t_s"] - track["t_s"][0]
-    v = track[name] * scale
-    s = track[name + "_sigma"] * scale
+    m = track["status"] == "estimating"      # held rows carry the prior's sigma, not an estimate
+    if not m.any():
+        ax.text(0.5, 0.5, "the probe never left the held state", ha="center", va="center", transform=ax.transAxes)
+        return
+    t = track["t_s"][m] - track["t_s"][0]
+    v = track[name][m] * scale
+    s = track[name + "_sigma"][m] * scale
     ax.plot(t, v, lw=1.2, label=f"probe estimate (final {v[-1]:+.3g} {unit})")
     ax.fill_between(t, v - s, v + s, alpha=0.25, lw=0, label="+-1 sigma")
     ax.axhline(neutral * scale, color="black", ls="--", lw=1.0, label=f"without the model: {neutral * scale:g} {unit}")
     ax.set_xlabel("time since first frame [s]")
     ax.set_ylabel(label or f"{name} [{unit}]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=7)
+    _legend(ax, 7)
 
 
 def plot_exposure(path, check, exposure_s, td_s, probe_line, track) -> str:
@@ -56,7 +65,7 @@ def plot_exposure(path, check, exposure_s, td_s, probe_line, track) -> str:
     a.set_xlabel("exposure time [ms]")
     a.set_ylabel("td [ms]")
     a.grid(True, alpha=0.3)
-    a.legend(loc="best", fontsize=7)
+    _legend(a, 7)
     a.set_title(TD_SIGN, fontsize=8)
     _param_track(b, track, "exposure", 1.0, "-", label="k [ms of td per ms of exposure]")
     return _save(fig, path, f"exposure: td moves with exposure by {check['td_swing_s'] * 1e3:.2f} ms (k {check['k']:+.3f}, "
@@ -75,7 +84,7 @@ def plot_clock_drift(path, check, t_s, td_s, probe_line, track) -> str:
     a.set_xlabel("time since first frame [s]")
     a.set_ylabel("td [ms]")
     a.grid(True, alpha=0.3)
-    a.legend(loc="best", fontsize=7)
+    _legend(a, 7)
     a.set_title(TD_SIGN, fontsize=8)
     _param_track(b, track, "clock_drift", 1e6, "ppm", label="clock drift [ppm]")
     return _save(fig, path, f"clock_drift: {check['drift_ppm']:+.1f} +- {check['drift_sigma_ppm']:.1f} ppm, "
@@ -90,7 +99,7 @@ def plot_rolling_shutter(path, check, row_fit, track) -> str:
         a.axhline(0.0, color="black", lw=0.8)
         a.set_xlabel("(row - H/2) x image speed [px / s, normalised]")
         a.set_ylabel("residual along velocity [px]")
-        a.legend(loc="best", fontsize=7)
+        _legend(a, 7)
         a.grid(True, alpha=0.3)
     else:
         a.text(0.5, 0.5, "no residuals.npz in the run", ha="center", va="center", transform=a.transAxes)
@@ -127,7 +136,7 @@ def plot_extrinsics(path, check, grid, segments, fit, size_px) -> str:
         b.set_ylim(bottom=0)
         b.set_xlabel("segment speed [m/s]")
         b.set_ylabel("mean position error [mm]")
-        b.legend(loc="best", fontsize=7)
+        _legend(b, 7)
         b.grid(True, alpha=0.3)
         b.set_title("this run: error vs speed (intercept = static error)", fontsize=8)
     else:
@@ -143,7 +152,7 @@ def plot_imu_batch(path, check, imu_t_ns) -> str:
     a.axvline(check["period_ns"] * 1e-6, color="tab:red", ls="--", label=f"nominal period {check['period_ns'] * 1e-6:.2f} ms")
     a.set_xlabel("IMU stamp difference [ms]")
     a.set_ylabel("count (log)")
-    a.legend(loc="best", fontsize=8)
+    _legend(a, 8)
     a.grid(True, alpha=0.3)
     return _save(fig, path, f"imu_batch: {check['fraction_equal'] * 100:.1f} % of stamp differences near 0 "
                             f"(bursts of about {check['burst_size_estimate']:.1f})")
@@ -168,7 +177,7 @@ def plot_frame_drops(path, check, frame_t_ns, counter, td_t_s=None, td_s=None) -
         ax2.set_ylabel("td [ms]")
     a.set_xlabel("frame index")
     a.set_ylabel("step")
-    a.legend(loc="best", fontsize=7)
+    _legend(a, 7)
     a.grid(True, alpha=0.3)
     return _save(fig, path, f"frame_drops: {check.get('mismatches', check.get('td_steps_whole_period', 0))} "
                             f"stamp/counter disagreements")
@@ -183,7 +192,7 @@ def plot_time_offset(path, check, td_t_s, td_s, td_sigma_s, segments, fit) -> st
     a.axhline(check["td_fixed_s"] * 1e3, color="black", ls="--", label=f"fixed in this run {check['td_fixed_s'] * 1e3:+.2f} ms")
     a.set_xlabel("time since first frame [s]")
     a.set_ylabel("td [ms]")
-    a.legend(loc="best", fontsize=7)
+    _legend(a, 7)
     a.grid(True, alpha=0.3)
     a.set_title(TD_SIGN, fontsize=8)
     if segments is not None and fit and fit.get("slope_s") is not None:
@@ -195,7 +204,7 @@ def plot_time_offset(path, check, td_t_s, td_s, td_sigma_s, segments, fit) -> st
                label=f"slope {fit['slope_s'] * 1e3:+.2f} ms, intercept {fit['intercept_m'] * 1e3:.1f} mm")
         b.set_xlabel("segment speed [m/s]")
         b.set_ylabel("mean position error [mm]")
-        b.legend(loc="best", fontsize=7)
+        _legend(b, 7)
         b.grid(True, alpha=0.3)
         b.set_title("this run: error vs speed (slope = a time offset)", fontsize=8)
     else:
