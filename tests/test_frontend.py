@@ -355,6 +355,9 @@ def test_sim_front_end_adds_no_time_offset(sim_scores, route):
     image motion must not amount to a time shift (|bias| well below a millisecond)."""
     s = sim_scores[route][1]
     assert abs(s["time_bias_ms"]) < 0.3, s
+    # nor one that moves with exposure (motion blur), which would fake the 'exposure' effect
+    assert len(s["time_bias_by_exposure"]) >= 3, s
+    assert all(abs(b) < 0.8 for b in s["time_bias_by_exposure"].values()), s
 
 
 def test_sim_auto_exposure_needs_the_gain_normalisation(sim_slalom, sim_scores):
