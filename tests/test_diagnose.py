@@ -137,6 +137,21 @@ def test_clean_sequence_has_no_finding_above_half(work):
         assert f["plot"] and Path(f["plot"]).is_file() and Path(f["plot"]).parent == c["run"] / "diagnosis"
 
 
+@pytest.mark.slow
+def test_cli_prints_the_ranked_report_and_reuses_the_probe(work, capsys):
+    from vio.cli import main
+    c = _case(work, "clean")
+    _need(c)
+    probe_summary = c["run"] / "diagnosis" / "probe" / "summary.json"
+    before = probe_summary.stat().st_mtime
+    assert main(["diagnose", str(c["run"]), "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert "clean: no missing effect above confidence 0.5" in out
+    assert "td = " in out and ("late" in out or "early" in out or "agree" in out)
+    assert out.index("extrinsics") > 0 and "rank" in out
+    assert probe_summary.stat().st_mtime == before          # current probe reused, not re-run
+
+
 # ---------------------------------------------------------------- each effect is the top finding
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", list(CASES))
