@@ -703,14 +703,19 @@ class Estimator:
         # when estimating, the time parameters (when held they come from the prior alone)
         pose_idx = np.arange(th0 - 15, th0 - 9)
         fi = np.nonzero(free)[0]
+        pos = {int(k): i for i, k in enumerate(fi)}
+        want = [pos[i] for i in pose_idx] + ([pos[i] for i in cov_idx] if status == "estimating" else [])
         try:
-            Hinv = np.linalg.inv(H[np.ix_(fi, fi)] + 1e-12 * np.eye(fi.size))
-            pos = {int(k): i for i, k in enumerate(fi)}
-            pose_cov = Hinv[np.ix_([pos[i] for i in pose_idx], [pos[i] for i in pose_idx])]
-        except np.linalg.LinAlgError:
+            Hfree = H[np.ix_(fi, fi)] + 1e-12 * np.eye(fi.size)
+            E = np.zeros((fi.size, len(want)))
+            E[want, np.arange(len(want))] = 1.0
+            cols = scipy.linalg.cho_solve(scipy.linalg.cho_factor(Hfree, check_finite=False), E, check_finite=False)
+            Hinv = cols[want]                     # the covariance block of `want`
+            pose_cov = Hinv[:6, :6]
+        except (np.linalg.LinAlgError, ValueError):
             Hinv, pose_cov = None, np.full((6, 6), np.nan)
         if status == "estimating" and Hinv is not None:
-            Sig = Hinv[np.ix_([pos[i] for i in cov_idx], [pos[i] for i in cov_idx])]
+            Sig = Hinv[6:, 6:]
             self.last_good_td = float(th[0])
         else:
             Sig = self._prior_theta_cov()

@@ -217,11 +217,12 @@ class Weave(PathRoute):
 
 
 class Slalom(Weave):
-    """Cones 8 m apart: peak lateral acceleration 0.18 g and yaw rate 0.5 rad/s at 3.4 m/s
-    (0.39 g, 0.8 rad/s at 5 m/s) - hard driving for a delivery robot, not a rally car."""
+    """Cones 6 m apart: peak lateral acceleration 0.33 g and yaw rate 0.9 rad/s at 3.4 m/s
+    (0.7 g, 1.3 rad/s at 5 m/s) - hard driving for a delivery robot: yaw-heavy, so the
+    angular acceleration makes td observable within a half-second window."""
     name = "slalom"
     amplitude = 1.0
-    wavelength = 16.0
+    wavelength = 12.0
 
 
 class Corridor(Weave):
