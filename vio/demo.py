@@ -77,9 +77,9 @@ def main(args) -> int:
         print(f"top finding: {findings[0]['effect']} (confidence {findings[0]['confidence']:.2f})")
         print(f"ATE before the fix {e0['ate_rmse_m'] * 100:.2f} cm -> after {e1['ate_rmse_m'] * 100:.2f} cm")
         print(f"after the fix: {td_words(s1['td_final_s'], s1['td_sigma_s'])}")
-        for name, th in s1.get("theta", {}).items():
-            if name != "td":
-                print(f"  estimated {name} parameter: {th['value']:.4g} ± {th['sigma']:.2g}")
+        from .run import theta_lines
+        for line in theta_lines(s1, prefix="  estimated "):
+            print(line)
         result.update(fixed_run=str(fixed_run), ate_before_m=e0["ate_rmse_m"], ate_after_m=e1["ate_rmse_m"],
                       top_finding=findings[0]["effect"])
     else:

@@ -20,6 +20,12 @@ MODELS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutte
           "frame_drops", "extrinsics")
 
 
+def theta_lines(summary: dict, prefix: str = "  ") -> list[str]:
+    """The estimated effect parameters of a run summary, one line each (td excluded)."""
+    return [f"{prefix}{name}: {th['value']:.6g} ± {th['sigma']:.2g}"
+            for name, th in summary.get("theta", {}).items() if name != "td"]
+
+
 def add_arguments(p):
     p.add_argument("source", help="sequence folder, ROS1 .bag, ROS2 bag folder or .mcap")
     p.add_argument("--out", required=True, help="run directory to write")
@@ -67,9 +73,8 @@ def main(args) -> int:
     print(f"run written to {args.out}")
     print(f"  td mode {summary['td_mode']}, models {summary['models'] or 'none'}")
     print(f"  final {td_words(summary['td_final_s'], summary['td_sigma_s'])}")
-    for name, th in summary.get("theta", {}).items():
-        if name != "td":
-            print(f"  {name}: {th['value']:.6g} ± {th['sigma']:.2g}")
+    for line in theta_lines(summary):
+        print(line)
     st = summary["status_counts"]
     print(f"  frames {summary['frames']} (estimating {st['estimating']}, held {st['held']}, fixed {st['fixed']}), "
           f"{summary['duration_s']:.1f} s of data in {summary['wall_time_s']:.1f} s "
