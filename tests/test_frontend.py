@@ -243,6 +243,7 @@ def test_track_sequence_from_pngs_writes_tracks_csv_and_debug_frames(radtan_scen
     np.testing.assert_array_equal(back.t_ns, tracks.t_ns[order])
     np.testing.assert_array_equal(back.track_id, tracks.track_id[order])
     np.testing.assert_allclose(back.uv, tracks.uv[order], atol=1e-4)
+    assert write_tracks_csv(tmp_path / "again.csv", tracks).read_text() == (tmp_path / "tracks.csv").read_text()
     # velocities recomputed from the table match the front end's own
     xy, vel = velocities_from_tracks(tracks, radtan_scene.camera)
     np.testing.assert_allclose(vel, np.vstack([o.vel_xy for o in outs]), atol=1e-9)
