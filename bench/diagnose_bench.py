@@ -151,7 +151,7 @@ def main(argv=None) -> int:
         rows.append(run_case(name, out, a.duration, a.seed))
         (out / "diagnose_bench.json").write_text(json.dumps(rows, indent=2, default=str))
     print(f"\n{a.duration:g} s figure8 at 3 m/s, seed {a.seed}; ATE in mm (SE3-aligned)")
-    print(f"| true effect | top finding (confidence) | fixes applied | ATE without fix | ATE with fix | parameter truth -> estimate |")
+    print("| true effect | top finding (confidence) | fixes applied | ATE without fix | ATE with fix | parameter truth -> estimate |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         if "top" not in r:
