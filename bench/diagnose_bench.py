@@ -127,7 +127,6 @@ def run_case(name, out: Path, duration: float, seed: int) -> dict:
         row["ate_after_m"] = _ate(cur)
         summ = json.loads((cur / "summary.json").read_text())
         row["params"] = _params(summ, sim.truth, effects)
-        row["final_clean"] = steps[-1]["clean"]
     row["wall_s"] = time.perf_counter() - t0
     return row
 
