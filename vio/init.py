@@ -215,8 +215,9 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
         return refuse(f"only {n} IMU samples in the interval (need {MIN_STILL_SAMPLES})")
     acc = imu.accel[sel]
     gyr = imu.gyro[sel]
-    dt = np.diff(imu.t_ns[sel]) * 1e-9
-    rate = 1.0 / float(np.median(dt)) if len(dt) else 200.0
+    # the mean rate over the span: burst-stamped IMUs (equal stamps) have a zero median step
+    span = float(imu.t_ns[sel][-1] - imu.t_ns[sel][0]) * 1e-9
+    rate = (n - 1) / span if span > 0 else 200.0
     acc_thr = max(STILL_K * accel_noise_density * np.sqrt(rate), ACC_STD_FLOOR)
     gyr_thr = max(STILL_K * gyro_noise_density * np.sqrt(rate), GYRO_STD_FLOOR)
     an = np.linalg.norm(acc, axis=1)
