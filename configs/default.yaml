@@ -23,6 +23,7 @@ models:                   # extra effect models (names of shared/FORMATS.md); `-
 window:
   size: 10                # [keyframes] sliding-window length (every frame is a keyframe)
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)
+  max_iterations_td_moving: 6  # [-] ... while td moves by more than td.recut_threshold_ms in the frame
   lm_lambda0: 1.0e-4      # [-] initial LM damping (relative to the diagonal)
 
 vision:

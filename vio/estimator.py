@@ -187,7 +187,8 @@ class Estimator:
         self._theta_prior_added = False
         self.finished_poses: list = []   # (t_state, Pose3) of keyframes that left the window
         self.lam = cfg["window"]["lm_lambda0"]
-        self.residual_log: list = []    # rows: t_cam, track, row-H/2, x, y, vx, vy, rx, ry, depth
+        self.residual_log: list = []
+        self.park_anchor = None           # pose held while the platform is detected static    # rows: t_cam, track, row-H/2, x, y, vx, vy, rx, ry, depth
 
     # ------------------------------------------------------------------ chunks
     def _new_chunk(self, track: int, first: int, P=None) -> int:
@@ -312,8 +313,15 @@ class Estimator:
             sc = self.cfg["static"]
             self.counters.static_intervals += 1
             self._add_factor(gtsam.PriorFactorVector(V(kf.id), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sc["zupt_sigma_m_s"])), {kf.id}, "zupt")
+            # A parked platform is anchored to ONE pose, the estimate when the park began:
+            # chaining frame-to-frame "no motion" factors still lets the whole window creep
+            # (measured: 0.2-0.7 m over a 20 s park after an imperfect drive), an anchor not.
             s = sc["still_pose_sigma_m"]
-            self._add_factor(gtsam.BetweenFactorPose3(X(prev.id), X(kf.id), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, s)), {prev.id, kf.id}, "still")
+            if self.park_anchor is None:
+                self.park_anchor = self.values.atPose3(X(prev.id))
+            self._add_factor(gtsam.PriorFactorPose3(X(kf.id), self.park_anchor, gtsam.noiseModel.Isotropic.Sigma(6, s)), {kf.id}, "still")
+        else:
+            self.park_anchor = None
         # td random walk between frames, applied to the prior's td entry (covariance form)
         dt = kf.t_cam - prev.t_cam
         if self.prior is not None and self.td_mode == "online" and dt > 0:
@@ -651,8 +659,16 @@ class Estimator:
         lam = self.lam
         values = self.values
         max_it = int(self.cfg["window"]["max_iterations"])
+        max_it_moving = int(self.cfg["window"].get("max_iterations_td_moving", max_it))
+        td_start = float(self.theta()[0])
         last = None
-        for it in range(max_it):
+        it = -1
+        while True:
+            it += 1
+            # while td is still moving (convergence, re-cuts) the window gets more iterations
+            moving = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) > self.recut
+            if it >= (max_it_moving if moving else max_it):
+                break
             self.counters.lm_iterations += 1
             cost_v, vis = self._vision(ob, values, P, theta_free=True)
             Hv, gv, _ = self._schur_vision(vis)

@@ -231,9 +231,11 @@ class Corridor(Weave):
 
 
 class DriveParkDrive(Weave):
+    """Drives the slalom, parks (fully still), drives on: td is excited while driving and
+    must be held - not re-estimated from nothing - while parked."""
     name = "drive_park_drive"
-    amplitude = 0.8
-    wavelength = 20.0
+    amplitude = 1.0
+    wavelength = 12.0
     PARK_S = 20.0       # park length for long sequences, s
     MIN_PARK_S = 5.0
 
