@@ -885,6 +885,8 @@ class Estimator:
     def marginalise_oldest(self):
         t0 = time.perf_counter()
         kf0 = self.window[0]
+        holding = self.td_mode == "online" and self.status != "estimating" and self.prior is not None
+        var_before = float(self._prior_theta_cov()[0, 0]) if holding else None
         off, N = self._layout()
         vidx = self._vis_index(off)
         sel = [(kf0.id in kids) or (len(kids) == 0) for _, kids, _ in self.factors]
@@ -944,6 +946,12 @@ class Estimator:
             else:
                 lin.insert(key, np.asarray(self.values.atVector(key)))
         self.prior = Prior(keys, dims, Hn, gn, lin)
+        if holding:
+            # While held, td must not be learnt - not even through its correlation with
+            # states that the zero-velocity anchor pins: its variance may only grow.
+            var_after = float(self._prior_theta_cov()[0, 0])
+            if var_after < var_before:
+                self._inflate_prior_theta(var_before - var_after)
         self.factors = [f for f, s in zip(self.factors, sel) if not s]
         self.finished_poses.append((kf0.t_state, self.values.atPose3(X(kf0.id))))
         for key in (X(kf0.id), V(kf0.id), B(kf0.id)):
