@@ -1,0 +1,18 @@
+"""Run every benchmark in turn (figures printed, nothing asserted). Long: tens of minutes on
+a 2-core machine. Each script can also be run alone; see its docstring."""
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+SCRIPTS = ["backend_bench.py", "sweep_slalom.py", "diagnose_bench.py", "frontend_bench.py"]
+
+if __name__ == "__main__":
+    rc = 0
+    for s in SCRIPTS:
+        p = HERE / s
+        if not p.exists():
+            continue
+        print(f"\n===== {s} =====", flush=True)
+        rc |= subprocess.call([sys.executable, str(p)] + sys.argv[1:])
+    sys.exit(rc)
