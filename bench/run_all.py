@@ -14,5 +14,5 @@ if __name__ == "__main__":
         if not p.exists():
             continue
         print(f"\n===== {s} =====", flush=True)
-        rc |= subprocess.call([sys.executable, str(p)] + sys.argv[1:])
+        rc |= subprocess.call([sys.executable, str(p)])
     sys.exit(rc)
