@@ -14,6 +14,7 @@ models:                   # extra effect models (names of shared/FORMATS.md); `-
   enabled: []
   exposure_prior_sigma: 1.0          # [-] prior sigma of k in td = td0 + k*exposure
   clock_drift_prior_sigma_ppm: 200.0 # [ppm] prior sigma of the camera clock drift rate
+  clock_drift_rw_factor: 0.01        # [-] td random-walk variance x this when the drift rate is a state
   rolling_shutter_prior_sigma_us: 60.0  # [us] prior sigma of the line time (0 = global shutter)
   extrinsics_prior_sigma_deg: 2.0    # [deg] prior sigma of the camera-IMU rotation correction
   extrinsics_prior_sigma_cm: 5.0     # [cm] prior sigma of the lever-arm correction

@@ -156,6 +156,10 @@ class Estimator:
         self.focal = focal
         tdc = cfg["td"]
         self.rw_var_per_s = (tdc["random_walk_ms_per_sqrt_s"] * 1e-3) ** 2
+        if "clock_drift" in theta_models:
+            # the drift-rate state carries the change of td: a random walk on top would
+            # absorb part of a linear drift and bias the rate low (measured ~10 %)
+            self.rw_var_per_s *= float(cfg["models"].get("clock_drift_rw_factor", 0.01))
         self.gate_sigma = tdc["gate_sigma_ms"] * 1e-3
         self.recut = tdc["recut_threshold_ms"] * 1e-3
         self.W = int(cfg["window"]["size"])
