@@ -61,14 +61,25 @@ init:
   velocity_sigma: 0.05    # [m/s] prior sigma of the initial velocity (motion init: x10)
 
 frontend:                 # image front end (used when there is no tracks.csv or --frontend klt)
-  max_features: 150       # [-]
-  min_distance_px: 20     # [px]
-  klt_win_px: 21          # [px]
-  klt_levels: 3           # [-]
-  fb_max_err_px: 1.0      # [px] forward-backward consistency limit
-  ransac_thresh_px: 1.0   # [px]
-  clahe: true             # photometric normalisation against auto-exposure swings
-  clahe_clip: 3.0         # [-]
+  max_features: 150       # [count] features per frame (tracked + new)
+  min_distance_px: 15     # [px] minimum distance between features
+  klt_win_px: 15          # [px] KLT window side (odd)
+  klt_levels: 3           # [count] pyramid levels above the base image
+  fb_max_err_px: 1.0      # [px] forward-backward KLT round-trip limit
+  ransac_thresh_px: 1.0   # [px] RANSAC epipolar distance (virtual pinhole, camera focal)
+  normalize: true         # global gain normalisation against auto-exposure swings
+  clahe: false            # CLAHE: amplifies noise in texture-poor images; off by default
+  clahe_clip: 3.0         # [-] CLAHE clip limit
+  clahe_tiles: 8          # [count] CLAHE tiles per image side
+  highpass_px: 0          # [px] subtract the local mean over this box (0 = off)
+  quality_level: 0.01     # [-] Shi-Tomasi threshold relative to the frame's strongest corner
+  noise_snr: 2.0          # [-] corners must exceed this x the sensor-noise corner floor (0 = off)
+  border_px: 3            # [px] tracks closer to the image edge are dropped
+  subpix: true            # sub-pixel refinement (corner or blob centre)
+  refine_tracks: true     # re-locate tracked point-like features each frame (stops drift)
+  detect_scale: 2         # [-] 1 = detect at full resolution, 2 = half resolution
+  predict: true           # constant-velocity prediction as KLT initial flow
+  ransac_min_tracks: 12   # [count] RANSAC is skipped below this many tracked pairs
 
 output:
   mcap: true              # write RUN/vio.mcap (ROS2 messages for Foxglove)
