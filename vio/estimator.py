@@ -184,6 +184,7 @@ class Estimator:
         self.n_chunks = 0
         self.track_chunk: dict[int, int] = {}
         self.track_point: dict[int, np.ndarray] = {}
+        self.track_seed: dict[int, tuple] = {}   # track -> (camera centre, world ray) before the window
         self.counters = Counters()
         self.times = StageTimes()
         self.held = td_mode != "online"
@@ -426,10 +427,17 @@ class Estimator:
             else:
                 if len(lst) < 3:
                     continue
-                if (d @ d.T).min() > cos_min:
+                # rays of this track seen before the window (its seed) lengthen the baseline:
+                # at low speed the window alone rarely has the parallax to triangulate
+                seed = self.track_seed.get(int(self.ch_track[c]))
+                dd, cc = d, pwc[ws]
+                if seed is not None:
+                    dd = np.vstack([seed[1][None], d])
+                    cc = np.vstack([seed[0][None], cc])
+                if (dd @ dd.T).min() > cos_min:
                     continue        # not enough parallax yet
-                A = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-                P = np.linalg.solve(A.sum(0), np.einsum("nij,nj->i", A, pwc[ws]))
+                A = np.eye(3)[None] - dd[:, :, None] * dd[:, None, :]
+                P = np.linalg.solve(A.sum(0), np.einsum("nij,nj->i", A, cc))
             zc = np.einsum("nji,nj->n", Rwc[ws], P[None] - pwc[ws])  # depth in each camera
             if zc.min() < vc["min_depth_m"] or zc.max() > vc["max_depth_m"]:
                 if self.ch_has_init[c]:
@@ -920,6 +928,14 @@ class Estimator:
         # pending chunks anchored at kf0 lose that observation and stay pending
         pend = (kf0.chunk >= 0) & (self.ch_state[kf0.chunk] == 1)
         self.counters.obs_unused_pending += int(pend.sum())
+        if pend.any():
+            pose0 = self.values.atPose3(X(kf0.id)).compose(self.T_bc())
+            R0, c0 = pose0.rotation().matrix(), pose0.translation()
+            for j in np.nonzero(pend)[0]:
+                t = int(kf0.track_ids[j])
+                if t not in self.track_seed:      # keep the oldest ray: the longest baseline
+                    d0 = R0 @ np.r_[kf0.xy[j], 1.0]
+                    self.track_seed[t] = (c0.copy(), d0 / np.linalg.norm(d0))
         for c in kf0.chunk[pend]:
             self.ch_first[c] = self.window[1].id
             self.ch_has_init[c] = self.ch_has_init[c] or (int(self.ch_track[c]) in self.track_point)
