@@ -22,7 +22,9 @@ models:                   # extra effect models (names of shared/FORMATS.md); `-
   frame_drops_gap_ratio: 1.5         # [-] camera stamp gaps above this x period are drops
 
 window:
-  size: 10                # [keyframes] sliding-window length (every frame is a keyframe)
+  size: 10                # [keyframes] sliding-window length
+  kf_parallax_px: 10.0    # [px] a frame stays a keyframe if features moved this much since the last (0: every frame)
+  kf_max_interval_s: 0.5  # [s] ... or this long has passed since the last keyframe
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)
   max_iterations_td_moving: 6  # [-] ... while td moves by more than td.recut_threshold_ms in the frame
   lm_lambda0: 1.0e-4      # [-] initial LM damping (relative to the diagonal)

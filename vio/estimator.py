@@ -59,6 +59,7 @@ class Keyframe:
     row_c: np.ndarray       # (n,) row - H/2 [px]
     chunk: np.ndarray       # (n,) chunk id per observation (-1: none)
     static: bool = False
+    is_keyframe: bool | None = None   # decided when it becomes the second newest
 
     @property
     def t_state(self) -> float:
@@ -94,6 +95,7 @@ class Counters:
     chunks_rejected_depth: int = 0
     chunks_consumed: int = 0
     recuts: int = 0
+    frames_dropped_not_keyframe: int = 0
     static_intervals: int = 0
     lm_iterations: int = 0
 
@@ -335,6 +337,79 @@ class Estimator:
         t1 = time.perf_counter()
         self._attach_observations(kf)
         self.times.bookkeeping += time.perf_counter() - t1
+
+    # ------------------------------------------------------------------ keyframe selection
+    def select_keyframe(self):
+        """Keep the second-newest frame as a keyframe only if it moved enough from the last
+        keyframe (median feature displacement >= kf_parallax_px), or too long has passed,
+        or the tracks thinned out; otherwise drop it (VINS-Mono's second-newest
+        marginalisation, here without its visual measurements). At low speed this spreads
+        the window over more baseline, which scale and triangulation need."""
+        kc = self.cfg["window"]
+        if len(self.window) < 3 or float(kc.get("kf_parallax_px", 0)) <= 0:
+            for kf in self.window[:-1]:
+                kf.is_keyframe = True if kf.is_keyframe is None else kf.is_keyframe
+            return
+        a, b, c = self.window[-3], self.window[-2], self.window[-1]
+        if b.is_keyframe is not None:
+            return
+        common, ia, ib = np.intersect1d(a.track_ids, b.track_ids, return_indices=True)
+        par = float(np.median(np.linalg.norm(a.xy[ia] - b.xy[ib], axis=1))) * self.focal if common.size else np.inf
+        # parked frames stay: their zero-velocity anchors hold the platform, and the window
+        # then leaves the drive behind within size/20 Hz, so a park is `held` promptly
+        if (b.static or par >= kc["kf_parallax_px"] or b.t_cam - a.t_cam >= kc["kf_max_interval_s"]
+                or common.size < 0.5 * max(1, a.track_ids.size)):
+            b.is_keyframe = True
+            return
+        self._drop(b, a, c)
+
+    def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
+        self.counters.frames_dropped_not_keyframe += 1
+        self.finished_poses.append((b.t_state, self.values.atPose3(X(b.id))))
+        self.factors = [(f, k, t) for f, k, t in self.factors if b.id not in k]
+        if self.prior is not None and X(b.id) in self.prior.keys:
+            self._marginalise_from_prior([X(b.id), V(b.id), B(b.id)])
+        for key in (X(b.id), V(b.id), B(b.id)):
+            self.values.erase(key)
+        self.window.remove(b)
+        self._add_factor(self._imu_factor(a, c)[0], {a.id, c.id}, "imu")
+        # its observations are dropped; chunks that started there start at c (or end)
+        in_c = set(c.track_ids.tolist())
+        for j in np.nonzero(b.chunk >= 0)[0]:
+            ch = int(b.chunk[j])
+            if self.ch_first[ch] == b.id:
+                if int(b.track_ids[j]) in in_c:
+                    self.ch_first[ch] = c.id
+                else:
+                    self.ch_state[ch] = 0
+        cnt = {}
+        for kf in self.window:
+            for ch in kf.chunk[kf.chunk >= 0].tolist():
+                cnt[ch] = cnt.get(ch, 0) + 1
+        for ch in set(b.chunk[b.chunk >= 0].tolist()):
+            if self.ch_state[ch] == 2 and cnt.get(ch, 0) < 2:
+                self.ch_state[ch] = 1
+                self.ch_has_init[ch] = True
+
+    def _marginalise_from_prior(self, drop_keys):
+        pr = self.prior
+        offs, o = {}, 0
+        for k, d in zip(pr.keys, pr.dims):
+            offs[k] = (o, d)
+            o += d
+        m = np.concatenate([np.arange(offs[k][0], offs[k][0] + offs[k][1]) for k in drop_keys])
+        keep = np.setdiff1d(np.arange(o), m)
+        Hmm = pr.H[np.ix_(m, m)] + 1e-9 * np.eye(m.size)
+        Hkm = pr.H[np.ix_(keep, m)]
+        S = np.linalg.solve(Hmm, np.column_stack([Hkm.T, pr.g[m]]))
+        pr.H = pr.H[np.ix_(keep, keep)] - Hkm @ S[:, :-1]
+        pr.H = 0.5 * (pr.H + pr.H.T)
+        pr.g = pr.g[keep] - Hkm @ S[:, -1]
+        kept = [(k, d) for k, d in zip(pr.keys, pr.dims) if k not in drop_keys]
+        pr.keys = [k for k, _ in kept]
+        pr.dims = [d for _, d in kept]
+        for k in drop_keys:
+            pr.lin.erase(k)
 
     def _inflate_prior_theta(self, q: float):
         """Add variance q to td in the prior: H' = H - H e (1/q + e'He)^-1 e'H (Woodbury,

@@ -222,6 +222,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
             static = _is_static(est, imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
             est.add_keyframe(kf, static)
+            est.select_keyframe()
         prev_obs = obs[f]
         res = est.optimise()
         frames_used += 1
