@@ -54,6 +54,15 @@ def _param_track(ax, track, name, scale, unit, neutral=0.0, label=None):
     _legend(ax, 7)
 
 
+def _td_axes(a, xlabel: str) -> None:
+    """Labels of an axis that shows td in ms, with the sign convention in its title."""
+    a.set_xlabel(xlabel)
+    a.set_ylabel("td [ms]")
+    a.grid(True, alpha=0.3)
+    _legend(a, 7)
+    a.set_title(TD_SIGN, fontsize=8)
+
+
 def plot_exposure(path, check, exposure_s, td_s, probe_line, track) -> str:
     fig, (a, b) = _fig()
     if exposure_s is not None and len(exposure_s):
@@ -62,11 +71,7 @@ def plot_exposure(path, check, exposure_s, td_s, probe_line, track) -> str:
         ee = np.linspace(check["exposure_p5_s"], check["exposure_p95_s"], 20)
         a.plot(ee * 1e3, (probe_line[0] + probe_line[1] * ee) * 1e3, color="tab:red",
                label=f"td = td0 + k * exposure, k = {check['k']:+.3f}")
-    a.set_xlabel("exposure time [ms]")
-    a.set_ylabel("td [ms]")
-    a.grid(True, alpha=0.3)
-    _legend(a, 7)
-    a.set_title(TD_SIGN, fontsize=8)
+    _td_axes(a, "exposure time [ms]")
     _param_track(b, track, "exposure", 1.0, "-", label="k [ms of td per ms of exposure]")
     return _save(fig, path, f"exposure: td moves with exposure by {check['td_swing_s'] * 1e3:.2f} ms (k {check['k']:+.3f}, "
                             f"{check['z']:.1f} sigma)")
@@ -81,11 +86,7 @@ def plot_clock_drift(path, check, t_s, td_s, probe_line, track) -> str:
             tt = np.array([t_s[0], t_s[-1]])
             a.plot(tt - t0, (probe_line[0] + probe_line[1] * (tt - probe_line[2])) * 1e3, color="tab:red",
                    label=f"probe: td0 + drift * t, drift {check['drift_ppm']:+.1f} ppm")
-    a.set_xlabel("time since first frame [s]")
-    a.set_ylabel("td [ms]")
-    a.grid(True, alpha=0.3)
-    _legend(a, 7)
-    a.set_title(TD_SIGN, fontsize=8)
+    _td_axes(a, "time since first frame [s]")
     _param_track(b, track, "clock_drift", 1e6, "ppm", label="clock drift [ppm]")
     return _save(fig, path, f"clock_drift: {check['drift_ppm']:+.1f} +- {check['drift_sigma_ppm']:.1f} ppm, "
                             f"td changes {check['td_change_s'] * 1e3:+.2f} ms over the run")
@@ -190,11 +191,7 @@ def plot_time_offset(path, check, td_t_s, td_s, td_sigma_s, segments, fit) -> st
         a.plot(t, np.asarray(td_s) * 1e3, lw=1.2, label="td online (probe)")
         a.fill_between(t, (td_s - td_sigma_s) * 1e3, (td_s + td_sigma_s) * 1e3, alpha=0.25, lw=0)
     a.axhline(check["td_fixed_s"] * 1e3, color="black", ls="--", label=f"fixed in this run {check['td_fixed_s'] * 1e3:+.2f} ms")
-    a.set_xlabel("time since first frame [s]")
-    a.set_ylabel("td [ms]")
-    _legend(a, 7)
-    a.grid(True, alpha=0.3)
-    a.set_title(TD_SIGN, fontsize=8)
+    _td_axes(a, "time since first frame [s]")
     if segments is not None and fit and fit.get("slope_s") is not None:
         v = np.asarray(segments[0])
         e = np.asarray(segments[1])
