@@ -63,6 +63,26 @@ def _td_axes(a, xlabel: str) -> None:
     a.set_title(TD_SIGN, fontsize=8)
 
 
+def _speed_panel(b, segments, fit, title: str) -> None:
+    """The run's per-segment error against speed with its fitted line e = m*v + b."""
+    if segments is None or not fit or fit.get("slope_s") is None:
+        b.text(0.5, 0.5, "no ground truth: no error-vs-speed fit", ha="center", va="center", transform=b.transAxes)
+        return
+    v = np.asarray(segments[0])
+    e = np.asarray(segments[1])
+    b.plot(v, e * 1e3, "o", ms=4, label="segments")
+    vv = np.linspace(0, max(v.max(), 1e-3) * 1.05, 20)
+    b.plot(vv, (fit["slope_s"] * vv + fit["intercept_m"]) * 1e3, color="tab:red",
+           label=f"e = {fit['slope_s'] * 1e3:+.2f} ms * v + {fit['intercept_m'] * 1e3:.1f} mm")
+    b.set_xlim(left=0)
+    b.set_ylim(bottom=0)
+    b.set_xlabel("segment speed [m/s]")
+    b.set_ylabel("mean position error [mm]")
+    _legend(b, 7)
+    b.grid(True, alpha=0.3)
+    b.set_title(title, fontsize=8)
+
+
 def plot_exposure(path, check, exposure_s, td_s, probe_line, track) -> str:
     fig, (a, b) = _fig()
     if exposure_s is not None and len(exposure_s):
@@ -126,22 +146,7 @@ def plot_extrinsics(path, check, grid, segments, fit, size_px) -> str:
         a.set_title(f"mean residual per cell (x200), chi2 {grid['chi2']:.0f} / {grid['dof']} dof", fontsize=8)
     else:
         a.text(0.5, 0.5, "no residuals.npz in the run", ha="center", va="center", transform=a.transAxes)
-    if segments is not None and fit and fit.get("slope_s") is not None:
-        v = np.asarray(segments[0])
-        e = np.asarray(segments[1])
-        b.plot(v, e * 1e3, "o", ms=4, label="segments")
-        vv = np.linspace(0, max(v.max(), 1e-3) * 1.05, 20)
-        b.plot(vv, (fit["slope_s"] * vv + fit["intercept_m"]) * 1e3, color="tab:red",
-               label=f"e = {fit['slope_s'] * 1e3:.2f} ms * v + {fit['intercept_m'] * 1e3:.1f} mm")
-        b.set_xlim(left=0)
-        b.set_ylim(bottom=0)
-        b.set_xlabel("segment speed [m/s]")
-        b.set_ylabel("mean position error [mm]")
-        _legend(b, 7)
-        b.grid(True, alpha=0.3)
-        b.set_title("this run: error vs speed (intercept = static error)", fontsize=8)
-    else:
-        b.text(0.5, 0.5, "no ground truth: no error-vs-speed fit", ha="center", va="center", transform=b.transAxes)
+    _speed_panel(b, segments, fit, "this run: error vs speed (intercept = static error)")
     return _save(fig, path, f"extrinsics: estimating T_BS moves the rotation {check['rotation_deg']:.2f} deg and the "
                             f"lever arm {check['lever_m'] * 100:.1f} cm")
 
@@ -192,20 +197,7 @@ def plot_time_offset(path, check, td_t_s, td_s, td_sigma_s, segments, fit) -> st
         a.fill_between(t, (td_s - td_sigma_s) * 1e3, (td_s + td_sigma_s) * 1e3, alpha=0.25, lw=0)
     a.axhline(check["td_fixed_s"] * 1e3, color="black", ls="--", label=f"fixed in this run {check['td_fixed_s'] * 1e3:+.2f} ms")
     _td_axes(a, "time since first frame [s]")
-    if segments is not None and fit and fit.get("slope_s") is not None:
-        v = np.asarray(segments[0])
-        e = np.asarray(segments[1])
-        b.plot(v, e * 1e3, "o", ms=4, label="segments")
-        vv = np.linspace(0, max(v.max(), 1e-3) * 1.05, 20)
-        b.plot(vv, (fit["slope_s"] * vv + fit["intercept_m"]) * 1e3, color="tab:red",
-               label=f"slope {fit['slope_s'] * 1e3:+.2f} ms, intercept {fit['intercept_m'] * 1e3:.1f} mm")
-        b.set_xlabel("segment speed [m/s]")
-        b.set_ylabel("mean position error [mm]")
-        _legend(b, 7)
-        b.grid(True, alpha=0.3)
-        b.set_title("this run: error vs speed (slope = a time offset)", fontsize=8)
-    else:
-        b.text(0.5, 0.5, "no ground truth: no error-vs-speed fit", ha="center", va="center", transform=b.transAxes)
+    _speed_panel(b, segments, fit, "this run: error vs speed (slope = a time offset)")
     title = "time_offset: td fixed"
     if check.get("td_difference_s") is not None:
         title += f", the data say {check['td_difference_s'] * 1e3:+.2f} ms more ({check['z']:.1f} sigma)"
