@@ -5,6 +5,13 @@ inspected, edited and rerun with ``vio run SEQ``.
     vio convert run.bag --out SEQ --calib camchain-imucam.yaml --imu-calib imu.yaml
     vio convert rosbag2_2024_05_01/ --out SEQ --calib camchain-imucam.yaml --image-topic /cam0/image_raw
     vio convert dataset-room1_512_16/ --out SEQ        (TUM-VI: calibration and exposure included)
+    vio convert eqvio --out SEQ [--delay-cam-ms 15]    (EuRoC V1_01_easy, 30 s, shipped in gtsam)
+    vio convert eqvio_processed_30s.csv --out SEQ      (the same, from an EqVIO processed CSV)
+
+``eqvio`` is gtsam's Data/eqvio_processed_30s.csv (vio_datasets.eqvio): IMU and undistorted
+feature tracks, calibration included, no images. --delay-cam-ms X writes its camera stamps X ms
+later than recorded (the true td becomes about -X ms; EuRoC itself is synchronised); the
+folder's NOTES.txt says so.
 
 Measurement times are the messages' header.stamp, not the bag's receive time; messages with
 a zero stamp are dropped, repeated or backward stamps are counted and sorted (printed below
@@ -31,10 +38,15 @@ from .timefmt import td_words
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from .rosbag import add_recording_arguments
     p.add_argument("recording", metavar="BAG_OR_MCAP",
-                   help="ROS1 .bag, ROS2 bag folder (metadata.yaml + .db3/.mcap), .mcap file, or "
-                        "a TUM-VI folder (dso/ + mav0/)")
+                   help="ROS1 .bag, ROS2 bag folder (metadata.yaml + .db3/.mcap), .mcap file, "
+                        "a TUM-VI folder (dso/ + mav0/), an EqVIO processed CSV, or 'eqvio' "
+                        "(gtsam's Data/eqvio_processed_30s.csv)")
     p.add_argument("--out", required=True, metavar="SEQ", help="sequence folder to create")
     p.add_argument("--force", action="store_true", help="write into an existing --out folder")
+    p.add_argument("--delay-cam-ms", type=float, default=None, metavar="X",
+                   help="EqVIO input only: write the camera stamps X ms LATER than recorded "
+                        "(written = recorded + X), i.e. a camera whose stamps are X ms late: "
+                        "true td about -X ms (t_imu = t_cam + td)")
     add_recording_arguments(p)
 
 
@@ -106,11 +118,43 @@ def convert_tumvi(folder, out, progress: bool = True):
     return seq
 
 
+def convert_eqvio(args, out: Path) -> int:
+    """vio convert eqvio | FILE.csv: gtsam's EqVIO-processed EuRoC excerpt -> folder."""
+    from .eqvio import gtsam_eqvio_path, write_eqvio_sequence
+
+    given = [o for o, v in (("--calib", args.calib), ("--imu-calib", args.imu_calib),
+                            ("--imu-topic", args.imu_topic), ("--image-topic", args.image_topic))
+             if v is not None]
+    if given:
+        raise VioError(f"{', '.join(given)}: not used with EqVIO input (the file carries its "
+                       f"calibration and has no topics)")
+    src = gtsam_eqvio_path() if args.recording == "eqvio" else Path(args.recording)
+    delay = args.delay_cam_ms or 0.0
+    seq = write_eqvio_sequence(out, src, delay_cam_ms=delay)
+    fr, imu = seq.frames, seq.imu
+    dur = (max(imu.t_ns[-1], fr.t_ns[-1]) - min(imu.t_ns[0], fr.t_ns[0])) * 1e-9
+    print(f"wrote {out}: {len(imu)} IMU samples, {len(fr)} frames, {len(seq.tracks)} track "
+          f"observations (pixels, zero-distortion pinhole), {dur:.1f} s, from {src}")
+    for k, v in sorted(seq.counters.items()):
+        print(f"  {k}: {v}")
+    if delay:
+        print(f"  camera stamps delayed by {delay:g} ms (written = recorded + {delay:g} ms): "
+              f"expect {td_words(-delay * 1e-3)} (t_imu = t_cam + td); noted in {out / 'NOTES.txt'}")
+    else:
+        print("  camera stamps as recorded (EuRoC is hardware-synchronised: td about 0)")
+    return 0
+
+
 def main(args) -> int:
+    from .eqvio import is_eqvio_csv
     from .kalibr import is_tumvi
 
     src, out = Path(args.recording), Path(args.out)
     _check_out(out, args.force)
+    if args.recording == "eqvio" or is_eqvio_csv(src):
+        return convert_eqvio(args, out)
+    if args.delay_cam_ms is not None:
+        raise VioError("--delay-cam-ms is only supported for EqVIO input (vio convert eqvio)")
     if src.is_dir() and is_tumvi(src):
         seq = convert_tumvi(src, out)
         wrote_calib = True
