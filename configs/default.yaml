@@ -51,13 +51,22 @@ static:                   # zero-velocity detection (a parked robot must not dri
   accel_max_m_s2: 0.04    # [m/s^2] max |mean accel - accel bias - gravity in body| over the interval
   max_velocity_m_s: 0.1   # [m/s] only a platform estimated slower than this can be declared static
   image_max_px: 2.0       # [px] max median feature displacement between frames (noise included)
+  spread_k: 0.0           # [-] >0: the accel/gyro tolerances above grow to this x (sample std / sqrt(n)) on a vibrating platform. Off: on real EuRoC V1_01 (rotors running while parked) 3.0 declared 108 frames static instead of 12 and ATE rose 44 -> 64 mm (the park is held by the still features anyway)
   zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint
   still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion pose constraint (rotation: /1 m)
 
 init:
   still_s: 0.8            # [s] IMU span looked at for static initialisation
-  motion_frames: 20       # [frames] frames used by the visual-inertial initialisation from motion
+  image_still_px: 2.0     # [px] static init: median feature displacement over still_s must stay below
+  motion_min_span_s: 1.0  # [s] initialisation from motion is first tried with this much data
+  motion_max_span_s: 2.5  # [s] ... the window grows to this span, then slides forward
+  motion_keyframes: 12    # [frames] frames of the window used (evenly spread in time)
   motion_retry_every: 5   # [frames] how often a failed initialisation from motion is retried
+  motion_min_features: 12 # [count] tracks the reference pair / structure needs (at least; up to 30 when tracks are plentiful)
+  motion_min_parallax_px: 12.0   # [px] rotation-compensated median parallax of the reference pair
+  motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
+  motion_max_scale_rel_sigma_full: 0.2  # [-] ... or this, once the window spans motion_max_span_s
+  give_up_after_s: 10.0   # [s] stop with the reason when not initialised this long after the first frame (0: never)
   bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias
   bias_accel_sigma: 0.2   # [m/s^2] prior sigma of the initial accel bias
   velocity_sigma: 0.05    # [m/s] prior sigma of the initial velocity (motion init: x10)

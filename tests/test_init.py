@@ -337,3 +337,76 @@ def test_static_init_on_simulator():
     # and a moving stretch of the same sequence is refused
     assert static_init(seq.imu, t1 + 10**9, t1 + 2 * 10**9, seq.imu_calib.gyroscope_noise_density,
                        seq.imu_calib.accelerometer_noise_density) is None
+
+
+# ------------------------------------------------------------ static on a vibrating platform
+
+
+def _parked_imu(seconds=2.0, vib_rms=0.3, vib_hz=120.0, gyro_vib=0.05, bg=(0.05, -0.06, 0.02),
+                accel_lowfreq=None, seed=5):
+    """A parked IMU (tilted, yaw 0.4) with rotor vibration: narrow-band, random phases,
+    sampled at 200 Hz (a 120 Hz vibration aliases to 80 Hz, as on a MEMS without an
+    anti-alias filter). accel_lowfreq: (amplitude m/s^2, Hz) of a slow real acceleration."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * 200)
+    t = np.arange(n) / 200.0
+    R = Rotation.from_euler("ZYX", [0.4, 0.03, -0.04]).as_matrix()
+    f = R.T @ -G_W
+    vib = np.zeros((n, 3))
+    gv = np.zeros((n, 3))
+    for k in range(5):
+        fr = vib_hz + rng.uniform(-3, 3)
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        vib += np.sin(2 * np.pi * fr * t[:, None] + ph) * rng.normal(1, 0.1, 3)
+        gv += np.sin(2 * np.pi * fr * t[:, None] + ph[::-1]) * rng.normal(1, 0.1, 3)
+    vib *= vib_rms / vib.std()
+    gv *= gyro_vib / gv.std()
+    acc = f + vib + rng.normal(0, ACCEL_ND * np.sqrt(200), (n, 3))
+    if accel_lowfreq is not None:
+        amp, hz = accel_lowfreq
+        acc[:, 0] += amp * np.sin(2 * np.pi * hz * t)
+    gyr = np.asarray(bg) + gv + rng.normal(0, GYRO_ND * np.sqrt(200), (n, 3))
+    return ImuData(t_ns=np.round(t * 1e9).astype(np.int64), gyro=gyr, accel=acc), R
+
+
+def test_static_init_accepts_rotor_vibration_and_a_large_gyro_bias():
+    # EuRoC V1_01 parked with rotors running: std |a| 0.2-0.3 m/s^2, gyro 0.03-0.08 rad/s,
+    # gyro bias 0.08 rad/s. Gravity and the bias only need the low frequencies.
+    bg = np.array([0.05, -0.06, 0.02])          # |bg| = 0.08 rad/s
+    imu, R = _parked_imu(vib_rms=0.3, gyro_vib=0.06, bg=bg)
+    res, reason = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True,
+                              feature_motion_px=0.4)
+    assert res is not None, reason
+    r, p = _roll_pitch(res.R_wb)
+    r0, p0 = _roll_pitch(R)
+    assert abs(np.rad2deg(r - r0)) < 0.2 and abs(np.rad2deg(p - p0)) < 0.2
+    np.testing.assert_allclose(res.bg, bg, atol=3e-3)
+
+
+def test_static_init_refuses_slow_motion_under_vibration():
+    # a 0.3 m/s^2, 1 Hz acceleration is motion, whatever the vibration around it
+    imu, _ = _parked_imu(vib_rms=0.3, accel_lowfreq=(0.3, 1.0))
+    res, reason = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True)
+    assert res is None and "accelerometer not still" in reason
+    # and a quiet IMU whose features move is not still either
+    imu, _ = _parked_imu(vib_rms=0.0, gyro_vib=0.0)
+    res, reason = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True,
+                              feature_motion_px=6.0)
+    assert res is None and "features move" in reason
+
+
+def test_static_init_bias_along_gravity_keeps_a_parked_start_parked():
+    # a 0.2 m/s^2 accelerometer bias: the component along gravity is what a still IMU sees;
+    # with it removed, the specific force predicted at rest matches the measured one exactly
+    rng = np.random.default_rng(2)
+    ba = np.array([0.03, -0.05, 0.19])
+    imu, R = _parked_imu(vib_rms=0.0, gyro_vib=0.0)
+    imu.accel = imu.accel + ba
+    res = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, ba_along_gravity=True)
+    assert res is not None
+    f_pred = res.R_wb.T @ -G_W + res.ba
+    np.testing.assert_allclose(f_pred, imu.accel.mean(0), atol=2e-3)
+    # without it, the residual the zero-velocity test sees is the bias along gravity
+    res0 = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND)
+    assert np.linalg.norm(res0.R_wb.T @ -G_W - imu.accel.mean(0)) > 0.1
+    del rng

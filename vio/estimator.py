@@ -283,6 +283,18 @@ class Estimator:
             self._add_factor(gtsam.PriorFactorPose3(C(0), self.T_bc0, gtsam.noiseModel.Diagonal.Sigmas(es)), set(), "ext_prior")
         self._attach_observations(kf)
 
+    def seed_landmarks(self, points: dict):
+        """World points of tracks known before the window (from the initialisation): the
+        chunks of the first keyframe start from them instead of waiting for triangulation."""
+        for tid, P in points.items():
+            self.track_point[int(tid)] = np.asarray(P, float)
+        for kf in self.window:
+            for c in kf.chunk:
+                t = int(self.ch_track[c])
+                if c >= 0 and t in self.track_point:
+                    self.ch_P[c] = self.track_point[t]
+                    self.ch_has_init[c] = True
+
     def _insert_kf(self, kf, pose, vel, bias):
         self.values.insert(X(kf.id), pose)
         self.values.insert(V(kf.id), vel)

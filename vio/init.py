@@ -182,29 +182,69 @@ def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, params: gtsam.Preintegrat
 # ----------------------------------------------------------------------------- static
 
 
-# Stillness thresholds. A still IMU shows white noise of per-sample standard deviation
-# sigma_d = noise_density * sqrt(rate_hz). The thresholds are STILL_K times that, but never
-# below a floor that real sensors on a parked vehicle (fans, engine idle) show:
-STILL_K = 4.0                    # x discrete noise sigma
-ACC_STD_FLOOR = 0.05             # m/s^2, std of |accel|
-GYRO_STD_FLOOR = 0.005           # rad/s, per-axis std of gyro
-ACC_NORM_TOL = 0.5               # m/s^2, | mean |accel| - g_norm | above this: not at rest
-GYRO_BIAS_MAX = 0.1              # rad/s, |mean gyro| above this: turning slowly, not a bias
+# Stillness. A parked platform is not a quiet one: rotors running on the ground or an idling
+# engine shake the IMU at tens to hundreds of Hz (EuRoC V1_01 parked: std |a| 0.2-1.1 m/s^2,
+# gyro std 0.01-0.08 rad/s per sample), while gravity and the biases only need the LOW
+# frequencies to be constant. So stillness is decided on block means (BLOCK_S long): a
+# vibration averages out of them, a motion does not. Their spread is compared with the white
+# noise of a mean of m samples (STILL_K x sigma_d / sqrt(m)), never below a floor; the floors
+# are what a parked MAV with its rotors running shows (V1_01, 0.1 s blocks: accel 0.03-0.10
+# m/s^2, gyro 0.003-0.007 rad/s; in flight: accel 0.09-1.0, gyro 0.03-0.15). The vibration
+# itself (the within-block spread) is deliberately not a reason to refuse. When the caller has
+# image tracks, the features must not move either: the decisive test, since a slow, smooth
+# motion can look quiet on an IMU, never in the image.
+BLOCK_S = 0.1                    # s, length of one block mean (20 samples at 200 Hz)
+STILL_K = 4.0                    # x the white-noise sigma of a block mean
+ACC_LP_FLOOR = 0.12              # m/s^2, floor of the block-mean threshold (per axis)
+GYRO_LP_FLOOR = 0.01             # rad/s, floor of the block-mean threshold (per axis)
+ACC_NORM_TOL = 0.5               # m/s^2, | |mean accel| - g_norm | above this: not at rest
+GYRO_BIAS_MAX = 0.2              # rad/s, |mean gyro| above this: turning slowly, not a bias
+IMAGE_STILL_PX = 2.0             # px, median feature displacement over the window (noise incl.)
 MIN_STILL_SAMPLES = 20
+
+# Motion: the raw (PnP-only) structure is checked before the bundle adjustment, which costs
+# most of the time; only a scale that is plainly unobservable (relative sigma above this in
+# the linear alignment, itself pessimistic) is refused there.
+PRECHECK_REL_SIGMA = 1.5
+
+
+def lowpass_spread(x: np.ndarray, t_ns: np.ndarray, block_s: float = BLOCK_S):
+    """(per-axis std of the block means, per-axis within-block std, samples per block) of a
+    signal x (N,3) sampled at t_ns, blocks of block_s seconds (at least 2 samples each)."""
+    t = (t_ns - t_ns[0]) * 1e-9
+    idx = np.floor(t / block_s).astype(np.int64)
+    _, inv, cnt = np.unique(idx, return_inverse=True, return_counts=True)
+    good = cnt[inv] >= 2
+    if good.sum() < 4 or (cnt >= 2).sum() < 3:
+        return np.full(3, np.inf), np.full(3, np.inf), 1.0
+    inv, x = inv[good], x[good]
+    nb = inv.max() + 1
+    c = np.bincount(inv, minlength=nb).astype(float)
+    keep = c > 0
+    means = np.stack([np.bincount(inv, x[:, k], nb) for k in range(3)], 1)[keep] / c[keep, None]
+    within = x - (np.stack([np.bincount(inv, x[:, k], nb) for k in range(3)], 1)
+                  / np.maximum(c, 1)[:, None])[inv]
+    return means.std(axis=0), within.std(axis=0), float(np.median(c[keep]))
 
 
 def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
                 accel_noise_density: float, g_norm: float = G_NORM,
-                ba_along_gravity: bool = False, return_reason: bool = False):
+                ba_along_gravity: bool = False, return_reason: bool = False,
+                feature_motion_px: float | None = None,
+                image_still_px: float = IMAGE_STILL_PX):
     """Static initialisation over the IMU samples with t0_ns <= t <= t1_ns.
 
-    Still when (thresholds above, sigma_d = density * sqrt(rate)):
-      std(|accel|)        < max(STILL_K * sigma_d,accel, ACC_STD_FLOOR)
-      max_axis std(gyro)  < max(STILL_K * sigma_d,gyro,  GYRO_STD_FLOOR)
-      | mean|accel| - g | < ACC_NORM_TOL   and   |mean gyro| < GYRO_BIAS_MAX.
+    Still when, with block means over BLOCK_S (see the comment above) and sigma_d the white
+    noise per sample (density * sqrt(rate)):
+      std(block means of accel) < max(STILL_K * sigma_d / sqrt(m), ACC_LP_FLOOR)   (per axis)
+      std(block means of gyro)  < max(STILL_K * sigma_d / sqrt(m), GYRO_LP_FLOOR)
+      | |mean accel| - g | < ACC_NORM_TOL,  |mean gyro| < GYRO_BIAS_MAX,
+      and feature_motion_px (median feature displacement across the window, when the caller
+      has tracks) < image_still_px.
     Returns a StaticInitResult (R_wb with yaw 0 and world z up, bg = mean gyro, ba = 0 or,
-    with ba_along_gravity, the residual (mean|a| - g) along the measured gravity direction),
-    or None when not still. With return_reason=True returns (result_or_None, reason)."""
+    with ba_along_gravity, the residual (|mean a| - g) along the measured gravity direction:
+    the accel bias component a still IMU can see; the horizontal components are absorbed by
+    the tilt), or None when not still. With return_reason=True returns (result_or_None, reason)."""
     def refuse(reason):
         log.info("static_init refused: %s", reason)
         return (None, reason) if return_reason else None
@@ -215,23 +255,34 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
         return refuse(f"only {n} IMU samples in the interval (need {MIN_STILL_SAMPLES})")
     acc = imu.accel[sel]
     gyr = imu.gyro[sel]
+    ts = imu.t_ns[sel]
     # the mean rate over the span: burst-stamped IMUs (equal stamps) have a zero median step
-    span = float(imu.t_ns[sel][-1] - imu.t_ns[sel][0]) * 1e-9
+    span = float(ts[-1] - ts[0]) * 1e-9
     rate = (n - 1) / span if span > 0 else 200.0
-    acc_thr = max(STILL_K * accel_noise_density * np.sqrt(rate), ACC_STD_FLOOR)
-    gyr_thr = max(STILL_K * gyro_noise_density * np.sqrt(rate), GYRO_STD_FLOOR)
-    an = np.linalg.norm(acc, axis=1)
-    acc_std = float(an.std())
-    gyr_std = float(gyr.std(axis=0).max())
+    a_lp, a_in, m = lowpass_spread(acc, ts)
+    g_lp, g_in, _ = lowpass_spread(gyr, ts)
+    if not np.all(np.isfinite(a_lp)):
+        # burst-stamped or too short to cut into blocks: raw spread against the noise
+        a_lp, a_in, m = acc.std(axis=0), np.zeros(3), 1.0
+        g_lp, g_in = gyr.std(axis=0), np.zeros(3)
+    acc_thr = max(STILL_K * accel_noise_density * np.sqrt(rate) / np.sqrt(m), ACC_LP_FLOOR)
+    gyr_thr = max(STILL_K * gyro_noise_density * np.sqrt(rate) / np.sqrt(m), GYRO_LP_FLOOR)
+    acc_std = float(a_lp.max())
+    gyr_std = float(g_lp.max())
     if acc_std >= acc_thr:
-        return refuse(f"accelerometer not still: std |a| = {acc_std:.3f} m/s^2 "
+        return refuse(f"accelerometer not still: low-passed std {acc_std:.3f} m/s^2 "
                       f">= {acc_thr:.3f}")
     if gyr_std >= gyr_thr:
-        return refuse(f"gyroscope not still: std = {gyr_std:.4f} rad/s >= {gyr_thr:.4f}")
+        return refuse(f"gyroscope not still: low-passed std {gyr_std:.4f} rad/s "
+                      f">= {gyr_thr:.4f}")
+    if feature_motion_px is not None and not feature_motion_px < image_still_px:
+        return refuse(f"features move: median displacement {feature_motion_px:.1f} px "
+                      f">= {image_still_px:.1f} px over the still window")
     a_mean = acc.mean(axis=0)
-    if abs(float(an.mean()) - g_norm) >= ACC_NORM_TOL:
-        return refuse(f"mean |a| = {an.mean():.2f} m/s^2 is not gravity ({g_norm:.2f}); "
-                      f"accelerating steadily or wrong units")
+    an = np.linalg.norm(acc, axis=1)
+    if abs(float(np.linalg.norm(a_mean)) - g_norm) >= ACC_NORM_TOL:
+        return refuse(f"mean |a| = {np.linalg.norm(a_mean):.2f} m/s^2 is not gravity "
+                      f"({g_norm:.2f}); accelerating steadily or wrong units")
     bg = gyr.mean(axis=0)
     if np.linalg.norm(bg) >= GYRO_BIAS_MAX:
         return refuse(f"mean gyro {np.linalg.norm(bg):.3f} rad/s is too large for a bias "
@@ -243,8 +294,8 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
         ba = (float(np.linalg.norm(a_mean)) - g_norm) * u
     res = StaticInitResult(R_wb=R_wb, bg=bg, ba=ba, v_w=np.zeros(3),
                            g_w=np.array([0.0, 0.0, -g_norm]),
-                           accel_norm_mean=float(an.mean()), accel_norm_std=acc_std,
-                           gyro_std=gyr_std, n_samples=n)
+                           accel_norm_mean=float(an.mean()), accel_norm_std=float(an.std()),
+                           gyro_std=float(gyr.std(axis=0).max()), n_samples=n)
     return (res, "ok") if return_reason else res
 
 
@@ -454,6 +505,10 @@ class _SfM:
 # ----------------------------------------------------------------------------- motion
 
 
+def _skew(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
 def _so3_log(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_rotvec()
 
@@ -568,8 +623,12 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     # sanity: the visual relative rotation must agree with the gyro (bias error allowed)
     R_vis_b = R_bc @ R.T @ R_bc.T            # R_b0_bj from vision
     ang = np.rad2deg(np.linalg.norm(_so3_log(R_vis_b.T @ R_b0_bk[j])))
-    if ang > 10.0:
-        raise _Refuse(f"visual rotation disagrees with the gyro by {ang:.1f} deg")
+    # an uncorrected gyro bias (up to GYRO_BIAS_MAX, estimated only later) turns the gyro's
+    # rotation by up to GYRO_BIAS_MAX * dt: that much disagreement is allowed, not more
+    tol = 5.0 + np.rad2deg(GYRO_BIAS_MAX * (frame_t_ns[j] - frame_t_ns[0]) * 1e-9)
+    if ang > tol:
+        raise _Refuse(f"visual rotation disagrees with the gyro by {ang:.1f} deg "
+                      f"(> {tol:.1f} deg): wrong extrinsic rotation or bad tracks")
     sfm.R[0], sfm.t[0] = np.eye(3), np.zeros(3)
     sfm.R[j], sfm.t[j] = R, t.ravel() / np.linalg.norm(t)
     sfm.triangulate_new()
@@ -595,11 +654,14 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
     depth = float(np.median(np.linalg.norm(np.array(list(sfm.points.values())), axis=1)))
     sig0 = 0.5 / focal_px * depth / np.sqrt(len(sfm.points))
-    pre = _align(imu, tk, R_c0_b, pbar_c, np.eye(3 * (len(posed) - 1)) * sig0 ** 2, params,
-                 bg, p_bc, g_norm, ba_prior_sigma, 3.0 * max_g_norm_error)
-    if pre["s_sigma"] / pre["s"] > 3.0 * max_scale_rel_sigma:
+    try:
+        pre = _align(imu, tk, R_c0_b, pbar_c, np.eye(3 * (len(posed) - 1)) * sig0 ** 2, params,
+                     bg, p_bc, g_norm, ba_prior_sigma, 3.0 * max_g_norm_error)
+    except _Refuse:
+        pre = None
+    if pre is not None and pre["s_sigma"] / pre["s"] > PRECHECK_REL_SIGMA:
         raise _Refuse(f"poor conditioning (before bundle adjustment): scale relative sigma "
-                      f"{pre['s_sigma'] / pre['s']:.2f} > 3 x {max_scale_rel_sigma}; "
+                      f"{pre['s_sigma'] / pre['s']:.2f} > {PRECHECK_REL_SIGMA}; "
                       f"too little acceleration")
 
     # --- 5. bundle adjustment; drop gross outliers, adjust again
@@ -626,7 +688,10 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     al = _align(imu, tk, R_c0_b, pbar_c, Cq, params, bg, p_bc, g_norm, ba_prior_sigma,
                 max_g_norm_error)
     s, s_sigma, g_c0, q, v_b = al["s"], al["s_sigma"], al["g_c0"], al["q"], al["v_b"]
-    if s_sigma / s > max_scale_rel_sigma:
+    # the linear alignment takes the SfM rotations as exact and cannot use the gyro beyond
+    # them: its sigma is pessimistic (measured 30-60 % where the refined scale is within
+    # 10 %). With the refinement, the gate is on the refinement's own posterior (below).
+    if not refine and s_sigma / s > max_scale_rel_sigma:
         raise _Refuse(f"poor conditioning: scale {s:.3g} +- {s_sigma:.2g} "
                       f"(relative sigma {s_sigma / s:.2f} > {max_scale_rel_sigma}); "
                       f"too little acceleration")
@@ -651,6 +716,12 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     if refine:
         _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
                    g_norm)
+        rel = result.scale_sigma / result.scale
+        if not result.refined or not np.isfinite(rel) or rel > max_scale_rel_sigma:
+            how = "visual-inertial refinement" if result.refined else "linear alignment"
+            raise _Refuse(f"poor conditioning: scale {result.scale:.3g} +- "
+                          f"{result.scale_sigma:.2g} from the {how} (relative sigma {rel:.2f} "
+                          f"> {max_scale_rel_sigma}); too little acceleration")
     return result
 
 
@@ -680,7 +751,7 @@ def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
     return bg
 
 
-def _solve_ls(A, b):
+def _solve_ls(A, b, want_cov: bool = True):
     """Dense least squares by the normal equations on unit-norm columns (the system is small;
     an SVD lstsq is ~10x slower here). Returns x, the covariance inflated by the residual
     chi2 per degree of freedom (when > 1), and the plain (A^T A)^-1. A numerically singular
@@ -693,6 +764,8 @@ def _solve_ls(A, b):
     except np.linalg.LinAlgError:
         raise _Refuse("poor conditioning: the alignment system is singular") from None
     x = scipy.linalg.cho_solve(cf, An.T @ b) / cn
+    if not want_cov:
+        return x, None, None
     r = A @ x - b
     chi2 = float(r @ r) / max(A.shape[0] - A.shape[1], 1)
     cov0 = scipy.linalg.cho_solve(cf, np.eye(len(cn))) / np.outer(cn, cn)
@@ -762,28 +835,59 @@ def _align(imu, tk, R_c0_b, pbar_c, Cq, params, bg, p_bc, g_norm, ba_sigma,
         return np.vstack([A_vis] + [A / lam for A in A_imu]), b_all
 
     lam = 1.0
+    free_ok = True
     for _ in range(3):
-        x, _, _ = _solve_ls(*system(lam))
+        x, _, _ = _solve_ls(*system(lam), want_cov=False)
         if not np.isfinite(x[il]) or x[il] <= 0:
-            raise _Refuse(f"poor conditioning: free alignment gives scale 1/{x[il]:.3g} <= 0")
+            free_ok = False
+            break
         lam = float(x[il])
-    g_free_norm = float(np.linalg.norm(x[ig:ig + 3] / lam))
-    if not np.isfinite(g_free_norm) or abs(g_free_norm - g_norm) > max_g_norm_error:
-        raise _Refuse(f"poor conditioning: free alignment gives |g| = {g_free_norm:.2f} m/s^2 "
-                      f"(expected {g_norm:.2f}, tolerance {max_g_norm_error:.1f})")
-    ghat = x[ig:ig + 3] / np.linalg.norm(x[ig:ig + 3])
-    for _ in range(4):
+    g_free_norm = float(np.linalg.norm(x[ig:ig + 3] / lam)) if free_ok else float("nan")
+    if not free_ok or not np.isfinite(g_free_norm) or abs(g_free_norm - g_norm) > max_g_norm_error:
+        # The free solve ignores |g| = g_norm, the strongest constraint there is; with weak
+        # acceleration its optimum can sit at a negative or absurd scale. Scan the scale
+        # instead (the problem is linear for a fixed one) with |g| as a soft constraint.
+        lam, ghat = _scale_scan(system, il, ig, g_norm)
+        if lam is None:
+            raise _Refuse("poor conditioning: no scale explains the IMU and the structure "
+                          "(free alignment and scale scan both failed)")
+    else:
+        ghat = x[ig:ig + 3] / np.linalg.norm(x[ig:ig + 3])
+    fixed_lam = False
+    lam_start, ghat_start = lam, ghat
+    it = 0
+    while it < 4:
+        it += 1
         tmp = np.array([1.0, 0.0, 0.0]) if abs(ghat[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         b1 = np.cross(ghat, tmp)
         b1 /= np.linalg.norm(b1)
         B = np.stack([b1, np.cross(ghat, b1)], axis=1)
         A, b = system(lam)
         Ag = A[:, ig:ig + 3]
-        A2 = np.hstack([A[:, :ig], Ag @ B, (A[:, il] + Ag @ (g_norm * ghat))[:, None]])
-        y, cov, cov0 = _solve_ls(A2, b)
-        lam = float(y[-1])
-        if not np.isfinite(lam) or lam <= 0:
-            raise _Refuse(f"poor conditioning: refined scale 1/{lam:.3g} <= 0")
+        col = (A[:, il] + Ag @ (g_norm * ghat))[:, None]
+        if fixed_lam:
+            # scale held at the scan's value; gravity direction and the rest solved for
+            A2 = np.hstack([A[:, :ig], Ag @ B])
+            y, cov, cov0 = _solve_ls(A2, b - col[:, 0] * lam)
+            A2 = np.hstack([A2, col])
+            cov = scipy.linalg.block_diag(cov, np.zeros((1, 1)))
+            cov0 = scipy.linalg.block_diag(cov0, np.zeros((1, 1)))
+            y = np.r_[y, lam]
+        else:
+            A2 = np.hstack([A[:, :ig], Ag @ B, col])
+            y, cov, cov0 = _solve_ls(A2, b)
+        lam_new = float(y[-1])
+        if not np.isfinite(lam_new) or lam_new <= 0:
+            # the linearised sphere step left the positive scales: restart from a scan
+            # with the scale held (the refinement that follows frees it again)
+            if fixed_lam:
+                raise _Refuse(f"poor conditioning: refined scale 1/{lam_new:.3g} <= 0")
+            lam, ghat = _scale_scan(system, il, ig, g_norm)
+            if lam is None:
+                raise _Refuse(f"poor conditioning: refined scale 1/{lam_new:.3g} <= 0")
+            fixed_lam, it = True, 0
+            continue
+        lam = lam_new
         gam = lam * g_norm * ghat + B @ y[ig:ig + 2]
         ghat = gam / np.linalg.norm(gam)
     S_ba = cov0 @ A2.T @ np.vstack([np.zeros((nq, 3))] + M_ba)
@@ -791,6 +895,42 @@ def _align(imu, tk, R_c0_b, pbar_c, Cq, params, bg, p_bc, g_norm, ba_sigma,
     return dict(s=1.0 / lam, s_sigma=float(np.sqrt(var_s)) / lam ** 2, g_c0=g_norm * ghat,
                 q=[np.zeros(3)] + list(y[:nq].reshape(n - 1, 3)),
                 v_b=y[iu:ig].reshape(n, 3) / lam, g_free_norm=g_free_norm, pims=pims)
+
+
+def _scale_scan(system, il, ig, g_norm, g_sigma=0.3, n=61):
+    """Grid search of lam = 1/scale over four decades around 1 (SfM units: |t_ref| = 1):
+    for each lam the alignment is a linear least squares in the other unknowns; its cost plus
+    ((|g| - g_norm) / g_sigma)^2 picks the best lam (refined by a parabola in log lam).
+    Returns (lam, gravity direction in c0) or (None, None)."""
+    grid = np.logspace(-2, 2, n)
+    costs, dirs = [], []
+    for lam in grid:
+        A, b = system(lam)
+        keep = np.ones(A.shape[1], bool)
+        keep[il] = False
+        try:
+            x, _, _ = _solve_ls(A[:, keep], b - A[:, il] * lam, want_cov=False)
+        except _Refuse:
+            costs.append(np.inf)
+            dirs.append(None)
+            continue
+        r = A[:, keep] @ x - (b - A[:, il] * lam)
+        gam = x[ig:ig + 3]
+        gn = float(np.linalg.norm(gam)) / lam
+        costs.append(float(r @ r) + ((gn - g_norm) / g_sigma) ** 2)
+        dirs.append(gam / max(np.linalg.norm(gam), 1e-300))
+    costs = np.asarray(costs)
+    if not np.any(np.isfinite(costs)):
+        return None, None
+    k = int(np.argmin(costs))
+    lam = float(grid[k])
+    if 0 < k < n - 1 and np.all(np.isfinite(costs[k - 1:k + 2])):
+        c0, c1, c2 = costs[k - 1:k + 2]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            step = np.log(grid[1] / grid[0])
+            lam = float(np.exp(np.log(grid[k]) + 0.5 * (c0 - c2) / den * step))
+    return lam, dirs[k]
 
 
 def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
@@ -876,5 +1016,20 @@ def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
     j = posed.index(res.ref_pair[1])
     c = [p + R @ T_BS[:3, 3] for R, p in zip(res.R_wb, res.p_wb)]
     res.scale = float(np.linalg.norm(c[j] - c[0]))
+    # the refinement's own scale sigma: the posterior sigma of the newest camera centre along
+    # the baseline from the first (whose position the gauge prior pins), over that baseline
     res.scale_sigma = res.scale_sigma * res.scale / res.linear_scale
+    try:
+        last = n - 1
+        cov = gtsam.Marginals(graph, out).marginalCovariance(X(last))
+        Rl = out.atPose3(X(last)).rotation().matrix()
+        # Pose3 tangent [rot, trans] in the body frame; the camera centre moves with both
+        J = np.hstack([-Rl @ _skew(T_BS[:3, 3]), Rl])
+        d = c[last] - c[0]
+        u = d / np.linalg.norm(d)
+        sig = float(np.sqrt(u @ J @ cov @ J.T @ u))
+        res.scale_sigma = res.scale * sig / float(np.linalg.norm(d))
+    except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
+        log.info("no marginal covariance from the refinement (%s); keeping the alignment's "
+                 "scale sigma", err)
     res.refined = True

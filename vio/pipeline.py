@@ -25,6 +25,7 @@ from vio_factors.imu import ImuBuffer
 from gtsam.symbol_shorthand import B, V, X
 
 from .estimator import Estimator
+from .initializer import Initialiser
 from . import preprocess
 
 MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
@@ -108,7 +109,11 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     f_expected = pose.rotation().unrotate(-est.gravity)
     acc_res = np.linalg.norm(ac.mean(0) - bias.accelerometer() - f_expected)
     gyr_res = np.linalg.norm(gy.mean(0) - bias.gyroscope())
-    if acc_res > sc["accel_max_m_s2"] or gyr_res > sc["gyro_max_rad_s"]:
+    # a vibrating platform (rotors, engine idle) reads a noisy mean over one frame interval:
+    # the tolerance grows with what the sample spread explains for a mean of n samples
+    acc_tol = max(sc["accel_max_m_s2"], sc["spread_k"] * float(ac.std(0).max()) / np.sqrt(n))
+    gyr_tol = max(sc["gyro_max_rad_s"], sc["spread_k"] * float(gy.std(0).max()) / np.sqrt(n))
+    if acc_res > acc_tol or gyr_res > gyr_tol:
         return False
     # constant-velocity motion reads like standstill on an IMU: also require a slow estimate
     if np.linalg.norm(est.values.atVector(V(kf.id))) > sc["max_velocity_m_s"]:
@@ -124,6 +129,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     """Run VIO on `source` and write the run directory. overrides: td_mode, td_init_ms,
     models (list of effect names), frontend ('tracks'|'klt'), window, any config section."""
     t_wall0 = time.perf_counter()
+    t_cpu0 = time.process_time()
     cfg = config if isinstance(config, dict) else load_config(config)
     cfg = json.loads(json.dumps(cfg))
     models = list(overrides.pop("models", None) or cfg["models"]["enabled"] or [])
@@ -197,42 +203,56 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     rows = []
     frames_used = 0
     skipped = 0
-    initialised = False
-    init_kind = None
     n = cam_t.shape[0]
+    initer = Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_init_ms * 1e-3)
+    init = None
     bar = tqdm(total=n, desc="vio run", unit="frame", disable=not progress, leave=False)
     prev_obs = None
-    for f in range(n):
-        bar.update(1)
+    f = 0
+    while f < n:
+        if init is None:
+            bar.update(1)
         tid, xy, vel, row_c, uv = obs[f]
         t_state_guess = cam_t[f] + td_init_ms * 1e-3
         if t_state_guess <= imu_t[0] + 1e-3 or t_state_guess >= imu_t[-1] - 1e-3:
-            skipped += 1
-            continue
-        if not initialised:
-            kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
-            init = _initialise(seq, est, kf, cfg, imu_t, t_ref_ns, f, obs, cam_t, td_init_ms)
-            if init is None:
+            if init is None or f > init.decided_frame:
                 skipped += 1
-                est.next_id -= 1
+            f += 1
+            continue
+        if init is None:
+            init = initer.step(f)      # raises VioError after init.give_up_after_s
+            if init is None:
+                f += 1
                 continue
-            initialised = True
-            init_kind = init
-        else:
-            kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
-            static = _is_static(est, imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
-            est.add_keyframe(kf, static)
-            est.select_keyframe()
+            # start at the first frame of the data the initialisation used; frames between
+            # it and the decision frame are fed again below, now with a state
+            s = init.start_frame
+            kf = est.make_keyframe(cam_t[s], exposure_s[s], *obs[s][:3], obs[s][3])
+            est.initialise(kf, init.R_wb, init.p_wb, init.v_w, init.bg, init.ba,
+                           moving=init.kind == "motion")
+            est.seed_landmarks(init.landmarks)
+            prev_obs = obs[s]
+            res = est.optimise()
+            frames_used += 1
+            rows.append((t_ref_ns, res))
+            f = s + 1
+            continue
+        if f > init.decided_frame:
+            bar.update(1)
+        kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
+        static = _is_static(est, imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
+        est.add_keyframe(kf, static)
+        est.select_keyframe()
         prev_obs = obs[f]
         res = est.optimise()
         frames_used += 1
         rows.append((t_ref_ns, res))
         if est.window_full():
             est.marginalise_oldest()
+        f += 1
     bar.close()
-    if not initialised:
-        raise VioError("could not initialise: no still period at the start and the "
-                       "visual-inertial initialisation from motion failed")
+    if init is None:
+        raise VioError(initer.failure_message())
     est.flush()
     t_w0 = time.perf_counter()
     _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
@@ -243,6 +263,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     counters = dict(seq.counters)
     counters.update({k: v for k, v in est.counters.__dict__.items()})
     counters["frames_skipped_outside_imu"] = skipped
+    counters["frames_before_init"] = int(init.start_frame - initer.first)
     summary = {
         "sequence": str(Path(source).resolve()),
         "td_mode": td_mode,
@@ -259,7 +280,12 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
         "duration_s": duration,
         "wall_time_s": wall,
         "realtime_factor": duration / wall if wall > 0 else None,
-        "initialisation": init_kind,
+        "cpu_time_s": time.process_time() - t_cpu0,
+        "realtime_per_cpu_s": duration / max(time.process_time() - t_cpu0, 1e-9),
+        "initialisation": init.kind,
+        "init_time_s": float(cam_t[init.start_frame] - cam_t[initer.first]),
+        "init_decided_at_s": float(cam_t[init.decided_frame] - cam_t[initer.first]),
+        "init_details": dict(init.details, **initer.summary()),
         "frontend": frontend,
         "status_counts": {s: sum(1 for _, r in rows if r.status == s) for s in ("estimating", "held", "fixed")},
         "stage_times_s": dict(est.times.as_dict(), io=round(t_io, 4)),
@@ -281,42 +307,6 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
         except ImportError:
             pass
     return summary
-
-
-def _initialise(seq, est, kf, cfg, imu_t, t_ref_ns, f, obs, cam_t, td_init_ms):
-    from .init import static_init
-    ic = cfg["init"]
-    t0 = kf.t_state
-    t0_ns = t_ref_ns + int(round(t0 * 1e9))
-    t1_ns = t0_ns + int(round(ic["still_s"] * 1e9))
-    res = static_init(seq.imu, t0_ns - int(0.1e9), t1_ns, seq.imu_calib.gyroscope_noise_density,
-                      seq.imu_calib.accelerometer_noise_density, g_norm=cfg["imu"]["gravity"])
-    if res is not None:
-        est.initialise(kf, res.R_wb, np.zeros(3), np.zeros(3), res.bg, res.ba, moving=False)
-        return "static"
-    from .init import motion_init
-    nfr = int(ic["motion_frames"])
-    if getattr(est, "_motion_tries", 0) and f % int(ic["motion_retry_every"]):
-        return None
-    est._motion_tries = getattr(est, "_motion_tries", 0) + 1
-    if f + nfr > len(obs):
-        return None
-    ft = seq.frames.t_ns[f:f + nfr] + int(round(td_init_ms * 1e6))
-    mres = motion_init(seq.imu, ft, [(o[0], o[1]) for o in obs[f:f + nfr]], seq.cam.T_BS,
-                       bg0=np.zeros(3), g_norm=cfg["imu"]["gravity"], n_frames=nfr,
-                       focal_px=est.focal, gyro_noise_density=seq.imu_calib.gyroscope_noise_density,
-                       accel_noise_density=seq.imu_calib.accelerometer_noise_density)
-    if not mres.success:
-        return None
-    est.initialise(kf, mres.R_wb[0], mres.p_wb[0], mres.v_w[0], mres.bg, mres.ba, moving=True)
-    for tid, P in mres.landmarks.items():
-        est.track_point[int(tid)] = np.asarray(P, float)
-    for c in kf.chunk:
-        t = int(est.ch_track[c])
-        if t in est.track_point:
-            est.ch_P[c] = est.track_point[t]
-            est.ch_has_init[c] = True
-    return "motion"
 
 
 def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models, cfg):

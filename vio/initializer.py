@@ -1,0 +1,230 @@
+"""When and from what the estimator starts: the initialisation driver of `vio run`.
+
+vio.init holds the two pure initialisations (static_init, motion_init); this module decides,
+frame by frame, which one to try on which data, remembers why each attempt refused, and gives
+up with a one-line reason after a configurable span instead of reading a whole sequence.
+
+* Static: at frame f, the IMU over [t_f, t_f + init.still_s] and the features of the frames
+  in that span (they must not move). Vibration is allowed (see vio.init.static_init).
+* From motion: the frames since a start frame s, up to frame f (no look-ahead), thinned to
+  at most init.motion_keyframes frames evenly spread in time. Attempts begin once the span
+  reaches init.motion_min_span_s, repeat every init.motion_retry_every frames while the span
+  grows to init.motion_max_span_s, then the start slides forward. Accelerations over a
+  second or two are what pin scale and gravity (VINS-Mono spans its 10 keyframes over
+  seconds); one second at 1-2 m/s is not enough (measured: scale sigma 30-60 %).
+
+The result names the frame the estimator starts at (the first frame of the data used) and
+the frame at which the decision was taken, so summary.json can say how and when.
+"""
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vio_datasets.errors import VioError
+
+from .init import motion_init, static_init
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class InitOutcome:
+    kind: str                    # "static" | "motion"
+    start_frame: int             # the estimator's first keyframe
+    decided_frame: int           # the newest frame whose data the decision used
+    R_wb: np.ndarray
+    p_wb: np.ndarray
+    v_w: np.ndarray
+    bg: np.ndarray
+    ba: np.ndarray
+    landmarks: dict = field(default_factory=dict)   # track id -> world point (motion only)
+    details: dict = field(default_factory=dict)
+
+
+# refusal categories -> what would help (the first matching key wins)
+_ADVICE = (
+    ("acceleration", "too little acceleration for scale: start with a still period, or move "
+                     "faster / turn more in the first seconds"),
+    ("parallax", "the camera barely translates: translate (not only rotate) or start still"),
+    ("too few features", "too few tracked features per frame: check cam0/tracks.csv or the "
+                         "front end"),
+    ("reconstruction", "the structure from motion failed: too few or inconsistent tracks"),
+    ("disagrees with the gyro", "the visual rotation disagrees with the gyro: check the "
+                                "camera-IMU extrinsic rotation (cam0/sensor.yaml T_BS)"),
+    ("not still", "no still period and no successful initialisation from motion"),
+)
+
+
+def advice_for(reason: str) -> str:
+    for key, text in _ADVICE:
+        if key in reason:
+            return text
+    return "check the IMU and track inputs"
+
+
+def _category(reason: str) -> str:
+    for key, _ in _ADVICE:
+        if key in reason:
+            return key
+    return reason.split(":")[0][:60]
+
+
+class Initialiser:
+    """Feed frame indices in increasing order to step(); it returns an InitOutcome once one
+    initialisation succeeds. Raises VioError (one line, with the reason of the last refusals
+    and what would help) when the data has run past init.give_up_after_s."""
+
+    def __init__(self, seq, obs, cam_t: np.ndarray, t_ref_ns: int, focal: float, cfg: dict,
+                 td_s: float):
+        self.seq = seq
+        self.obs = obs
+        self.cam_t = np.asarray(cam_t, float)
+        self.t_ref_ns = int(t_ref_ns)
+        self.focal = float(focal)
+        self.cfg = cfg
+        self.ic = cfg["init"]
+        self.td_s = float(td_s)
+        self.first = None
+        self.start = None            # motion window start frame
+        self.last_try = None
+        self.refusals: list = []     # (frame, kind, reason)
+        self.attempts = Counter()
+
+    # ---------------------------------------------------------------- helpers
+    def _t_ns(self, f: int) -> int:
+        """Frame f's instant in the IMU clock, ns (t_cam + td)."""
+        return self.t_ref_ns + int(round((self.cam_t[f] + self.td_s) * 1e9))
+
+    def _median_motion_px(self, f0: int, f1: int) -> float | None:
+        """Median pixel displacement of the tracks common to frames f0 and f1 (None when
+        fewer than 8 are shared: the image cannot tell then)."""
+        a, b = self.obs[f0], self.obs[f1]
+        _, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
+        if ia.size < 8:
+            return None
+        return float(np.median(np.linalg.norm(a[4][ia] - b[4][ib], axis=1)))
+
+    def _refuse(self, f, kind, reason):
+        self.refusals.append((f, kind, reason))
+        log.info("initialisation at frame %d (%s) refused: %s", f, kind, reason)
+
+    # ---------------------------------------------------------------- attempts
+    def _try_static(self, f: int) -> InitOutcome | None:
+        ic = self.ic
+        t0 = self._t_ns(f)
+        t1 = t0 + int(round(float(ic["still_s"]) * 1e9))
+        if t1 > int(self.seq.imu.t_ns[-1]):
+            return None
+        f_end = int(np.searchsorted(self.cam_t, self.cam_t[f] + float(ic["still_s"]), "right")) - 1
+        motion = self._median_motion_px(f, f_end) if f_end > f else None
+        imc = self.seq.imu_calib
+        self.attempts["static"] += 1
+        res, reason = static_init(self.seq.imu, t0, t1, imc.gyroscope_noise_density,
+                                  imc.accelerometer_noise_density,
+                                  g_norm=self.cfg["imu"]["gravity"], ba_along_gravity=True,
+                                  return_reason=True, feature_motion_px=motion,
+                                  image_still_px=float(ic["image_still_px"]))
+        if res is None:
+            self._refuse(f, "static", reason)
+            return None
+        return InitOutcome("static", f, max(f_end, f), res.R_wb, np.zeros(3), np.zeros(3),
+                           res.bg, res.ba,
+                           details={"accel_lowpass_ok": True, "feature_motion_px": motion})
+
+    def _keyframes(self, s: int, f: int) -> list[int]:
+        """At most init.motion_keyframes frames of [s, f], evenly spread in time, both ends
+        included, only frames with tracks."""
+        cand = [k for k in range(s, f + 1) if len(self.obs[k][0]) > 0]
+        nk = int(self.ic["motion_keyframes"])
+        if len(cand) <= nk:
+            return cand
+        t = self.cam_t[cand]
+        want = np.linspace(t[0], t[-1], nk)
+        idx = sorted(set(int(np.argmin(np.abs(t - w))) for w in want))
+        return [cand[i] for i in idx]
+
+    def _try_motion(self, f: int) -> InitOutcome | None:
+        ic = self.ic
+        if self.start is None:
+            self.start = f
+        max_span = float(ic["motion_max_span_s"])
+        while self.cam_t[f] - self.cam_t[self.start] > max_span + 1e-9:
+            self.start += 1
+        span = self.cam_t[f] - self.cam_t[self.start]
+        if span < float(ic["motion_min_span_s"]) - 1e-9:
+            return None
+        if self.last_try is not None and f - self.last_try < int(ic["motion_retry_every"]):
+            return None
+        self.last_try = f
+        kfs = self._keyframes(self.start, f)
+        if len(kfs) < 4:
+            self._refuse(f, "motion", f"too few features: only {len(kfs)} frames with tracks")
+            return None
+        ft = np.array([self._t_ns(k) for k in kfs], np.int64)
+        imc = self.seq.imu_calib
+        n_tracks = float(np.median([len(self.obs[k][0]) for k in kfs]))
+        min_feat = int(max(int(ic["motion_min_features"]), min(30, 0.5 * n_tracks)))
+        self.attempts["motion"] += 1
+        res = motion_init(self.seq.imu, ft, [(self.obs[k][0], self.obs[k][1]) for k in kfs],
+                          self.seq.cam.T_BS, bg0=np.zeros(3), g_norm=self.cfg["imu"]["gravity"],
+                          n_frames=len(kfs), focal_px=self.focal,
+                          min_parallax_px=float(ic["motion_min_parallax_px"]),
+                          min_features=min_feat,
+                          gyro_noise_density=imc.gyroscope_noise_density,
+                          accel_noise_density=imc.accelerometer_noise_density,
+                          max_scale_rel_sigma=self._scale_gate(span))
+        if not res.success:
+            self._refuse(f, "motion", res.reason)
+            return None
+        used = [kfs[i] for i in res.frame_indices]
+        s0 = used[0]
+        i0 = 0
+        return InitOutcome("motion", s0, f, res.R_wb[i0], res.p_wb[i0], res.v_w[i0], res.bg,
+                           res.ba, landmarks=dict(res.landmarks),
+                           details={"keyframes": len(used), "span_s": float(span),
+                                    "scale_rel_sigma": float(res.scale_sigma / res.scale),
+                                    "reprojection_rms_px": float(res.reprojection_rms_px),
+                                    "refined": bool(res.refined)})
+
+    def _scale_gate(self, span: float) -> float:
+        """The scale's relative sigma accepted: init.motion_max_scale_rel_sigma while the
+        window still grows (a longer one will do better), the looser
+        init.motion_max_scale_rel_sigma_full once it spans init.motion_max_span_s (waiting
+        longer would not help: the motion itself is weak). The estimator keeps the initial
+        scale error for seconds (measured: 20 % low over the first 5 s of a 1.2 m/s
+        figure-8 initialised at 17 %), so the early gate is strict."""
+        full = span >= float(self.ic["motion_max_span_s"]) - 1e-6
+        key = "motion_max_scale_rel_sigma_full" if full else "motion_max_scale_rel_sigma"
+        return float(self.ic[key])
+
+    # ---------------------------------------------------------------- driver
+    def step(self, f: int) -> InitOutcome | None:
+        if self.first is None:
+            self.first = f
+        give_up = float(self.ic["give_up_after_s"])
+        if give_up > 0 and self.cam_t[f] - self.cam_t[self.first] > give_up:
+            raise VioError(self.failure_message())
+        out = self._try_static(f)
+        if out is None:
+            out = self._try_motion(f)
+        return out
+
+    def failure_message(self) -> str:
+        span = float(self.ic["give_up_after_s"])
+        motion = [r for _, k, r in self.refusals if k == "motion"]
+        last = (motion or [r for _, _, r in self.refusals] or ["no attempt was possible"])
+        recent = last[-8:]
+        cat = Counter(_category(r) for r in recent).most_common(1)[0][0]
+        reason = next(r for r in reversed(recent) if _category(r) == cat)
+        return (f"could not initialise in the first {span:g} s "
+                f"({self.attempts['static']} static and {self.attempts['motion']} motion "
+                f"attempts); last refusal: {reason}; {advice_for(reason)} "
+                f"(or raise init.give_up_after_s)")
+
+    def summary(self) -> dict:
+        return {"attempts": dict(self.attempts),
+                "refusals": Counter(_category(r) for _, _, r in self.refusals).most_common()}
