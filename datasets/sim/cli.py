@@ -10,7 +10,17 @@ Effects (--effect NAME[:param=value,...], repeatable; names as in `vio run --mod
   frame_drops:rate=0.05[,seed=S]    dropped frames, stamps from the driver's local count
   extrinsics:rot_deg=1,trans_cm=2   wrong camera-IMU extrinsics written to cam0/sensor.yaml
 
+Realism knobs (all off by default; see datasets/sim/knobs.py for the models):
+  --vibration RMS [--vibration-hz 120] [--vibration-gyro RMS]   rotor vibration of the IMU,
+        narrow band, sampled at the IMU rate (120 Hz at 200 Hz aliases to 80 Hz), also while
+        still; the camera pose is not perturbed (0.3 m/s^2 at 120 Hz moves it 0.5 um)
+  --gyro-bias RAD_S|x,y,z  --accel-bias M_S2|x,y,z   initial IMU biases
+  --max-tracks N                 tracks per frame cap (tracks stay long-lived)
+  --outliers FRAC [--outlier-switch SHARE]   bad matches (displaced 5-50 px, or id switches)
+  --preset v101like              25 tracks, 5 % outliers, 0.3 m/s^2 vibration, 0.08 rad/s gyro bias
+
 Example: vio simulate --route slalom --speed 3.4 --duration 60 --effect time_offset:td_ms=-12 --out SEQ
+         vio simulate --route figure8 --preset v101like --accel-bias 0.2 --out SEQ_HARD
 """
 from __future__ import annotations
 
@@ -18,6 +28,8 @@ import argparse
 import shutil
 import time
 from pathlib import Path
+
+from .knobs import PRESETS, VIB_HZ
 
 ROUTE_CHOICES = ("slalom", "figure8", "shake", "corridor", "drive_park_drive")
 
@@ -42,7 +54,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--landmarks", type=int, default=None, help="number of landmarks (default: automatic)")
     p.add_argument("--camera-phase-ms", type=float, default=0.0,
                    help="frame instants this long after an IMU sample instant, ms (default 0)")
-    p.add_argument("--max-tracks", type=int, default=150, help="tracks per frame cap (default 150)")
+    p.add_argument("--max-tracks", type=int, default=None, metavar="N",
+                   help="tracks per frame cap (default 150; v101like: 25)")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="bundle of realism knobs; explicit options override it. v101like: "
+                        "--max-tracks 25 --outliers 0.05 --vibration 0.3 --gyro-bias 0.08")
+    p.add_argument("--vibration", type=float, default=None, metavar="RMS",
+                   help="rotor vibration of the IMU: accel RMS per axis, m/s^2 (default 0 = off)")
+    p.add_argument("--vibration-hz", type=float, default=None, metavar="F",
+                   help=f"vibration band centre, Hz (default {VIB_HZ:g}; narrow band +-3 %%; sampled "
+                        "at the IMU rate without anti-alias filter: 120 Hz at 200 Hz shows at 80 Hz)")
+    p.add_argument("--vibration-gyro", type=float, default=None, metavar="RMS",
+                   help="vibration gyro RMS per axis, rad/s (default 0.05 rad/s per 0.3 m/s^2 "
+                        "of --vibration)")
+    p.add_argument("--gyro-bias", default=None, metavar="RAD_S|x,y,z",
+                   help="initial gyro bias: magnitude in rad/s (random direction from the seed) or "
+                        "components x,y,z (default: N(0, 0.002 rad/s) per axis; a negative first "
+                        "component needs '=': --gyro-bias=-0.05,0,0)")
+    p.add_argument("--accel-bias", default=None, metavar="M_S2|x,y,z",
+                   help="initial accel bias: magnitude in m/s^2 (random direction from the seed) or "
+                        "components x,y,z (default: N(0, 0.02 m/s^2) per axis; a negative first "
+                        "component needs '=': --accel-bias=-0.1,0,0)")
+    p.add_argument("--outliers", type=float, default=None, metavar="FRAC",
+                   help="fraction of track observations that are bad matches (default 0): displaced "
+                        "5-50 px, or a track switched to another landmark for 2-8 frames (same id)")
+    p.add_argument("--outlier-switch", type=float, default=None, metavar="SHARE",
+                   help="share of the outliers that are id switches (default 0.25)")
     p.add_argument("--no-imu-noise", action="store_true", help="exact IMU, zero biases")
     p.add_argument("--out", default=None, help="sequence folder to write (default sim_<route>_s<seed>)")
     p.add_argument("--force", action="store_true", help="replace an existing simulated sequence at --out")
@@ -84,6 +121,55 @@ def describe_truth(truth: dict) -> list[str]:
         e = effs["extrinsics"]
         lines.append(f"extrinsics: written T_BS off by {e['rot_deg']:g} deg and {e['trans_cm']:g} cm "
                      f"(true T_BS in the truth file)")
+    lines += describe_knobs(truth)
+    return lines
+
+
+def _bias_words(vec, request, unit: str, scale: str) -> str:
+    import numpy as np
+
+    v = np.asarray(vec, float)
+    comp = ", ".join(f"{x:+.4g}" for x in v)
+    how = ("default random draw" if request is None else
+           "magnitude as requested, random direction" if not isinstance(request, list) else
+           "components as requested")
+    return f"|b| = {np.linalg.norm(v):.4g} {unit} ({comp}; {how}; {scale})"
+
+
+def describe_knobs(truth: dict) -> list[str]:
+    """The realism knobs of a truth in words (nothing for knobs that are off)."""
+    lines = []
+    if truth.get("preset"):
+        lines.append(f"preset {truth['preset']}: " + ", ".join(
+            f"{k}={v:g}" for k, v in PRESETS[truth["preset"]].items()) + " (explicit options override)")
+    v = truth.get("vibration")
+    if v:
+        lines.append(f"vibration: {v['accel_rms_m_s2']:g} m/s^2 and {v['gyro_rms_rad_s']:g} rad/s RMS per "
+                     f"axis, narrow band {v['band_hz'][0]:.1f}-{v['band_hz'][1]:.1f} Hz; sampled at "
+                     f"{v['imu_rate_hz']:g} Hz it shows at {v['aliased_hz']:g} Hz (aliased); present "
+                     f"while still too; zero mean, not in the gt biases; camera pose not perturbed "
+                     f"(displacement {v['displacement_rms_m'] * 1e6:.2g} um RMS); equivalent white "
+                     f"density {v['equivalent_accel_density']:.3g} m/s^2/sqrt(Hz), "
+                     f"{v['equivalent_gyro_density']:.3g} rad/s/sqrt(Hz) (sensor.yaml keeps the nominal)")
+    if "gyro_bias_init_rad_s" in truth:
+        lines.append("initial gyro bias " + _bias_words(truth["gyro_bias_init_rad_s"],
+                                                        truth.get("gyro_bias_request"), "rad/s",
+                                                        "ground truth b_w has it"))
+        lines.append("initial accel bias " + _bias_words(truth["accel_bias_init_m_s2"],
+                                                         truth.get("accel_bias_request"), "m/s^2",
+                                                         "ground truth b_a has it"))
+    if "max_tracks" in truth and "track_length_median_frames" in truth:
+        lines.append(f"tracks: at most {truth['max_tracks']} per frame (mean "
+                     f"{truth['tracks_per_frame_mean']:.1f}), track length median "
+                     f"{truth['track_length_median_frames']:g} frames")
+    o = truth.get("outliers")
+    if o and o.get("fraction_requested", 0) > 0:
+        lines.append(f"outliers: {o['n_outliers']} of {o['n_observations']} track observations "
+                     f"({100 * o['fraction']:.2f} %, requested {100 * o['fraction_requested']:g} %): "
+                     f"{o['n_displaced']} displaced {o['displacement_px'][0]:g}-{o['displacement_px'][1]:g} px, "
+                     f"{o['n_switched']} in {o['n_switch_runs']} id-switch runs of "
+                     f"{o['switch_frames'][0]}-{o['switch_frames'][1]} frames (track id kept; "
+                     f"listed in the truth as [frame, track_id, kind])")
     return lines
 
 
@@ -107,7 +193,11 @@ def main(args) -> int:
                    camera_rate_hz=args.camera_rate, imu_rate_hz=args.imu_rate,
                    still_start_s=args.still_start, n_landmarks=args.landmarks,
                    imu_noise=not args.no_imu_noise, camera_phase_ms=args.camera_phase_ms,
-                   max_tracks=args.max_tracks, progress=True)
+                   max_tracks=args.max_tracks, progress=True, preset=args.preset,
+                   vibration=args.vibration, vibration_hz=args.vibration_hz,
+                   vibration_gyro=args.vibration_gyro, gyro_bias=args.gyro_bias,
+                   accel_bias=args.accel_bias, outliers=args.outliers,
+                   outlier_switch=args.outlier_switch)
     root = res.write(out)
     tr = res.truth
     print(f"wrote {root} ({len(res.seq.frames)} frames, {len(res.seq.imu)} IMU samples, "

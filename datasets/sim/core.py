@@ -7,6 +7,8 @@ projections at t_i (per row with a rolling shutter). What is written (``SimResul
 the effects applied (effects.py); ``SimResult.truth`` (json-serialisable) keeps what really
 happened. ``SimResult.write(out_dir)`` writes the sequence folder through vio_datasets.io and
 the truth to ``<out_dir>.truth.json`` NEXT TO (not inside) the folder.
+Realism knobs (knobs.py, all off by default): rotor vibration of the IMU, initial bias
+magnitudes, the track budget, outlier observations, presets; each is recorded in the truth.
 This module does not estimate anything and has no command-line parsing (see cli.py).
 """
 from __future__ import annotations
@@ -21,6 +23,7 @@ from vio_datasets.errors import VioError
 from vio_datasets.types import CameraFrames, GroundTruth, ImuData, Sequence, Tracks
 
 from . import effects as fx
+from . import knobs as kn
 from .camera import HEIGHT, Projector, Tracker, default_calib, project_frame
 from .imu import simulate_imu
 from .routes import DriveParkDrive, make_route
@@ -34,7 +37,8 @@ MAX_TRACKS = 150                    # tracks per frame (the tracker's cap)
 TRUTH_FORMAT = "vio-sim-truth/1"
 
 # random streams, one per component, so that e.g. adding an effect never moves a landmark
-_STREAM = {"imu": 1, "world": 2, "pixels": 3, "drops": 4, "extrinsics": 5, "images": 6}
+_STREAM = {"imu": 1, "world": 2, "pixels": 3, "drops": 4, "extrinsics": 5, "images": 6,
+           "vibration": 7, "outliers": 8}
 
 
 def _rng(seed: int, what: str) -> np.random.Generator:
@@ -117,14 +121,36 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
              effects=(), images: bool = False, exposure: str = "auto", exposure_ms: float = 5.0,
              pixel_noise_px: float = 0.7, camera_rate_hz: float = 20.0, imu_rate_hz: float = 200.0,
              still_start_s: float = 1.0, n_landmarks: int | None = None, imu_noise: bool = True,
-             max_tracks: int = MAX_TRACKS, camera_phase_ms: float = 0.0, name: str | None = None,
-             progress: bool = False) -> SimResult:
+             max_tracks: int | None = None, camera_phase_ms: float = 0.0, name: str | None = None,
+             progress: bool = False, preset: str | None = None, vibration: float | None = None,
+             vibration_hz: float | None = None, vibration_gyro: float | None = None,
+             gyro_bias=None, accel_bias=None, outliers: float | None = None,
+             outlier_switch: float | None = None) -> SimResult:
     """Simulate one sequence. Units: speed m/s, duration s (IMU span), exposure_ms ms (fixed
     mode), pixel_noise_px px (Gaussian sigma per axis), rates Hz, still_start_s s. ``effects``:
     strings "NAME:param=value,..." (effects.parse_effect) or (name, params) pairs.
     ``camera_phase_ms``: true frame instants start this much after the IMU sample grid point
     (0 = every frame instant is an IMU instant, as in EuRoC's hardware-synchronised rig).
-    ``max_tracks``: the tracker's cap on tracks per frame."""
+    ``max_tracks``: the tracker's cap on tracks per frame (default MAX_TRACKS).
+    Realism knobs (knobs.py; None = the preset's value, else off / the default):
+    ``vibration`` accel RMS per axis, m/s^2 (0), ``vibration_hz`` band centre, Hz (120),
+    ``vibration_gyro`` gyro RMS per axis, rad/s (vibration * 0.05/0.3); ``gyro_bias`` rad/s
+    and ``accel_bias`` m/s^2: initial bias magnitude (random direction) or "x,y,z" (default
+    draw: N(0, 2 mrad/s) and N(0, 0.02 m/s^2) per axis); ``outliers``: fraction of bad track
+    observations (0), ``outlier_switch``: share of them from id switches (0.25);
+    ``preset``: a name of knobs.PRESETS (explicit arguments override it)."""
+    kb = kn.resolve_knobs(preset, max_tracks=max_tracks, vibration=vibration,
+                          vibration_hz=vibration_hz, vibration_gyro=vibration_gyro,
+                          gyro_bias=gyro_bias, accel_bias=accel_bias, outliers=outliers,
+                          outlier_switch=outlier_switch)
+    max_tracks = MAX_TRACKS if kb["max_tracks"] is None else int(kb["max_tracks"])
+    if max_tracks < 1:
+        raise VioError(f"max_tracks must be >= 1, got {max_tracks}")
+    bg_req = kn.parse_bias(kb["gyro_bias"], "gyro_bias")
+    ba_req = kn.parse_bias(kb["accel_bias"], "accel_bias")
+    outlier_frac = float(kb["outliers"] or 0.0)
+    vib = kn.Vibration.make(kb["vibration"], kb["vibration_hz"], kb["vibration_gyro"],
+                            _rng(seed, "vibration"))
     eff = fx.parse_effects(effects)
     if camera_rate_hz <= 0 or imu_rate_hz <= 0:
         raise VioError("camera_rate_hz and imu_rate_hz must be positive")
@@ -135,7 +161,8 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
     rt = make_route(route, speed, duration, still_start_s)
 
     # ---- IMU and ground truth (true stamps)
-    ims = simulate_imu(rt, T0_NS, imu_rate_hz, duration, _rng(seed, "imu"), noise=imu_noise)
+    ims = simulate_imu(rt, T0_NS, imu_rate_hz, duration, _rng(seed, "imu"), noise=imu_noise,
+                       gyro_bias=bg_req, accel_bias=ba_req, vibration=vib)
 
     # ---- camera frames: true instants and exposure
     period_ns = int(round(1e9 / camera_rate_hz))
@@ -172,6 +199,11 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
     line_time_s = eff["rolling_shutter"]["line_us"] * 1e-6 if "rolling_shutter" in eff else 0.0
     tracker = Tracker(world.priority, max_tracks)
     prng = _rng(seed, "pixels")
+    injector = None
+    if outlier_frac > 0 or kb["outlier_switch"] is not None:
+        injector = kn.OutlierInjector(outlier_frac, kb["outlier_switch"], _rng(seed, "outliers"),
+                                      proj.model.width, proj.model.height)
+    obs_kind = []
     obs_t, obs_id, obs_uv, obs_uv0, obs_lm = [], [], [], [], []
     n_visible = np.zeros(len(t_true), np.int64)
     frame_obs = []   # per written frame: (uv of all visible landmarks, their indices) for images
@@ -184,7 +216,12 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
         n_visible[j] = int(ok.sum())
         lms, tids = tracker.step(ok)
         uv0 = uv[lms]
-        noisy = uv0 + prng.normal(0.0, pixel_noise_px, uv0.shape) if pixel_noise_px > 0 else uv0.copy()
+        if injector is not None:
+            uvw, kind = injector.frame(j, tids, lms, uv0, uv, ok)
+            obs_kind.append(kind)
+        else:
+            uvw = uv0
+        noisy = uvw + prng.normal(0.0, pixel_noise_px, uv0.shape) if pixel_noise_px > 0 else uvw.copy()
         noisy[:, 0] = np.clip(noisy[:, 0], 0.0, proj.model.width - 1.0)
         noisy[:, 1] = np.clip(noisy[:, 1], 0.0, proj.model.height - 1.0)
         obs_t.append(np.full(len(lms), stamps[j], np.int64))
@@ -235,6 +272,7 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
     effects_list = [{"name": n, **eff[n]} for n in fx.ORDER if n in eff]
     if ext_info is not None:
         effects_list[[e["name"] for e in effects_list].index("extrinsics")].update(ext_info)
+    _, track_len = np.unique(tracks.track_id, return_counts=True)
     truth = {
         "format": TRUTH_FORMAT,
         "sign_convention": "t_imu = t_cam + td",
@@ -264,12 +302,22 @@ def simulate(route: str = "slalom", speed: float = 2.0, duration: float = 20.0, 
         "visible_per_frame_mean": float(n_visible.mean()) if n_visible.size else 0.0,
         "tracks_per_frame_mean": float(len(tracks) / max(1, len(stamps))),
         "n_tracks": int(tracker.next_id),
+        "track_length_median_frames": float(np.median(track_len)) if track_len.size else 0.0,
+        "track_length_mean_frames": float(track_len.mean()) if track_len.size else 0.0,
+        "preset": preset,
+        "vibration": vib.info(ims.calib.rate_hz) if vib is not None else None,
+        "gyro_bias_request": kn.bias_request_json(bg_req),
+        "accel_bias_request": kn.bias_request_json(ba_req),
+        "gyro_bias_init_rad_s": ims.gt.bg[0].tolist(),
+        "accel_bias_init_m_s2": ims.gt.ba[0].tolist(),
+        "outliers": injector.info() if injector is not None else kn.no_outliers_info(),
         "track_landmark": list(map(int, tracker.track_landmark)),
         "landmarks": world.points.tolist(),
     }
     extras = {"uv_true": np.concatenate(obs_uv0).reshape(-1, 2), "landmark": np.concatenate(obs_lm),
               "t_true_ns": t_true, "n_visible": n_visible, "imu_t_true_ns": ims.imu.t_ns,
-              "calib_true": calib_true, "world": world}
+              "calib_true": calib_true, "world": world,
+              "outlier_kind": (np.concatenate(obs_kind) if obs_kind else np.zeros(len(tracks), np.int8))}
     imgs = None
     if images:
         from .images import render_sequence

@@ -5,8 +5,12 @@ accel = R_wb^T (a_w - g_w) + b_a + n_a,      g_w = (0, 0, -9.81)
 
 White noise per sample has sigma = density * sqrt(rate); each bias does a random walk with
 per-step sigma = random_walk * sqrt(dt). Defaults are EuRoC-like and are the numbers written
-to imu0/sensor.yaml. With ``noise=False`` the IMU is exact and the biases are zero. This
-module does not apply timing effects (see effects.py); its stamps are the true instants.
+to imu0/sensor.yaml. The initial biases are N(0, BG0_SIGMA / BA0_SIGMA) per axis unless
+``gyro_bias`` / ``accel_bias`` ask for a magnitude (the direction of that same draw) or
+explicit components (knobs.parse_bias). With ``noise=False`` the IMU is exact and the biases
+are zero, except explicitly requested ones (then constant). ``vibration`` (knobs.Vibration)
+adds rotor vibration sampled at the IMU instants to both sensors (not to the gt biases).
+This module does not apply timing effects (see effects.py); its stamps are the true instants.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from vio_datasets.types import GroundTruth, ImuCalib, ImuData
 
+from .knobs import initial_bias
 from .routes import G_W
 
 GYRO_NOISE = 1.7e-4        # rad/s/sqrt(Hz)
@@ -42,7 +47,8 @@ def rot_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
 
 
 def simulate_imu(route, t0_ns: int, rate_hz: float, duration_s: float,
-                 rng: np.random.Generator, noise: bool = True) -> ImuSim:
+                 rng: np.random.Generator, noise: bool = True, gyro_bias=None, accel_bias=None,
+                 vibration=None) -> ImuSim:
     dt_ns = int(round(1e9 / rate_hz))
     n = int(np.floor(duration_s * 1e9 / dt_ns)) + 1
     k = np.arange(n, dtype=np.int64)
@@ -56,14 +62,27 @@ def simulate_imu(route, t0_ns: int, rate_hz: float, duration_s: float,
                      accelerometer_noise_density=ACCEL_NOISE, accelerometer_random_walk=ACCEL_RW)
     if noise:
         dt = dt_ns * 1e-9
-        bg = rng.normal(0, BG0_SIGMA, 3) + np.cumsum(
+        bg = initial_bias(gyro_bias, rng.normal(0, BG0_SIGMA, 3)) + np.cumsum(
             np.vstack([np.zeros(3), rng.normal(0, GYRO_RW * np.sqrt(dt), (n - 1, 3))]), axis=0)
-        ba = rng.normal(0, BA0_SIGMA, 3) + np.cumsum(
+        ba = initial_bias(accel_bias, rng.normal(0, BA0_SIGMA, 3)) + np.cumsum(
             np.vstack([np.zeros(3), rng.normal(0, ACCEL_RW * np.sqrt(dt), (n - 1, 3))]), axis=0)
         gyro += bg + rng.normal(0, GYRO_NOISE / np.sqrt(dt), (n, 3))
         accel += ba + rng.normal(0, ACCEL_NOISE / np.sqrt(dt), (n, 3))
     else:
+        # explicit biases only (constant); a magnitude takes its direction from the same draw
         bg = np.zeros((n, 3))
         ba = np.zeros((n, 3))
+        if gyro_bias is not None or accel_bias is not None:
+            dg, da = rng.normal(0, BG0_SIGMA, 3), rng.normal(0, BA0_SIGMA, 3)
+            if gyro_bias is not None:
+                bg[:] = initial_bias(gyro_bias, dg)
+            if accel_bias is not None:
+                ba[:] = initial_bias(accel_bias, da)
+            gyro += bg
+            accel += ba
+    if vibration is not None:
+        vg, va = vibration.sample(t_s)
+        gyro += vg
+        accel += va
     gt = GroundTruth(t_ns=t_ns.copy(), p=st.p, q=rot_to_quat_wxyz(st.R), v=st.v, bg=bg, ba=ba)
     return ImuSim(ImuData(t_ns=t_ns, gyro=gyro, accel=accel), gt, calib)
