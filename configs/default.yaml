@@ -57,15 +57,15 @@ static:                   # zero-velocity detection (a parked robot must not dri
 
 init:
   still_s: 0.8            # [s] IMU span looked at for static initialisation
-  image_still_px: 2.0     # [px] static init: median feature displacement over still_s must stay below
+  image_still_px: 3.0     # [px] static init: median feature displacement from the first frame over still_s must stay below (0.7 px track noise gives ~1.5)
   motion_min_span_s: 1.0  # [s] initialisation from motion is first tried with this much data
-  motion_max_span_s: 2.5  # [s] ... the window grows to this span, then slides forward
+  motion_max_span_s: 3.0  # [s] ... the window grows to this span, then slides forward
   motion_keyframes: 12    # [frames] frames of the window used (evenly spread in time)
   motion_retry_every: 5   # [frames] how often a failed initialisation from motion is retried
   motion_min_features: 12 # [count] tracks the reference pair / structure needs (at least; up to 30 when tracks are plentiful)
   motion_min_parallax_px: 12.0   # [px] rotation-compensated median parallax of the reference pair
   motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
-  motion_max_scale_rel_sigma_full: 0.2  # [-] ... or this, once the window spans motion_max_span_s
+  motion_max_scale_rel_sigma_full: 0.1  # [-] ... or this, once the window spans motion_max_span_s
   give_up_after_s: 10.0   # [s] stop with the reason when not initialised this long after the first frame (0: never)
   bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias
   bias_accel_sigma: 0.2   # [m/s^2] prior sigma of the initial accel bias

@@ -30,6 +30,7 @@ p_c in the camera is p_b = R_BS p_c + t_BS in the body.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass, field
 
 import cv2
@@ -199,7 +200,7 @@ ACC_LP_FLOOR = 0.12              # m/s^2, floor of the block-mean threshold (per
 GYRO_LP_FLOOR = 0.01             # rad/s, floor of the block-mean threshold (per axis)
 ACC_NORM_TOL = 0.5               # m/s^2, | |mean accel| - g_norm | above this: not at rest
 GYRO_BIAS_MAX = 0.2              # rad/s, |mean gyro| above this: turning slowly, not a bias
-IMAGE_STILL_PX = 2.0             # px, median feature displacement over the window (noise incl.)
+IMAGE_STILL_PX = 3.0             # px, median feature displacement over the window (noise incl.)
 MIN_STILL_SAMPLES = 20
 
 # Motion: the raw (PnP-only) structure is checked before the bundle adjustment, which costs
@@ -332,6 +333,10 @@ class _SfM:
         self.R = [None] * self.n
         self.t = [None] * self.n
         self.points: dict[int, np.ndarray] = {}
+        # (frame, track id) observations rejected as outliers: a bad match spoils one
+        # observation, not the track (with 30 % bad observations nearly every track of a
+        # dozen frames has one, and dropping whole points left too few)
+        self.excluded: set = set()
         self.f = focal_px
         self.min_cos = np.cos(np.deg2rad(min_tri_angle_deg))
         self.thr = reproj_px / focal_px
@@ -413,7 +418,7 @@ class _SfM:
         for k in posed:
             ids, xy = self.obs[k]
             for i, tid in enumerate(ids.tolist()):
-                if tid in self.points:
+                if tid in self.points and (k, tid) not in self.excluded:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(
                         gtsam.Point2(*xy[i]), noise, X(k), L(tid), K))
                     used.add(tid)
@@ -491,7 +496,8 @@ class _SfM:
         out = []
         for k in self.posed():
             ids, xy = self.obs[k]
-            sel = [i for i, tid in enumerate(ids.tolist()) if tid in self.points]
+            sel = [i for i, tid in enumerate(ids.tolist())
+                   if tid in self.points and (k, tid) not in self.excluded]
             if not sel:
                 continue
             Xw = np.array([self.points[int(ids[i])] for i in sel])
@@ -666,9 +672,12 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
 
     # --- 5. bundle adjustment; drop gross outliers, adjust again
     errs = sfm.bundle_adjust(j)
-    bad = {tid for _, tid, e in errs if e > reproj_px / focal_px}
+    bad = [(k, tid) for k, tid, e in errs if e > reproj_px / focal_px]
     if bad:
-        for tid in bad:
+        sfm.excluded.update(bad)
+        # a point left with fewer than 2 good observations is not constrained any more
+        good = Counter(tid for k, tid, e in errs if (k, tid) not in sfm.excluded)
+        for tid in [t for t in sfm.points if good[t] < 2]:
             sfm.points.pop(tid, None)
         errs = sfm.bundle_adjust(j)
     if len(sfm.points) < min_features:
@@ -717,6 +726,11 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
                    g_norm)
         rel = result.scale_sigma / result.scale
+        if np.isfinite(rel) and rel < 1e-3:
+            # with noisy sensors a scale known to 0.1 % in seconds is not information but a
+            # numerically singular posterior (constant velocity: scale unobservable)
+            raise _Refuse(f"poor conditioning: the refinement's scale sigma is degenerate "
+                          f"({rel:.1e}); constant velocity? too little acceleration")
         if not result.refined or not np.isfinite(rel) or rel > max_scale_rel_sigma:
             how = "visual-inertial refinement" if result.refined else "linear alignment"
             raise _Refuse(f"poor conditioning: scale {result.scale:.3g} +- "
@@ -959,7 +973,7 @@ def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
         vals.insert(V(i), np.asarray(res.v_w[i], float))
         ids, xy = sfm.obs[k]
         for a, tid in enumerate(ids.tolist()):
-            if tid in res.landmarks:
+            if tid in res.landmarks and (k, tid) not in sfm.excluded:
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(
                     gtsam.Point2(*xy[a]), noise, X(i), L(tid), K, False, False, body_P_cam))
     for tid, p in res.landmarks.items():

@@ -100,13 +100,24 @@ class Initialiser:
         return self.t_ref_ns + int(round((self.cam_t[f] + self.td_s) * 1e9))
 
     def _median_motion_px(self, f0: int, f1: int) -> float | None:
-        """Median pixel displacement of the tracks common to frames f0 and f1 (None when
-        fewer than 8 are shared: the image cannot tell then)."""
-        a, b = self.obs[f0], self.obs[f1]
-        _, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
-        if ia.size < 8:
+        """Feature motion over frames f0..f1: the largest, over the frames after f0, median
+        pixel displacement of the tracks they share with f0. A frame with tracks that shares
+        fewer than 8 with f0 counts as motion (inf: the scene changed); None when the frames
+        have no tracks to tell (the IMU decides alone then)."""
+        a = self.obs[f0]
+        if len(a[0]) < 8:
             return None
-        return float(np.median(np.linalg.norm(a[4][ia] - b[4][ib], axis=1)))
+        worst, seen = 0.0, False
+        for k in range(f0 + 1, f1 + 1):
+            b = self.obs[k]
+            if len(b[0]) < 8:
+                continue
+            seen = True
+            _, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
+            if ia.size < 8:
+                return float("inf")
+            worst = max(worst, float(np.median(np.linalg.norm(a[4][ia] - b[4][ib], axis=1))))
+        return worst if seen else None
 
     def _refuse(self, f, kind, reason):
         self.refusals.append((f, kind, reason))

@@ -1,0 +1,92 @@
+"""The initialisation driver of `vio run` (vio.initializer) end to end on the simulator, one
+test per path, each against the simulator's truth:
+  from motion   - a figure-8 that starts moving at 2 m/s initialises within ~3 s of data,
+                  with the true scale (ATE small) and td recovered from td_init = 0;
+  static        - a parked start with rotor vibration and a 0.08 rad/s gyro bias initialises
+                  statically at the first frames;
+  parked + bias - a parked start with a 0.2 m/s^2 accelerometer bias stays parked (< 5 cm);
+  give up       - a constant-velocity corridor (no acceleration, no still period) stops after
+                  init.give_up_after_s with a one-line reason, not after the whole sequence."""
+from __future__ import annotations
+
+import vio  # noqa: F401  (single-threaded BLAS first)
+import numpy as np
+import pytest
+
+from vio.pipeline import run_sequence
+from vio_datasets.errors import VioError
+from vio_datasets.sim import core as sim_core
+
+NO_OUT = {"output": {"mcap": False, "progress": False}}
+
+
+def _ate_m(seq, run_dir, skip_s=0.0):
+    """Position RMSE after a rigid (SE3, Umeyama without scale) alignment, m."""
+    est = np.loadtxt(run_dir / "trajectory.tum", comments="#")
+    est = est[est[:, 0] >= est[0, 0] + skip_s]
+    gt = seq.gt
+    tg = gt.t_ns * 1e-9
+    P = np.stack([np.interp(est[:, 0], tg, gt.p[:, k]) for k in range(3)], 1)
+    Q = est[:, 1:4]
+    mp, mq = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - mp).T @ (Q - mq))
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    E = (Q - mq) @ R.T + mp - P
+    return float(np.sqrt(np.mean(np.sum(E ** 2, 1))))
+
+
+@pytest.mark.slow
+def test_motion_start_figure8(tmp_path):
+    sim = sim_core.simulate(route="figure8", speed=2.0, duration=14.0, still_start_s=0.0,
+                            seed=3, effects=["time_offset:td_ms=-12"])
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    assert s["initialisation"] == "motion"
+    assert s["init_decided_at_s"] <= 3.6, s["init_details"]
+    assert s["init_details"]["scale_rel_sigma"] <= 0.1
+    ate = _ate_m(sim.seq, tmp_path / "run")
+    assert ate < 0.15, ate
+    assert abs(s["td_final_s"] - (-0.012)) < max(1.5e-3, 3 * s["td_sigma_s"])
+
+
+@pytest.mark.slow
+def test_parked_start_with_rotor_vibration_initialises_statically(tmp_path):
+    sim = sim_core.simulate(route="slalom", speed=1.4, duration=8.0, still_start_s=3.0,
+                            seed=4, vibration=0.3, gyro_bias=0.08)
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert s["initialisation"] == "static"
+    assert s["init_time_s"] < 0.5
+    est = np.loadtxt(tmp_path / "run" / "trajectory.tum", comments="#")
+    park = est[est[:, 0] < sim.seq.frames.t_ns[0] * 1e-9 + 2.5]
+    assert np.max(np.linalg.norm(park[:, 1:4] - park[0, 1:4], axis=1)) < 0.05
+
+
+@pytest.mark.slow
+def test_parked_start_with_accel_bias_stays_parked(tmp_path):
+    # the parked estimate used to climb 2 m with a 0.1 m/s^2 bias (zero-velocity test never
+    # fired); the bias along gravity is what a still IMU sees and is now removed at init
+    sim = sim_core.simulate(route="slalom", speed=1.4, duration=10.0, still_start_s=8.0,
+                            seed=5, accel_bias="0.05,-0.05,0.19")
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert s["initialisation"] == "static"
+    est = np.loadtxt(tmp_path / "run" / "trajectory.tum", comments="#")
+    park = est[est[:, 0] < sim.seq.frames.t_ns[0] * 1e-9 + 7.5]
+    drift = np.max(np.linalg.norm(park[:, 1:4] - park[0, 1:4], axis=1))
+    assert drift < 0.05, drift
+
+
+@pytest.mark.slow
+def test_gives_up_early_with_the_reason(tmp_path):
+    sim = sim_core.simulate(route="corridor", speed=1.5, duration=20.0, still_start_s=0.0, seed=6)
+    d = sim.write(tmp_path / "seq")
+    cfg = {"init": {"give_up_after_s": 4.0}}
+    cfg.update(NO_OUT)
+    with pytest.raises(VioError) as e:
+        run_sequence(d, tmp_path / "run", progress=False, **cfg)
+    msg = str(e.value)
+    assert "could not initialise in the first 4 s" in msg
+    assert "acceleration" in msg or "parallax" in msg
+    assert "\n" not in msg
