@@ -410,3 +410,51 @@ def test_static_init_bias_along_gravity_keeps_a_parked_start_parked():
     res0 = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND)
     assert np.linalg.norm(res0.R_wb.T @ -G_W - imu.accel.mean(0)) > 0.1
     del rng
+
+
+# ------------------------------------------------------------------------- td search
+
+
+def _rot_obs(motion, tk, noise_rad, seed=0):
+    """Visual body rotations in the first camera frame at the frame instants tk (s), with a
+    small random rotation error per frame (the SfM's)."""
+    rng = np.random.default_rng(seed)
+    Rb = motion.R(tk)
+    R_c0 = Rb[0] @ T_BS[:3, :3]
+    out = []
+    for R in Rb:
+        E = Rotation.from_rotvec(rng.normal(0, noise_rad, 3)).as_matrix()
+        out.append(R_c0.T @ R @ E)
+    return out
+
+
+@pytest.mark.parametrize("td_ms", [-40.0, -12.0, 25.0])
+def test_td_scan_recovers_a_shift_from_rotations(td_ms):
+    # camera instants are t_imu - td: frames stamped at tk_cam see the rotation of tk_cam + td
+    from vio.init import _td_scan
+    m = Motion()
+    imu = make_imu(m, 4.0, bg=np.array([0.01, -0.02, 0.005]))
+    t_true = np.linspace(0.5, 3.0, 12)
+    R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
+    tk = np.round((t_true - td_ms * 1e-3) * 1e9).astype(np.int64)   # what the frames say
+    d, sig = _td_scan(imu, tk, R_c0_b, make_preint_params(G), np.zeros(3), 0.06)
+    assert abs(d * 1e3 - td_ms) < 1.5, (d, sig)
+    assert sig < 5e-3
+
+
+def test_td_scan_refuses_without_rotational_excitation():
+    # a constant turn rate: a time shift looks exactly like no shift (plus a gyro bias)
+    from vio.init import _td_scan
+
+    class Turn(Motion):
+        def R(self, t):
+            t = np.atleast_1d(np.asarray(t, float))
+            return Rotation.from_euler("z", 0.3 * t[:, None]).as_matrix()
+
+    m = Turn()
+    imu = make_imu(m, 4.0)
+    t_true = np.linspace(0.5, 3.0, 12)
+    R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
+    tk = np.round((t_true + 0.02) * 1e9).astype(np.int64)
+    d, _ = _td_scan(imu, tk, R_c0_b, make_preint_params(G), np.zeros(3), 0.06)
+    assert d == 0.0

@@ -193,6 +193,11 @@ class Estimator:
         self.last_good_td = td_init_s
         self._theta_prior_added = False
         self.finished_poses: list = []   # (t_state, Pose3) of keyframes that left the window
+        # dropped (non-key) frames: kept relative to the keyframe before them and written when
+        # that keyframe is final, so the trajectory is one consistent estimate, not a mix of
+        # 1-frame-old poses (dropped) and window-refined ones (keyframes): a sawtooth of
+        # several cm between neighbours when the window corrects a drift
+        self._dropped_rel: dict = {}     # keyframe id -> [(t_state, Pose3 relative to it)]
         self.lam = cfg["window"]["lm_lambda0"]
         self.residual_log: list = []
         self.park_anchor = None           # pose held while the platform is detected static    # rows: t_cam, track, row-H/2, x, y, vx, vy, rx, ry, depth
@@ -256,7 +261,8 @@ class Estimator:
 
     # ------------------------------------------------------------------ initialisation
     def initialise(self, kf: Keyframe, R_wb: np.ndarray, p_wb: np.ndarray, v_w: np.ndarray,
-                   bg: np.ndarray, ba: np.ndarray, moving: bool):
+                   bg: np.ndarray, ba: np.ndarray, moving: bool,
+                   velocity_sigma: float | None = None):
         ic = self.cfg["init"]
         pose = gtsam.Pose3(gtsam.Rot3(R_wb), np.asarray(p_wb, float))
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
@@ -265,7 +271,7 @@ class Estimator:
         rp = 0.01 if not moving else 0.02
         pose_sig = np.array([rp, rp, 1e-4, 1e-4, 1e-4, 1e-4])
         self._add_factor(gtsam.PriorFactorPose3(X(kf.id), pose, gtsam.noiseModel.Diagonal.Sigmas(pose_sig)), {kf.id}, "init")
-        vs = ic["velocity_sigma"] * (10 if moving else 1)
+        vs = ic["velocity_sigma"] * (10 if moving else 1) if velocity_sigma is None else velocity_sigma
         self._add_factor(gtsam.PriorFactorVector(V(kf.id), np.asarray(v_w, float), gtsam.noiseModel.Isotropic.Sigma(3, vs)), {kf.id}, "init")
         bsig = np.r_[[ic["bias_accel_sigma"]] * 3, [ic["bias_gyro_sigma"]] * 3]
         self._add_factor(gtsam.PriorFactorConstantBias(B(kf.id), bias, gtsam.noiseModel.Diagonal.Sigmas(bsig)), {kf.id}, "init")
@@ -282,6 +288,14 @@ class Estimator:
             es = np.r_[[np.deg2rad(mc["extrinsics_prior_sigma_deg"])] * 3, [mc["extrinsics_prior_sigma_cm"] * 0.01] * 3]
             self._add_factor(gtsam.PriorFactorPose3(C(0), self.T_bc0, gtsam.noiseModel.Diagonal.Sigmas(es)), set(), "ext_prior")
         self._attach_observations(kf)
+
+    def set_td(self, td_s: float):
+        """Start from another td (before initialise: the initialisation found a better
+        starting value than td_init)."""
+        theta = self.theta()
+        theta[0] = float(td_s)
+        self.values.update(T(0), theta)
+        self.last_good_td = float(td_s)
 
     def seed_landmarks(self, points: dict):
         """World points of tracks known before the window (from the initialisation): the
@@ -377,7 +391,8 @@ class Estimator:
 
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
-        self.finished_poses.append((b.t_state, self.values.atPose3(X(b.id))))
+        rel = self.values.atPose3(X(a.id)).between(self.values.atPose3(X(b.id)))
+        self._dropped_rel.setdefault(a.id, []).append((b.t_state, rel))
         self.factors = [(f, k, t) for f, k, t in self.factors if b.id not in k]
         if self.prior is not None and X(b.id) in self.prior.keys:
             self._marginalise_from_prior([X(b.id), V(b.id), B(b.id)])
@@ -1060,7 +1075,7 @@ class Estimator:
             if var_after < var_before:
                 self._inflate_prior_theta(var_before - var_after)
         self.factors = [f for f, s in zip(self.factors, sel) if not s]
-        self.finished_poses.append((kf0.t_state, self.values.atPose3(X(kf0.id))))
+        self._finish(kf0)
         for key in (X(kf0.id), V(kf0.id), B(kf0.id)):
             self.values.erase(key)
         self.window.pop(0)
@@ -1080,9 +1095,16 @@ class Estimator:
         self.residual_log.append(np.column_stack([ob["t_cam"][sel], ob["track_id"][sel], ob["row"][sel],
                                                   ob["z"][sel], ob["v"][sel], lin.r, lin.depth]))
 
+    def _finish(self, kf: Keyframe):
+        """kf's pose is final: write it and the dropped frames that hang on it."""
+        P = self.values.atPose3(X(kf.id))
+        self.finished_poses.append((kf.t_state, P))
+        for t, rel in self._dropped_rel.pop(kf.id, []):
+            self.finished_poses.append((t, P.compose(rel)))
+
     def flush(self):
         for kf in self.window:
-            self.finished_poses.append((kf.t_state, self.values.atPose3(X(kf.id))))
+            self._finish(kf)
         self.window = []
 
     def newest_pose(self) -> gtsam.Pose3:

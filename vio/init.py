@@ -84,6 +84,8 @@ class MotionInitResult:
     parallax_px: float = float("nan")              # rotation-compensated median parallax
     linear_scale: float = float("nan")             # scale of the linear alignment alone
     refined: bool = False                          # visual-inertial BA applied
+    td_shift_s: float = 0.0                        # found offset: IMU instants = frames + this
+    td_shift_sigma_s: float = float("nan")         # its 1-sigma from the rotation alignment
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -526,8 +528,8 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
                 accel_noise_density: float = 2.0e-3, max_g_norm_error: float = 1.0,
                 max_scale_rel_sigma: float = 0.1, reproj_thresh_px: float = 3.0,
                 min_tri_angle_deg: float = 1.0, refine: bool = True,
-                ba_prior_sigma: float = 0.05, bg_prior_sigma: float = 0.1
-                ) -> MotionInitResult:
+                ba_prior_sigma: float = 0.05, bg_prior_sigma: float = 0.1,
+                td_search_s: float = 0.0) -> MotionInitResult:
     """Visual-inertial initialisation from motion over the first n_frames frames.
 
     imu          IMU samples (IMU clock) covering the frame instants.
@@ -548,6 +550,10 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
                  reprojection factors) seeded by the linear alignment.
     ba_prior_sigma, bg_prior_sigma  m/s^2, rad/s: priors of that refinement on the accel
                  bias (about 0) and the gyro bias (about bg0).
+    td_search_s  > 0: the frame instants may be off by up to this much (td not yet known):
+                 the offset is searched by aligning the visual rotations with the gyro
+                 (``_td_scan``) and the frames are shifted by it before the alignment; the
+                 result's td_shift_s says by how much (t_imu = frame_t_ns + td_shift_s).
 
     Returns MotionInitResult; success False with a reason on too little parallax, too few
     features, a failed reconstruction or a poorly conditioned alignment."""
@@ -566,7 +572,7 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
                             focal_px, min_parallax_px, min_features, gyro_noise_density,
                             accel_noise_density, max_g_norm_error, max_scale_rel_sigma,
                             reproj_thresh_px, min_tri_angle_deg, refine, ba_prior_sigma,
-                            bg_prior_sigma)
+                            bg_prior_sigma, float(td_search_s))
     except _Refuse as e:
         log.info("motion_init refused: %s", e)
         return MotionInitResult(False, str(e))
@@ -575,7 +581,7 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
 def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax_px,
                  min_features, gyro_nd, accel_nd, max_g_norm_error, max_scale_rel_sigma,
                  reproj_px, min_tri_angle_deg, refine, ba_prior_sigma,
-                 bg_prior_sigma) -> MotionInitResult:
+                 bg_prior_sigma, td_search_s=0.0) -> MotionInitResult:
     m = len(frame_t_ns)
     R_bc = T_BS[:3, :3]
     p_bc = T_BS[:3, 3]
@@ -688,8 +694,17 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     R_c0_b = [sfm.R[k].T @ R_bc.T for k in posed]     # body rotations in c0
     pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]  # camera centres in c0, SfM units
 
-    # --- 6. gyro bias from the adjusted rotations, then the alignment with the bundle
-    # adjustment's joint covariance of the camera centres
+    # --- 6. time offset (when unknown), gyro bias from the adjusted rotations, then the
+    # alignment with the bundle adjustment's joint covariance of the camera centres. A td
+    # error lags the camera's rotation behind the body's: at 1 rad/s, 12 ms tilt the
+    # gravity seen through the camera by 0.7 deg, a 0.12 m/s^2 error in the acceleration
+    # that pins scale; so td is found first, from rotations alone (no scale involved).
+    td_shift, td_sigma = 0.0, float("nan")
+    if td_search_s > 0:
+        bg_pre = _gyro_bias(imu, tk, R_c0_b, params, bg0)
+        td_shift, td_sigma = _td_scan(imu, tk, R_c0_b, params, bg_pre, td_search_s)
+        if td_shift != 0.0:
+            tk = tk + int(round(td_shift * 1e9))
     bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
     Cq = sfm.centre_covariance(posed[1:])
     if Cq is None:
@@ -721,7 +736,8 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         frame_t_ns=np.asarray(tk, np.int64), R_wb=R_wb, p_wb=p_wb, v_w=v_w, scale=s,
         scale_sigma=s_sigma, bg=bg, ba=np.zeros(3), g_w=np.array([0.0, 0.0, -g_norm]),
         landmarks=landmarks, g_norm_unconstrained=g_free_norm, reprojection_rms_px=rms_px,
-        ref_pair=(0, j), parallax_px=par_px, linear_scale=s)
+        ref_pair=(0, j), parallax_px=par_px, linear_scale=s, td_shift_s=td_shift,
+        td_shift_sigma_s=td_sigma)
     if refine:
         _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
                    g_norm)
@@ -763,6 +779,60 @@ def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
         if np.linalg.norm(delta) < 1e-7:
             break
     return bg
+
+
+def _td_scan(imu, tk, R_c0_b, params, bg, half_range_s, step_s=0.0025, max_sigma_s=0.01,
+             min_ratio=9.0):
+    """Time offset of the frame instants tk against the IMU from rotations alone: for each
+    candidate shift d in [-half_range_s, half_range_s] the gyro is preintegrated over
+    [t_k + d, t_k+1 + d] and compared with the visual relative rotation of the two frames;
+    a common gyro-bias correction is fitted linearly per candidate (dR(bg + b) ~ dR Exp(-b dt)).
+    The minimum of the residual, refined by a parabola, is the shift when the evidence for
+    it is strong (see below). Returns (0, sigma) when there is no interior minimum or the
+    evidence is weak (weak rotational excitation: td then stays where it was and the
+    estimator finds it)."""
+    n = len(tk)
+    R_vis = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(n - 1)]
+    dts = np.diff(tk) * 1e-9
+    A = np.vstack([dt * np.eye(3) for dt in dts])
+    grid = np.arange(-half_range_s, half_range_s + 1e-12, step_s)
+    costs = np.full(len(grid), np.inf)
+    for g, d in enumerate(grid):
+        sh = int(round(d * 1e9))
+        if tk[0] + sh < imu.t_ns[0] or tk[-1] + sh > imu.t_ns[-1]:
+            continue
+        r = np.concatenate([
+            _so3_log(preintegrate(imu, int(tk[i]) + sh, int(tk[i + 1]) + sh, params, bg)
+                     .deltaRij().matrix().T @ R_vis[i]) for i in range(n - 1)])
+        b = np.linalg.lstsq(A, r, rcond=None)[0]
+        e = r - A @ b
+        costs[g] = float(e @ e)
+    ok = np.isfinite(costs)
+    if ok.sum() < 5:
+        return 0.0, float("nan")
+    k = int(np.argmin(costs))
+    if k == 0 or k == len(grid) - 1 or not np.all(np.isfinite(costs[k - 1:k + 2])):
+        return 0.0, float("nan")
+    d = float(grid[k])
+    c0, c1, c2 = costs[k - 1:k + 2]
+    den = c0 - 2 * c1 + c2
+    if den > 0:
+        d += 0.5 * (c0 - c2) / den * step_s
+    # The cost curve is not a parabola (flat far out, often a narrow noisy dip), so its
+    # local curvature is no sigma. The evidence is the likelihood ratio against no shift: the
+    # chi2 drop over the residual variance. The shift is taken only above 9 (3 sigma): a
+    # shallow minimum can be spurious (measured: +40 ms on a 1 m/s slalom, true -12 ms).
+    # Its sigma is the one a parabola through both points would have: |d| / sqrt(ratio).
+    k0 = int(np.argmin(np.abs(grid)))
+    var = costs[k] / max(3 * (n - 1) - 4, 1)
+    if not np.isfinite(costs[k0]):
+        return 0.0, float("nan")
+    ratio = max((costs[k0] - costs[k]) / var, 1e-12)
+    sigma = abs(d) / np.sqrt(ratio)
+    log.debug("td scan: %.2f ms, likelihood ratio %.1f (sigma %.2f ms)", d * 1e3, ratio, sigma * 1e3)
+    if ratio < min_ratio or not sigma < max_sigma_s:
+        return 0.0, float(sigma)
+    return d, float(sigma)
 
 
 def _solve_ls(A, b, want_cov: bool = True):

@@ -42,6 +42,8 @@ class InitOutcome:
     bg: np.ndarray
     ba: np.ndarray
     landmarks: dict = field(default_factory=dict)   # track id -> world point (motion only)
+    velocity_sigma: float | None = None             # m/s, of v_w (None: the config's)
+    td_shift_s: float = 0.0                         # td found by the initialisation - td_init
     details: dict = field(default_factory=dict)
 
 
@@ -79,7 +81,7 @@ class Initialiser:
     and what would help) when the data has run past init.give_up_after_s."""
 
     def __init__(self, seq, obs, cam_t: np.ndarray, t_ref_ns: int, focal: float, cfg: dict,
-                 td_s: float):
+                 td_s: float, search_td: bool = False):
         self.seq = seq
         self.obs = obs
         self.cam_t = np.asarray(cam_t, float)
@@ -88,6 +90,9 @@ class Initialiser:
         self.cfg = cfg
         self.ic = cfg["init"]
         self.td_s = float(td_s)
+        # td online: the initialisation from motion searches td within +-init.td_search_ms
+        # of td_init (a wrong td biases scale through the lagging camera rotation)
+        self.td_search_s = float(self.ic["td_search_ms"]) * 1e-3 if search_td else 0.0
         self.first = None
         self.start = None            # motion window start frame
         self.last_try = None
@@ -187,19 +192,28 @@ class Initialiser:
                           min_features=min_feat,
                           gyro_noise_density=imc.gyroscope_noise_density,
                           accel_noise_density=imc.accelerometer_noise_density,
-                          max_scale_rel_sigma=self._scale_gate(span))
+                          max_scale_rel_sigma=self._scale_gate(span),
+                          td_search_s=self.td_search_s)
         if not res.success:
             self._refuse(f, "motion", res.reason)
             return None
         used = [kfs[i] for i in res.frame_indices]
         s0 = used[0]
         i0 = 0
+        # the initial velocity is as uncertain as the scale it was measured with: carrying
+        # that sigma (not a generic 0.5 m/s) keeps the estimator on the initialisation's scale
+        # while its own short window cannot tell better
+        rel = float(res.scale_sigma / res.scale)
+        v_sig = float(np.hypot(rel * np.linalg.norm(res.v_w[i0]), float(ic["velocity_sigma"])))
         return InitOutcome("motion", s0, f, res.R_wb[i0], res.p_wb[i0], res.v_w[i0], res.bg,
-                           res.ba, landmarks=dict(res.landmarks),
+                           res.ba, landmarks=dict(res.landmarks), velocity_sigma=v_sig,
+                           td_shift_s=float(res.td_shift_s),
                            details={"keyframes": len(used), "span_s": float(span),
                                     "scale_rel_sigma": float(res.scale_sigma / res.scale),
                                     "reprojection_rms_px": float(res.reprojection_rms_px),
-                                    "refined": bool(res.refined)})
+                                    "refined": bool(res.refined),
+                                    "td_found_s": self.td_s + float(res.td_shift_s),
+                                    "td_found_sigma_s": float(res.td_shift_sigma_s)})
 
     def _scale_gate(self, span: float) -> float:
         """The scale's relative sigma accepted: init.motion_max_scale_rel_sigma while the

@@ -204,7 +204,8 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     frames_used = 0
     skipped = 0
     n = cam_t.shape[0]
-    initer = Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_init_ms * 1e-3)
+    initer = Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_init_ms * 1e-3,
+                         search_td=td_mode == "online")
     init = None
     bar = tqdm(total=n, desc="vio run", unit="frame", disable=not progress, leave=False)
     prev_obs = None
@@ -227,10 +228,13 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             # start at the first frame of the data the initialisation used; frames between
             # it and the decision frame are fed again below, now with a state
             s = init.start_frame
+            if init.td_shift_s:
+                est.set_td(td_init_ms * 1e-3 + init.td_shift_s)
             kf = est.make_keyframe(cam_t[s], exposure_s[s], *obs[s][:3], obs[s][3])
             est.initialise(kf, init.R_wb, init.p_wb, init.v_w, init.bg, init.ba,
-                           moving=init.kind == "motion")
-            est.seed_landmarks(init.landmarks)
+                           moving=init.kind == "motion", velocity_sigma=init.velocity_sigma)
+            if cfg["init"]["seed_landmarks"]:
+                est.seed_landmarks(init.landmarks)
             prev_obs = obs[s]
             res = est.optimise()
             frames_used += 1
