@@ -63,7 +63,7 @@ init:
   motion_keyframes: 12    # [frames] frames of the window used (evenly spread in time)
   motion_retry_every: 5   # [frames] how often a failed initialisation from motion is retried
   motion_min_features: 12 # [count] tracks the reference pair / structure needs (at least; up to 30 when tracks are plentiful)
-  motion_min_parallax_px: 12.0   # [px] rotation-compensated median parallax of the reference pair
+  motion_min_parallax_px: 6.0   # [px] rotation-compensated median parallax of the reference pair
   motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
   motion_max_scale_rel_sigma_full: 0.1  # [-] ... or this, once the window spans motion_max_span_s
   td_search_ms: 60.0      # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro)

@@ -431,20 +431,21 @@ def _rot_obs(motion, tk, noise_rad, seed=0):
 @pytest.mark.parametrize("td_ms", [-40.0, -12.0, 25.0])
 def test_td_scan_recovers_a_shift_from_rotations(td_ms):
     # camera instants are t_imu - td: frames stamped at tk_cam see the rotation of tk_cam + td
-    from vio.init import _td_scan
+    from vio.init import td_scan
     m = Motion()
     imu = make_imu(m, 4.0, bg=np.array([0.01, -0.02, 0.005]))
     t_true = np.linspace(0.5, 3.0, 12)
     R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
     tk = np.round((t_true - td_ms * 1e-3) * 1e9).astype(np.int64)   # what the frames say
-    d, sig = _td_scan(imu, tk, R_c0_b, make_preint_params(G), np.zeros(3), 0.06)
+    R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
+    d, sig = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.06)
     assert abs(d * 1e3 - td_ms) < 1.5, (d, sig)
     assert sig < 5e-3
 
 
 def test_td_scan_refuses_without_rotational_excitation():
     # a constant turn rate: a time shift looks exactly like no shift (plus a gyro bias)
-    from vio.init import _td_scan
+    from vio.init import td_scan
 
     class Turn(Motion):
         def R(self, t):
@@ -456,5 +457,6 @@ def test_td_scan_refuses_without_rotational_excitation():
     t_true = np.linspace(0.5, 3.0, 12)
     R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
     tk = np.round((t_true + 0.02) * 1e9).astype(np.int64)
-    d, _ = _td_scan(imu, tk, R_c0_b, make_preint_params(G), np.zeros(3), 0.06)
+    R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
+    d, _ = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.06)
     assert d == 0.0

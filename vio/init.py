@@ -702,7 +702,8 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     td_shift, td_sigma = 0.0, float("nan")
     if td_search_s > 0:
         bg_pre = _gyro_bias(imu, tk, R_c0_b, params, bg0)
-        td_shift, td_sigma = _td_scan(imu, tk, R_c0_b, params, bg_pre, td_search_s)
+        R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
+        td_shift, td_sigma = td_scan(imu, tk, R_rel, params, bg_pre, td_search_s)
         if td_shift != 0.0:
             tk = tk + int(round(td_shift * 1e9))
     bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
@@ -781,9 +782,10 @@ def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
     return bg
 
 
-def _td_scan(imu, tk, R_c0_b, params, bg, half_range_s, step_s=0.0025, max_sigma_s=0.01,
-             min_ratio=9.0):
-    """Time offset of the frame instants tk against the IMU from rotations alone: for each
+def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, max_sigma_s=0.01,
+            min_ratio=9.0):
+    """Time offset of the frame instants tk (ns) against the IMU from rotations alone.
+    R_rel[i] is the visual body rotation from frame i to frame i+1 (R_bi_bi+1). For each
     candidate shift d in [-half_range_s, half_range_s] the gyro is preintegrated over
     [t_k + d, t_k+1 + d] and compared with the visual relative rotation of the two frames;
     a common gyro-bias correction is fitted linearly per candidate (dR(bg + b) ~ dR Exp(-b dt)).
@@ -792,7 +794,7 @@ def _td_scan(imu, tk, R_c0_b, params, bg, half_range_s, step_s=0.0025, max_sigma
     evidence is weak (weak rotational excitation: td then stays where it was and the
     estimator finds it)."""
     n = len(tk)
-    R_vis = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(n - 1)]
+    R_vis = list(R_rel)
     dts = np.diff(tk) * 1e-9
     A = np.vstack([dt * np.eye(3) for dt in dts])
     grid = np.arange(-half_range_s, half_range_s + 1e-12, step_s)
@@ -831,7 +833,7 @@ def _td_scan(imu, tk, R_c0_b, params, bg, half_range_s, step_s=0.0025, max_sigma
     sigma = abs(d) / np.sqrt(ratio)
     log.debug("td scan: %.2f ms, likelihood ratio %.1f (sigma %.2f ms)", d * 1e3, ratio, sigma * 1e3)
     if ratio < min_ratio or not sigma < max_sigma_s:
-        return 0.0, float(sigma)
+        return 0.0, float("nan")
     return d, float(sigma)
 
 

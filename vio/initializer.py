@@ -26,7 +26,9 @@ import numpy as np
 
 from vio_datasets.errors import VioError
 
-from .init import motion_init, static_init
+from vio_calib.camrot import fit_rotation
+
+from .init import make_preint_params, motion_init, static_init, td_scan
 
 log = logging.getLogger(__name__)
 
@@ -182,6 +184,19 @@ class Initialiser:
             return None
         ft = np.array([self._t_ns(k) for k in kfs], np.int64)
         imc = self.seq.imu_calib
+        # td first, from rotations fitted on the raw tracks (no structure needed): the
+        # structure from motion itself needs the gyro to remove rotation, and a wrong td
+        # turns fast rotation into fake parallax (3 rad/s x 12 ms = 16 px at 460 px focal)
+        pre, search = 0.0, self.td_search_s
+        self._pre_sigma = float("nan")
+        if search > 0:
+            pre = self._td_from_rotations(kfs, ft)
+            if pre:
+                ft = ft + int(round(pre * 1e9))
+                search = min(search, 0.01)       # refined by motion_init within +-10 ms
+        if ft[0] < self.seq.imu.t_ns[0] or ft[-1] > self.seq.imu.t_ns[-1]:
+            self._refuse(f, "motion", "IMU samples do not cover the shifted frames")
+            return None
         n_tracks = float(np.median([len(self.obs[k][0]) for k in kfs]))
         min_feat = int(max(int(ic["motion_min_features"]), min(30, 0.5 * n_tracks)))
         self.attempts["motion"] += 1
@@ -193,7 +208,7 @@ class Initialiser:
                           gyro_noise_density=imc.gyroscope_noise_density,
                           accel_noise_density=imc.accelerometer_noise_density,
                           max_scale_rel_sigma=self._scale_gate(span),
-                          td_search_s=self.td_search_s)
+                          td_search_s=search)
         if not res.success:
             self._refuse(f, "motion", res.reason)
             return None
@@ -207,13 +222,36 @@ class Initialiser:
         v_sig = float(np.hypot(rel * np.linalg.norm(res.v_w[i0]), float(ic["velocity_sigma"])))
         return InitOutcome("motion", s0, f, res.R_wb[i0], res.p_wb[i0], res.v_w[i0], res.bg,
                            res.ba, landmarks=dict(res.landmarks), velocity_sigma=v_sig,
-                           td_shift_s=float(res.td_shift_s),
+                           td_shift_s=pre + float(res.td_shift_s),
                            details={"keyframes": len(used), "span_s": float(span),
                                     "scale_rel_sigma": float(res.scale_sigma / res.scale),
                                     "reprojection_rms_px": float(res.reprojection_rms_px),
                                     "refined": bool(res.refined),
-                                    "td_found_s": self.td_s + float(res.td_shift_s),
-                                    "td_found_sigma_s": float(res.td_shift_sigma_s)})
+                                    "td_found_s": self.td_s + pre + float(res.td_shift_s),
+                                    "td_from_rotations_s": self.td_s + pre,
+                                    "td_found_sigma_s": float(res.td_shift_sigma_s
+                                                              if res.td_shift_s else
+                                                              self._pre_sigma)})
+
+    def _td_from_rotations(self, kfs: list, ft: np.ndarray) -> float:
+        """Shift of the frame instants ft (s) that best aligns the camera rotations between
+        consecutive keyframes (homography/essential fits on their common tracks,
+        vio_calib.camrot) with the gyro; 0 without clear evidence (vio.init.td_scan)."""
+        R_bc = self.seq.cam.T_BS[:3, :3]
+        R_rel = []
+        for a, b in zip(kfs[:-1], kfs[1:]):
+            oa, ob = self.obs[a], self.obs[b]
+            _, ia, ib = np.intersect1d(oa[0], ob[0], return_indices=True)
+            R, _, _ = fit_rotation(oa[1][ia], ob[1][ib], self.focal) if ia.size >= 8 else (None, 0, 0)
+            if R is None:
+                return 0.0                   # a gap breaks the chain of intervals
+            R_rel.append(R_bc @ R.T @ R_bc.T)
+        imc = self.seq.imu_calib
+        params = make_preint_params(self.cfg["imu"]["gravity"], imc.gyroscope_noise_density,
+                                    imc.accelerometer_noise_density)
+        d, sig = td_scan(self.seq.imu, ft, R_rel, params, np.zeros(3), self.td_search_s)
+        self._pre_sigma = sig
+        return float(d)
 
     def _scale_gate(self, span: float) -> float:
         """The scale's relative sigma accepted: init.motion_max_scale_rel_sigma while the
