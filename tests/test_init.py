@@ -460,3 +460,17 @@ def test_td_scan_refuses_without_rotational_excitation():
     R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
     d, _ = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.06)
     assert d == 0.0
+
+
+@pytest.mark.parametrize("td_ms", [-230.0, 150.0])
+def test_td_scan_finds_large_offsets(td_ms):
+    # a buffered USB camera: stamps 150-250 ms off; coarse 10 ms grid, then fine
+    from vio.init import td_scan
+    m = Motion()
+    imu = make_imu(m, 4.0)
+    t_true = np.linspace(0.5, 3.0, 12)
+    R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
+    R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(t_true) - 1)]
+    tk = np.round((t_true - td_ms * 1e-3) * 1e9).astype(np.int64)
+    d, _ = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.25)
+    assert abs(d * 1e3 - td_ms) < 1.5, d

@@ -782,8 +782,7 @@ def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
     return bg
 
 
-def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, max_sigma_s=0.01,
-            min_ratio=9.0):
+def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, min_ratio=9.0):
     """Time offset of the frame instants tk (ns) against the IMU from rotations alone.
     R_rel[i] is the visual body rotation from frame i to frame i+1 (R_bi_bi+1). For each
     candidate shift d in [-half_range_s, half_range_s] the gyro is preintegrated over
@@ -797,18 +796,35 @@ def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, max_sigma_s
     R_vis = list(R_rel)
     dts = np.diff(tk) * 1e-9
     A = np.vstack([dt * np.eye(3) for dt in dts])
-    grid = np.arange(-half_range_s, half_range_s + 1e-12, step_s)
-    costs = np.full(len(grid), np.inf)
-    for g, d in enumerate(grid):
+
+    def cost(d):
         sh = int(round(d * 1e9))
         if tk[0] + sh < imu.t_ns[0] or tk[-1] + sh > imu.t_ns[-1]:
-            continue
+            return np.inf
         r = np.concatenate([
             _so3_log(preintegrate(imu, int(tk[i]) + sh, int(tk[i + 1]) + sh, params, bg)
                      .deltaRij().matrix().T @ R_vis[i]) for i in range(n - 1)])
         b = np.linalg.lstsq(A, r, rcond=None)[0]
         e = r - A @ b
-        costs[g] = float(e @ e)
+        return float(e @ e)
+
+    # coarse to fine beyond +-100 ms (large offsets, up to +-250 ms from a buffered camera):
+    # a 10 ms grid first, then the fine grid within +-15 ms of its minimum (and of 0). On a
+    # 1.5 s keyframe window of a 2 m/s figure-8 its bowl is broad (the fitted gyro bias
+    # absorbs the mean rate offset of a shift): -137 / -200 ms found for a true -150 ms, so
+    # vio run searches only +-60 ms (init.td_search_ms) by default.
+    centre = 0.0
+    if half_range_s > 0.1 + 1e-9:
+        coarse = np.arange(-half_range_s, half_range_s + 1e-12, 0.01)
+        cc = np.array([cost(d) for d in coarse])
+        if np.any(np.isfinite(cc)):
+            centre = float(coarse[int(np.argmin(cc))])
+        half = 0.015
+    else:
+        half = half_range_s
+    grid = np.unique(np.round(np.r_[np.arange(centre - half, centre + half + 1e-12, step_s),
+                                    np.arange(-2 * step_s, 2 * step_s + 1e-12, step_s)], 6))
+    costs = np.array([cost(d) for d in grid])
     ok = np.isfinite(costs)
     if ok.sum() < 5:
         return 0.0, float("nan")
@@ -818,7 +834,8 @@ def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, max_sigma_s
     d = float(grid[k])
     c0, c1, c2 = costs[k - 1:k + 2]
     den = c0 - 2 * c1 + c2
-    if den > 0:
+    adjacent = abs(grid[k + 1] - grid[k - 1] - 2 * step_s) < 1e-6
+    if den > 0 and adjacent:
         d += 0.5 * (c0 - c2) / den * step_s
     # The cost curve is not a parabola (flat far out, often a narrow noisy dip), so its
     # local curvature is no sigma. The evidence is the likelihood ratio against no shift: the
@@ -832,7 +849,7 @@ def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, max_sigma_s
     ratio = max((costs[k0] - costs[k]) / var, 1e-12)
     sigma = abs(d) / np.sqrt(ratio)
     log.debug("td scan: %.2f ms, likelihood ratio %.1f (sigma %.2f ms)", d * 1e3, ratio, sigma * 1e3)
-    if ratio < min_ratio or not sigma < max_sigma_s:
+    if ratio < min_ratio:
         return 0.0, float("nan")
     return d, float(sigma)
 
