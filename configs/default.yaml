@@ -9,6 +9,13 @@ td:
   random_walk_ms_per_sqrt_s: 0.01  # [ms/sqrt(s)] td random walk: lets a slowly drifting offset be tracked (use --model clock_drift for ppm-level drift)
   gate_sigma_ms: 6.0      # [ms] td is updated only when the window alone pins it to better than this
   recut_threshold_ms: 0.1 # [ms] re-cut the preintegration intervals when td moves more than this
+  detect_steps: true      # td online: detect clock steps (also `--model clock_step`)
+  step_k: 6.0             # [-] clock step: the newest step_frames frames, given a td of their own, differ by more than this x sigma ...
+  step_min_ms: 5.0        # [ms] ... and more than this ...
+  step_frames: 3          # [frames] ... (how many newest frames are tested)
+  step_count: 2           # [frames] ... in this many consecutive frames
+  step_sigma_ms: 30.0     # [ms] then td is re-opened with this prior sigma (status 'step' in td.csv) ...
+  step_prior_weight: 1.0  # [-] ... and the marginal prior multiplied by this (1: kept; 0.1 measured worse: ATE 0.11 -> 0.25 m after a 40 ms step)
 
 models:                   # extra effect models (names of shared/FORMATS.md); `--model NAME` adds one
   enabled: []
@@ -45,6 +52,9 @@ imu:
   noise_scale: 1.0        # [-] multiplies the sensor.yaml noise densities
   integration_sigma: 1.0e-4  # [-] GTSAM preintegration integration uncertainty (sqrt)
   gravity: 9.81           # [m/s^2]
+  gap_periods: 5.0        # [-] IMU sample steps longer than this x the median period are gaps
+  gap_accel_sigma: 2.0    # [m/s^2] across a gap the acceleration is unknown with this std ...
+  gap_gyro_sigma: 0.5     # [rad/s] ... and the rotation rate with this (the window relies on vision there)
 
 static:                   # zero-velocity detection (a parked robot must not drift)
   gyro_max_rad_s: 0.005   # [rad/s] max |mean gyro - gyro bias| over the frame interval

@@ -45,7 +45,8 @@ from vio_datasets.errors import VioError
 from vio_datasets.timefmt import td_words
 from vio_eval import diagnose_checks as C
 
-EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics")
+EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics",
+           "clock_step")
 PROBE_MODELS = ("exposure", "clock_drift", "rolling_shutter", "extrinsics")
 INPUT_MODELS = ("imu_batch", "frame_drops")
 DIAG_DIR = "diagnosis"
@@ -89,7 +90,8 @@ def _theta(summary: dict | None, name: str):
 def fix_command(sequence: str, run_dir: Path, models: list, effect: str) -> str:
     """`vio run SEQ --out RUN_<effect> --td online --model ...`: the run's own models plus
     the missing one (time_offset adds --td online only)."""
-    new = list(models) + ([effect] if effect != "time_offset" and effect not in models else [])
+    new = list(models) + ([effect] if effect not in ("time_offset", "clock_step") and effect not in models
+                          else [])
     parts = ["vio", "run", str(sequence), "--out", f"{Path(run_dir).resolve()}_{effect}", "--td", "online"]
     for m in new:
         parts += ["--model", m]
@@ -257,11 +259,14 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
         checks["time_offset"] = {"effect": "time_offset", "testable": True, "confidence": 0.0,
                                  "evidence": f"td was estimated online: {td_words(tdv, summary.get('td_sigma_s'))}"}
 
+    checks["clock_step"] = C.clock_step_check(summary.get("clock_steps"), (psum or {}).get("clock_steps"),
+                                              td_mode)
+
     # ---- findings
     findings = []
     for name in EFFECTS:
         c = checks[name]
-        modelled = (name in models) or (name == "time_offset" and td_mode == "online")
+        modelled = (name in models) or (name in ("time_offset", "clock_step") and td_mode == "online")
         if not c.get("testable", False):
             continue
         if name == "time_offset" and td_mode == "online":
@@ -321,6 +326,13 @@ def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, gr
                 P.plot_frame_drops(path, c, seq.frames.t_ns, seq.frames.counter,
                                    td_series.t_s if td_series is not None else None,
                                    td_series.td_s if td_series is not None else None)
+            elif name == "clock_step":
+                from vio_eval.plots import plot_td_over_time
+                series = td_series if td_series is not None and "step" in set(td_series.status) \
+                    else (pr or {}).get("td")
+                if series is None:
+                    raise ValueError("no td series")
+                plot_td_over_time([("td", series)], path, title="clock steps (dotted: detected)")
             elif name == "time_offset":
                 ptd = (pr or {}).get("td")
                 P.plot_time_offset(path, c, None if ptd is None else ptd.t_s, None if ptd is None else ptd.td_s,

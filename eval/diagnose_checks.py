@@ -337,3 +337,23 @@ def time_offset_check(td_fixed_s: float, td_probe_s: float | None, td_probe_sigm
                f"{evs['intercept_m'] * 1e3:.1f} mm (r2 {evs['r2']:.2f})")
     return {**out, "testable": True, "confidence": conf, "z": z, "td_online_s": td_probe_s,
             "td_online_sigma_s": td_probe_sigma_s, "td_difference_s": d, "evidence": ev}
+
+
+def clock_step_check(run_steps, probe_steps, td_mode: str) -> dict:
+    """clock_step: the camera-IMU offset jumped (a PTP/NTP correction, a driver restart).
+    Detected by a td-online run (the run itself, or the probe when the run held td fixed):
+    each step's size over its sigma gives the confidence. Not testable without an online run."""
+    steps = run_steps if td_mode == "online" else probe_steps
+    if steps is None:
+        return {"effect": "clock_step", "testable": False, "confidence": 0.0,
+                "evidence": "no td-online run to look for steps in"}
+    if not steps:
+        return {"effect": "clock_step", "testable": True, "confidence": 0.0,
+                "evidence": "no clock step detected by the td-online "
+                            + ("run" if td_mode == "online" else "probe")}
+    z = [abs(st["size_s"]) / max(st.get("sigma_s") or 1e-4, 1e-5) for st in steps]
+    conf = float(min(1.0, max(z) / 10.0))
+    parts = [f"{1e3 * st['size_s']:+.1f} ms at t = {st['t_s']:.2f} s" for st in steps]
+    return {"effect": "clock_step", "testable": True, "confidence": conf, "steps": steps,
+            "evidence": f"td jumped {len(steps)} time(s): " + "; ".join(parts)
+                        + " (a clock correction or a driver restart, not drift; td online follows it)"}

@@ -108,6 +108,9 @@ def _draw_td(ax, series_list, td_true_s=None):
         for n, (a, b) in enumerate(held_intervals(s)):
             ax.axvspan(a - t0, b - t0, color="grey", alpha=0.25, lw=0,
                        label="held (low excitation)" if n == 0 and k == 0 else None)
+        for n, ts in enumerate(s.t_s[s.status == "step"]):
+            ax.axvline(ts - t0, color="red", ls=":", lw=1.2,
+                       label="clock step detected (td re-opened)" if n == 0 and k == 0 else None)
     if td_true_s is not None:
         ax.axhline(td_true_s * 1e3, color="black", ls="--", lw=1.0, label=f"injected {td_true_s * 1e3:+.2f} ms")
     ax.set_xlabel("time since first frame [s]")

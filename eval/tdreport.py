@@ -18,7 +18,7 @@ from vio_datasets.errors import SequenceError, VioError
 
 from vio_datasets.timefmt import td_words
 
-STATUSES = ("estimating", "held", "fixed")
+STATUSES = ("estimating", "held", "fixed", "step")   # step: a clock step was detected there
 _SPLIT = re.compile(r"\s*,\s*")
 
 
@@ -28,7 +28,7 @@ class TdSeries:
     td_s: np.ndarray         # (N,) td estimate after that frame, seconds
     sigma_s: np.ndarray      # (N,) its one-sigma, seconds
     excitation: np.ndarray   # (N,) the estimator's excitation measure
-    status: np.ndarray       # (N,) str: estimating | held | fixed
+    status: np.ndarray       # (N,) str: estimating | held | fixed | step
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
@@ -60,9 +60,14 @@ def read_td_csv(path: str | Path) -> TdSeries:
     if not cols[0]:
         raise SequenceError(path, None, "no rows")
     t = np.array(cols[0])
-    if np.any(np.diff(t) <= 0):
-        k = int(np.nonzero(np.diff(t) <= 0)[0][0])
-        raise SequenceError(path, None, f"frame times do not increase (row {k + 2} of the data)")
+    # t is the frame's instant in the IMU clock (t_cam + td at that frame): while td converges
+    # by more than a frame period between frames (a 150 ms offset found from 0) it may step
+    # back; the camera stamps t - td must increase
+    tc = t - np.array(cols[1])
+    if np.any(np.diff(tc) <= 0):
+        k = int(np.nonzero(np.diff(tc) <= 0)[0][0])
+        raise SequenceError(path, None, f"frame times (t - td: camera stamps) do not increase "
+                                        f"(row {k + 2} of the data)")
     return TdSeries(t, np.array(cols[1]), np.array(cols[2]), np.array(cols[3]), np.array(cols[4], dtype=object))
 
 
@@ -88,7 +93,8 @@ def td_summary(series: TdSeries) -> dict:
          "words": td_words(float(series.td_s[-1]), float(series.sigma_s[-1])),
          "n_rows": len(series), "n_estimating": int(est.sum()), "n_held": int((st == "held").sum()),
          "n_fixed": int((st == "fixed").sum()), "held_fraction": float(np.mean(st == "held")),
-         "held_intervals_s": held_intervals(series)}
+         "held_intervals_s": held_intervals(series),
+         "clock_steps_t_s": [float(t) for t in series.t_s[st == "step"]]}
     if est.any():
         d["td_mean_estimating_s"] = float(np.mean(series.td_s[est]))
         tail = series.td_s[est][-max(1, int(est.sum()) // 4):]

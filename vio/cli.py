@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 # subcommand -> (module, one-line help). Modules are imported lazily.
@@ -52,6 +53,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     mod = modules[args.command]
+
+    def _terminate(signum, frame):
+        # SIGTERM (a job scheduler, `kill`) ends a run like Ctrl-C: outputs kept, partial
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
     if mod is None:
         print(f"vio {args.command}: not available in this build", file=sys.stderr)
         return 1
@@ -61,7 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vio {args.command}: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"vio {args.command}: interrupted", file=sys.stderr)
+        out = getattr(args, "out", None)
+        where = (f"; what was done is in {out} (summary.json says complete: false)"
+                 if args.command == "run" and out else "")
+        print(f"vio {args.command}: interrupted{where}", file=sys.stderr)
         return 130
     return int(rc or 0)
 

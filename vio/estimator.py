@@ -98,6 +98,7 @@ class Counters:
     frames_dropped_not_keyframe: int = 0
     static_intervals: int = 0
     lm_iterations: int = 0
+    clock_steps: int = 0
 
 
 @dataclass
@@ -142,6 +143,7 @@ class Estimator:
                  td_mode: str, t_drift_ref: float = 0.0):
         self.cfg = cfg
         self.imu = imu
+        self.imu_calib = imu_calib
         self.params = make_params(imu_calib, cfg["imu"]["gravity"], cfg["imu"]["noise_scale"],
                                   cfg["imu"]["integration_sigma"])
         self.gravity = np.array([0.0, 0.0, -cfg["imu"]["gravity"]])
@@ -197,10 +199,16 @@ class Estimator:
         # that keyframe is final, so the trajectory is one consistent estimate, not a mix of
         # 1-frame-old poses (dropped) and window-refined ones (keyframes): a sawtooth of
         # several cm between neighbours when the window corrects a drift
-        self._dropped_rel: dict = {}     # keyframe id -> [(t_state, Pose3 relative to it)]
+        self._dropped_rel: dict = {}     # keyframe id -> [(t_cam, coeff, Pose3 relative to it)]
         self.lam = cfg["window"]["lm_lambda0"]
         self.residual_log: list = []
-        self.park_anchor = None           # pose held while the platform is detected static    # rows: t_cam, track, row-H/2, x, y, vx, vy, rx, ry, depth
+        # where the final residuals of observations leaving the window go (rows of 10
+        # floats, see _record_residuals): kept in memory unless the caller streams them
+        self.residual_sink = self.residual_log.append
+        self.park_anchor = None           # pose held while the platform is detected static
+        self.steps: list = []             # detected clock steps (see _clock_step)
+        self._step_hist: list = []
+        self._step_cooldown = 0    # rows: t_cam, track, row-H/2, x, y, vx, vy, rx, ry, depth
 
     # ------------------------------------------------------------------ chunks
     def _new_chunk(self, track: int, first: int, P=None) -> int:
@@ -327,9 +335,25 @@ class Estimator:
         return kf
 
     # ------------------------------------------------------------------ adding frames
+    def _gap_params(self, gap_s: float):
+        """Preintegration noise for an interval that overlaps an IMU gap of gap_s seconds:
+        the motion there was not measured, only bounded. An unknown acceleration of std A
+        (imu.gap_accel_sigma) moves the velocity by ~A gap_s, which a white-noise density
+        of A sqrt(gap_s) reproduces over the gap; likewise the rotation rate. The factor then
+        still links the states, but the window relies on vision there."""
+        ic = self.cfg["imu"]
+        nd_a = self.imu_calib.accelerometer_noise_density * ic["noise_scale"]
+        nd_g = self.imu_calib.gyroscope_noise_density * ic["noise_scale"]
+        ad = max(nd_a, float(ic["gap_accel_sigma"]) * np.sqrt(gap_s))
+        gd = max(nd_g, float(ic["gap_gyro_sigma"]) * np.sqrt(gap_s))
+        return make_params(self.imu_calib, ic["gravity"], ic["noise_scale"],
+                           ic["integration_sigma"], gyro_density=gd, accel_density=ad)
+
     def _imu_factor(self, a: Keyframe, b: Keyframe):
         bias = self.values.atConstantBias(B(a.id))
-        pim = self.imu.preintegrate(self.params, bias, a.t_state, b.t_state)
+        gap = self.imu.gap_within(a.t_state, b.t_state)
+        params = self.params if gap <= 0 else self._gap_params(gap)
+        pim = self.imu.preintegrate(params, bias, a.t_state, b.t_state)
         return gtsam.CombinedImuFactor(X(a.id), V(a.id), X(b.id), V(b.id), B(a.id), B(b.id), pim), pim
 
     def add_keyframe(self, kf: Keyframe, static: bool):
@@ -392,7 +416,7 @@ class Estimator:
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
         rel = self.values.atPose3(X(a.id)).between(self.values.atPose3(X(b.id)))
-        self._dropped_rel.setdefault(a.id, []).append((b.t_state, rel))
+        self._dropped_rel.setdefault(a.id, []).append((b.t_cam, b.coeff, rel))
         self.factors = [(f, k, t) for f, k, t in self.factors if b.id not in k]
         if self.prior is not None and X(b.id) in self.prior.keys:
             self._marginalise_from_prior([X(b.id), V(b.id), B(b.id)])
@@ -437,6 +461,52 @@ class Estimator:
         pr.dims = [d for _, d in kept]
         for k in drop_keys:
             pr.lin.erase(k)
+
+    def _freeze_before(self, t_cam_onset: float):
+        """Frames of the window stamped before a clock step keep the offset they were taken
+        with: their instant (t_cam + shift) is baked into t_cam and they stop depending on
+        the time parameters, so the re-opened td is learnt from the frames after the step
+        only (a single td for a window that straddles the step is wrong for both sides)."""
+        th = self.theta()
+        for kf in self.window:
+            if kf.t_cam < t_cam_onset - 1e-9:
+                kf.t_cam = kf.t_state
+                kf.s_lin = 0.0
+                kf.coeff = np.zeros_like(kf.coeff)
+        for lst in self._dropped_rel.values():
+            for i, (t_cam, coeff, rel) in enumerate(lst):
+                if t_cam < t_cam_onset - 1e-9:
+                    lst[i] = (t_cam + float(coeff @ th), np.zeros_like(coeff), rel)
+
+    def _reopen_prior_td(self, var: float):
+        """After a clock step the prior's td is not just uncertain, it is another quantity:
+        its information about td AND its coupling to the states (fitted under the old offset,
+        where moving td moved the poses along their velocity) are removed by marginalising td
+        out of the prior (Schur complement on its row), then td gets a fresh, independent
+        prior of variance var about its current value. (Adding variance alone, Woodbury,
+        keeps the coupling: measured, td then covered only 27 of 40 ms in 5 s.)"""
+        pr = self.prior
+        if pr is None or T(0) not in pr.keys:
+            return
+        o = 0
+        for k, d in zip(pr.keys, pr.dims):
+            if k == T(0):
+                break
+            o += d
+        h = pr.H[:, o].copy()
+        hoo = float(h[o])
+        if hoo > 0:
+            pr.H = pr.H - np.outer(h, h) / hoo
+            pr.g = pr.g - h * (pr.g[o] / hoo)
+        pr.H[o, :] = 0.0
+        pr.H[:, o] = 0.0
+        pr.H[o, o] = 1.0 / var
+        pr.g[o] = 0.0                    # centred on the current value (lin + dx of the prior)
+        # the prior's residual for td is measured from its linearisation point: put that at
+        # the current td so the fresh prior is centred there
+        lin_th = np.asarray(pr.lin.atVector(T(0)), float).copy()
+        lin_th[0] = float(self.theta()[0])
+        pr.lin.update(T(0), lin_th)
 
     def _inflate_prior_theta(self, q: float):
         """Add variance q to td in the prior: H' = H - H e (1/q + e'He)^-1 e'H (Woodbury,
@@ -798,7 +868,7 @@ class Estimator:
                 excitation = (self.gate_sigma / sigma_win) ** 2 if np.isfinite(sigma_win) else 0.0
                 if status is None:
                     status = "estimating" if sigma_win < self.gate_sigma else "held"
-                if status != "estimating":
+                if status not in ("estimating", "step"):
                     free[th0:th0 + self.n_theta] = False
             last = (H, g)
             accepted = False
@@ -823,6 +893,8 @@ class Estimator:
         self.values = values
         self.lam = min(max(lam, 1e-8), 1e-2)
         self.ch_P[ob["uniq"]] = P
+        if status == "estimating" and self.cfg["td"]["detect_steps"] and self._clock_step(ob, values, P):
+            status = "step"
         self._reject_outliers(ob, P)
         self.times.linearise_optimise += time.perf_counter() - t0
         # report
@@ -834,7 +906,7 @@ class Estimator:
         pose_idx = np.arange(th0 - 15, th0 - 9)
         fi = np.nonzero(free)[0]
         pos = {int(k): i for i, k in enumerate(fi)}
-        want = [pos[i] for i in pose_idx] + ([pos[i] for i in cov_idx] if status == "estimating" else [])
+        want = [pos[i] for i in pose_idx] + ([pos[i] for i in cov_idx] if status in ("estimating", "step") else [])
         try:
             Hfree = H[np.ix_(fi, fi)] + 1e-12 * np.eye(fi.size)
             E = np.zeros((fi.size, len(want)))
@@ -844,7 +916,7 @@ class Estimator:
             pose_cov = Hinv[:6, :6]
         except (np.linalg.LinAlgError, ValueError):
             Hinv, pose_cov = None, np.full((6, 6), np.nan)
-        if status == "estimating" and Hinv is not None:
+        if status in ("estimating", "step") and Hinv is not None:
             Sig = Hinv[6:, 6:]
             self.last_good_td = float(th[0])
         else:
@@ -856,6 +928,94 @@ class Estimator:
         self._maybe_recut()
         return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
                           pose_cov)
+
+    def _split_td(self, ob, values, P, k: int):
+        """Test of a td change inside the window: the newest k frames get a td of their own,
+        td + delta, and delta is estimated with everything else (poses, landmarks, td, the
+        prior) free, from the converged linearisation. Returns (delta, sigma) in seconds.
+        (The window-alone td step is no test for this: a single td for a window that
+        straddles a step explains neither side, and the poses absorb the step instead.)"""
+        nW = len(self.window)
+        if nW < k + 3:
+            return 0.0, np.inf
+        newest = np.zeros(nW, bool)
+        newest[-k:] = True
+        ob2 = dict(ob)
+        ob2["coeff"] = np.column_stack([ob["coeff"], ob["coeff"][:, 0] * newest[ob["w"]]])
+        th = np.asarray(values.atVector(T(0)), float)
+        vals2 = gtsam.Values(values)
+        vals2.update(T(0), np.r_[th, 0.0])
+        self.n_glob += 1
+        try:
+            _, vis = self._vision(ob2, vals2, P)
+        finally:
+            self.n_glob -= 1
+        Hv, gv, _ = self._schur_vision(vis)
+        off, N = self._layout()
+        vidx = self._vis_index(off)
+        th0 = 15 * nW
+        # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
+        nv = Hv.shape[0]
+        d_pos = 6 * nW + self.n_theta
+        idx = np.empty(nv, np.int64)
+        base = [i for i in range(nv) if i != d_pos]
+        idx[base] = vidx
+        idx[d_pos] = N
+        Hf, gf, _, _ = self._factor_system(values, off, N, split_tag="theta_prior")
+        Hp, gp, _ = self._prior_system(values, off, N)
+        H = np.zeros((N + 1, N + 1))
+        g = np.zeros(N + 1)
+        H[:N, :N] = Hf + Hp
+        g[:N] = gf + gp
+        H[np.ix_(idx, idx)] += Hv
+        g[idx] += gv
+        h = H[:N, N]
+        A = H[:N, :N] + 1e-9 * np.eye(N) * max(1.0, float(np.trace(H[:N, :N])) / N)
+        try:
+            x = np.linalg.solve(A, np.column_stack([h, g[:N]]))
+        except np.linalg.LinAlgError:
+            return 0.0, np.inf
+        info = float(H[N, N] - h @ x[:, 0])
+        if not info > 0:
+            return 0.0, np.inf
+        delta = float((g[N] - h @ x[:, 1]) / info)
+        del th0
+        return delta, float(1.0 / np.sqrt(info))
+
+    def _clock_step(self, ob, values, P) -> bool:
+        """A step of the camera-IMU offset (a PTP/NTP correction, a driver restart) is not
+        drift: the random walk allows microseconds. The newest td.step_frames frames are given
+        a td of their own (``_split_td``); when it differs from the window's by more than
+        td.step_k sigma and td.step_min_ms in td.step_count consecutive frames, a step is
+        declared at the first of those newest frames: the frames before it keep the old
+        offset, td is re-opened (see ``_reopen_prior_td``)."""
+        tc = self.cfg["td"]
+        if self._step_cooldown > 0:          # the window still holds pre-step frames
+            self._step_cooldown -= 1
+            return False
+        k = int(tc["step_frames"])
+        delta, sig = self._split_td(ob, values, P, k)
+        big = abs(delta) > float(tc["step_k"]) * sig and abs(delta) > float(tc["step_min_ms"]) * 1e-3
+        if not big or (self._step_hist and np.sign(delta) != self._step_hist[-1][0]):
+            self._step_hist = []
+        if not big:
+            return False
+        self._step_hist.append((float(np.sign(delta)), self.window[-k].t_cam, delta, sig))
+        if len(self._step_hist) < int(tc["step_count"]):
+            return False
+        onset = self._step_hist[0][1]
+        self._step_hist = []
+        self._step_cooldown = 2 * self.W
+        self.steps.append({"t_s": float(self.window[-1].t_state), "onset_t_cam_s": float(onset),
+                           "innovation_s": float(delta), "window_sigma_s": float(sig)})
+        self.counters.clock_steps += 1
+        self._freeze_before(onset)
+        self._reopen_prior_td((float(tc["step_sigma_ms"]) * 1e-3) ** 2)
+        if self.prior is not None:
+            w_ = float(tc["step_prior_weight"])
+            self.prior.H = self.prior.H * w_
+            self.prior.g = self.prior.g * w_
+        return True
 
     def _prior_theta_cov(self):
         if self.prior is None or T(0) not in self.prior.keys:
@@ -873,7 +1033,7 @@ class Estimator:
         E[o:o + self.n_theta] = np.eye(self.n_theta)
         return np.linalg.solve(Hr, E)[o:o + self.n_theta]
 
-    def _window_td_sigma(self, values, off, N, Hv, vidx, Hf):
+    def _window_td_sigma(self, values, off, N, Hv, vidx, Hf, g=None):
         """Marginal sigma of td from the window's own information: vision + IMU + static
         factors + the prior with its theta information removed. It sees td's correlation
         with poses and landmarks, so a straight constant-speed drive (where a time shift is
@@ -896,9 +1056,14 @@ class Estimator:
         try:
             x = np.linalg.solve(H + reg * np.eye(n), e)
         except np.linalg.LinAlgError:
-            return np.inf
+            return (np.inf, 0.0) if g is not None else np.inf
         var = float(x[th0])
-        return float(np.sqrt(var)) if var > 0 else np.inf
+        sig = float(np.sqrt(var)) if var > 0 else np.inf
+        if g is None:
+            return sig
+        # the step the window alone would take in td (H symmetric: x' g = e' H^-1 g): a
+        # clock step shows here first, while the prior still holds td at its old value
+        return sig, float(x @ g[keep])
 
     def _solve(self, H, g, vis, free, lam, vidx, N):
         Hd = H + lam * np.diag(np.maximum(np.diag(H), 1e-6))
@@ -1092,15 +1257,17 @@ class Estimator:
         lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"][sel]],
                            ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel], self.theta(),
                            want_jacobians=False)
-        self.residual_log.append(np.column_stack([ob["t_cam"][sel], ob["track_id"][sel], ob["row"][sel],
+        self.residual_sink(np.column_stack([ob["t_cam"][sel], ob["track_id"][sel], ob["row"][sel],
                                                   ob["z"][sel], ob["v"][sel], lin.r, lin.depth]))
 
     def _finish(self, kf: Keyframe):
         """kf's pose is final: write it and the dropped frames that hang on it."""
         P = self.values.atPose3(X(kf.id))
         self.finished_poses.append((kf.t_state, P))
-        for t, rel in self._dropped_rel.pop(kf.id, []):
-            self.finished_poses.append((t, P.compose(rel)))
+        th = self.theta()
+        for t_cam, coeff, rel in self._dropped_rel.pop(kf.id, []):
+            # its instant with the time parameters as they are now (td may have moved since)
+            self.finished_poses.append((t_cam + float(coeff @ th), P.compose(rel)))
 
     def flush(self):
         for kf in self.window:

@@ -100,6 +100,7 @@ class Initialiser:
         self.last_try = None
         self.refusals: list = []     # (frame, kind, reason)
         self.attempts = Counter()
+        self._imu_period_ns = None
 
     # ---------------------------------------------------------------- helpers
     def _t_ns(self, f: int) -> int:
@@ -126,6 +127,22 @@ class Initialiser:
             worst = max(worst, float(np.median(np.linalg.norm(a[4][ia] - b[4][ib], axis=1))))
         return worst if seen else None
 
+    def _imu_gap(self, t0_ns: int, t1_ns: int) -> float:
+        """Longest IMU step within [t0, t1] in seconds when it is a gap (> init.gap_periods
+        x the median step), else 0: initialising across made-up IMU data is refused."""
+        t = self.seq.imu.t_ns
+        i0, i1 = np.searchsorted(t, [t0_ns, t1_ns])
+        seg = t[max(i0 - 1, 0):min(i1 + 1, len(t))]
+        if seg.size < 2:
+            return 0.0
+        d = np.diff(seg)
+        if self._imu_period_ns is None:
+            pos = np.diff(t)
+            pos = pos[pos > 0]
+            self._imu_period_ns = float(np.median(pos)) if pos.size else 0.0
+        big = float(d.max())
+        return big * 1e-9 if big > float(self.cfg["imu"]["gap_periods"]) * self._imu_period_ns else 0.0
+
     def _refuse(self, f, kind, reason):
         self.refusals.append((f, kind, reason))
         log.info("initialisation at frame %d (%s) refused: %s", f, kind, reason)
@@ -136,6 +153,10 @@ class Initialiser:
         t0 = self._t_ns(f)
         t1 = t0 + int(round(float(ic["still_s"]) * 1e9))
         if t1 > int(self.seq.imu.t_ns[-1]):
+            return None
+        gap = self._imu_gap(t0, t1)
+        if gap:
+            self._refuse(f, "static", f"IMU gap of {gap:.2f} s in the still window")
             return None
         f_end = int(np.searchsorted(self.cam_t, self.cam_t[f] + float(ic["still_s"]), "right")) - 1
         motion = self._median_motion_px(f, f_end) if f_end > f else None
@@ -196,6 +217,12 @@ class Initialiser:
                 search = min(search, 0.01)       # refined by motion_init within +-10 ms
         if ft[0] < self.seq.imu.t_ns[0] or ft[-1] > self.seq.imu.t_ns[-1]:
             self._refuse(f, "motion", "IMU samples do not cover the shifted frames")
+            return None
+        gap = self._imu_gap(int(ft[0]), int(ft[-1]))
+        if gap:
+            # slide the window past the gap rather than initialise across made-up data
+            self.start = f
+            self._refuse(f, "motion", f"IMU gap of {gap:.2f} s in the window")
             return None
         n_tracks = float(np.median([len(self.obs[k][0]) for k in kfs]))
         min_feat = int(max(int(ic["motion_min_features"]), min(30, 0.5 * n_tracks)))

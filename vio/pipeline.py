@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,9 @@ from .estimator import Estimator
 from .initializer import Initialiser
 from . import preprocess
 
+RESIDUALS_PART = "residuals.part.f64"   # streamed residual rows, turned into residuals.npz at the end
 MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
-               "frame_drops", "extrinsics")
+               "frame_drops", "extrinsics", "clock_step")
 THETA_MODELS = ("exposure", "clock_drift", "rolling_shutter")
 
 
@@ -137,8 +139,10 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
         if m not in MODEL_NAMES:
             raise VioError(f"unknown model {m!r}; known: {', '.join(MODEL_NAMES)}")
     td_mode = overrides.pop("td_mode", None) or cfg["td"]["mode"]
-    if "time_offset" in models:
-        td_mode = "online"
+    if "time_offset" in models or "clock_step" in models:
+        td_mode = "online"           # clock_step: td online, steps detected (td.detect_steps)
+    if "clock_step" in models:
+        cfg["td"]["detect_steps"] = True
     if td_mode not in ("fixed", "online"):
         raise VioError(f"td mode must be fixed or online, not {td_mode!r}")
     td_init_ms = overrides.pop("td_init_ms", None)
@@ -168,6 +172,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     if "frame_drops" in models:
         pre_report["frame_drops"] = preprocess.restamp_frames(seq, cfg["models"]["frame_drops_gap_ratio"])
     preprocess.check_imu_monotonic(seq)
+    preprocess.check_coverage(seq, source, frontend)
     calib_report = None
     if td_init_ms == "calib":
         from vio_calib.td_calib import initial_td_from_calib
@@ -189,7 +194,14 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
 
     t_ref_ns = int(seq.imu.t_ns[0])
     imu_t = (seq.imu.t_ns - t_ref_ns) * 1e-9
-    imu = ImuBuffer(imu_t, seq.imu.gyro, seq.imu.accel)
+    imu = ImuBuffer(imu_t, seq.imu.gyro, seq.imu.accel, gap_periods=cfg["imu"]["gap_periods"])
+    if len(imu.gaps):
+        g = imu.gaps[:, 1] - imu.gaps[:, 0]
+        seq.counters["imu0:gap_seconds"] = round(float(g.sum()), 4)
+        worst = int(np.argmax(g))
+        print(f"vio run: {len(g)} IMU gap(s), {g.sum():.2f} s in all (longest {g[worst]:.2f} s "
+              f"at t = {imu.gaps[worst, 0]:.2f} s): bridged with the motion unknown there",
+              file=sys.stderr)
     cam_t = (seq.frames.t_ns - t_ref_ns) * 1e-9
     exposure_s = (seq.frames.exposure_ns * 1e-9 if seq.frames.exposure_ns is not None
                   else np.zeros(cam_t.shape[0]))
@@ -201,30 +213,172 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
                     t_drift_ref=float(cam_t[0]))
 
     rows = []
-    frames_used = 0
-    skipped = 0
     n = cam_t.shape[0]
     initer = Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_init_ms * 1e-3,
                          search_td=td_mode == "online")
-    init = None
+    st = _RunState()
+    writer = _StreamWriter(out, t_ref_ns)
+    est.residual_sink = writer.residuals
     bar = tqdm(total=n, desc="vio run", unit="frame", disable=not progress, leave=False)
+    try:
+        _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg,
+                    rows, writer, bar)
+    except BaseException as exc:        # Ctrl-C, SIGTERM, any error: keep what was done
+        bar.close()
+        reason = ("interrupted" if isinstance(exc, KeyboardInterrupt)
+                  else f"{type(exc).__name__}: {exc}")
+        try:
+            if st.init is not None:
+                est.flush()
+            writer.poses(est.finished_poses)
+            writer.close()
+            st.poses_out_of_order = writer.out_of_order
+            if rows:
+                _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
+            else:
+                (out / RESIDUALS_PART).unlink(missing_ok=True)
+            info = _RunInfo(source, seq, td_mode, models, td_init_ms, td_init_from, calib_report,
+                            frontend, pre_report, cfg, t_wall0, t_cpu0, t_io)
+            summary = _build_summary(info, est, initer, st, rows, cam_t)
+            summary.update(complete=False, stopped_because=reason,
+                           stopped_at_s=(float(cam_t[min(st.f, n - 1)] - cam_t[0]) if n else 0.0))
+            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        except Exception:               # the original error matters more than this one
+            pass
+        raise
+    bar.close()
+    if st.init is None:
+        raise VioError(initer.failure_message())
+    est.flush()
+    writer.poses(est.finished_poses)
+    writer.close()
+    st.poses_out_of_order = writer.out_of_order
+    t_w0 = time.perf_counter()
+    _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
+    t_io += time.perf_counter() - t_w0
+    info = _RunInfo(source, seq, td_mode, models, td_init_ms, td_init_from, calib_report, frontend,
+                    pre_report, cfg, t_wall0, t_cpu0, t_io)
+    summary = _build_summary(info, est, initer, st, rows, cam_t)
+    summary["complete"] = True
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if cfg["output"]["mcap"]:
+        try:
+            from .mcap_out import write_run_mcap
+            write_run_mcap(out)
+        except ImportError:
+            pass
+    return summary
+
+
+@dataclass
+class _RunState:
+    """Where the frame loop is (read by the summary, also after an interruption)."""
+    f: int = 0
+    init: object = None
+    frames_used: int = 0
+    skipped: int = 0
+    poses_out_of_order: int = 0
+
+
+@dataclass
+class _RunInfo:
+    source: object
+    seq: Sequence
+    td_mode: str
+    models: list
+    td_init_ms: float
+    td_init_from: str
+    calib_report: dict | None
+    frontend: str
+    pre_report: dict
+    cfg: dict
+    t_wall0: float
+    t_cpu0: float
+    t_io: float
+
+
+class _StreamWriter:
+    """trajectory.tum and td.csv written as the run goes (flushed every FLUSH_EVERY rows), so
+    an interrupted run keeps them. Poses arrive in time order: a keyframe when it leaves the
+    window, then the dropped frames that hang on it."""
+    FLUSH_EVERY = 20
+
+    def __init__(self, out: Path, t_ref_ns: int):
+        self.t_ref_ns = int(t_ref_ns)
+        self.traj = open(out / "trajectory.tum", "w")
+        self.traj.write("# timestamp tx ty tz qx qy qz qw  (body in world, IMU clock, s)\n")
+        self.td = open(out / "td.csv", "w")
+        self.td.write("#t [s],td [s],sigma [s],excitation,status\n")
+        self.res = open(out / RESIDUALS_PART, "wb")
+        self.n_poses = 0
+        self.n_rows = 0
+        self.t_last = -np.inf
+        self.out_of_order = 0
+
+    def poses(self, finished: list):
+        for t, P in finished[self.n_poses:]:
+            if t <= self.t_last:
+                # a pose finalised after td moved far (a re-cut) can fall behind one already
+                # written: TUM needs increasing stamps, so it is left out, and counted
+                self.out_of_order += 1
+                continue
+            self.t_last = t
+            q = P.rotation().toQuaternion()
+            tr = P.translation()
+            ts = (self.t_ref_ns + t * 1e9) * 1e-9
+            self.traj.write(f"{ts:.9f} {tr[0]:.9f} {tr[1]:.9f} {tr[2]:.9f} {q.x():.9f} "
+                            f"{q.y():.9f} {q.z():.9f} {q.w():.9f}\n")
+        self.n_poses = len(finished)
+
+    def td_row(self, r):
+        ts = (self.t_ref_ns + r.t_state * 1e9) * 1e-9
+        self.td.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
+        self.n_rows += 1
+        if self.n_rows % self.FLUSH_EVERY == 0:
+            self.traj.flush()
+            self.td.flush()
+
+    def residuals(self, rows: np.ndarray):
+        """Final residual rows (10 float64 each) streamed to disk: memory stays flat in run
+        length (300 s of a 150-track slalom are ~0.9 M rows, 72 MB)."""
+        np.ascontiguousarray(rows, dtype=np.float64).tofile(self.res)
+
+    def close(self):
+        for fh in (self.traj, self.td, self.res):
+            if not fh.closed:
+                fh.close()
+
+
+def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg, rows,
+                writer, bar):
+    n = cam_t.shape[0]
+    t_ref_ns = writer.t_ref_ns
     prev_obs = None
-    f = 0
-    while f < n:
+
+    def step_done(res):
+        st.frames_used += 1
+        rows.append((t_ref_ns, res))
+        writer.td_row(res)
+        writer.poses(est.finished_poses)
+
+    while st.f < n:
+        f = st.f
+        init = st.init
         if init is None:
             bar.update(1)
         tid, xy, vel, row_c, uv = obs[f]
         t_state_guess = cam_t[f] + td_init_ms * 1e-3
         if t_state_guess <= imu_t[0] + 1e-3 or t_state_guess >= imu_t[-1] - 1e-3:
             if init is None or f > init.decided_frame:
-                skipped += 1
-            f += 1
+                st.skipped += 1
+            st.f += 1
             continue
         if init is None:
             init = initer.step(f)      # raises VioError after init.give_up_after_s
             if init is None:
-                f += 1
+                st.f += 1
                 continue
+            st.init = init
             # start at the first frame of the data the initialisation used; frames between
             # it and the decision frame are fed again below, now with a state
             s = init.start_frame
@@ -236,10 +390,8 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             if cfg["init"]["seed_landmarks"]:
                 est.seed_landmarks(init.landmarks)
             prev_obs = obs[s]
-            res = est.optimise()
-            frames_used += 1
-            rows.append((t_ref_ns, res))
-            f = s + 1
+            step_done(est.optimise())
+            st.f = s + 1
             continue
         if f > init.decided_frame:
             bar.update(1)
@@ -249,93 +401,116 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
         est.select_keyframe()
         prev_obs = obs[f]
         res = est.optimise()
-        frames_used += 1
-        rows.append((t_ref_ns, res))
         if est.window_full():
             est.marginalise_oldest()
-        f += 1
-    bar.close()
-    if init is None:
-        raise VioError(initer.failure_message())
-    est.flush()
-    t_w0 = time.perf_counter()
-    _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
-    t_io += time.perf_counter() - t_w0
-    wall = time.perf_counter() - t_wall0
-    duration = float(cam_t[-1] - cam_t[0]) if n > 1 else 0.0
-    last = rows[-1][1]
+        step_done(res)
+        st.f += 1
+
+
+def _clock_steps(steps: list, rows: list, settle_s: float = 5.0) -> list:
+    """Detected clock steps for summary.json: time (IMU clock, s), size (td settle_s after
+    the detection minus td just before it, or at the end of the run if sooner) and its sigma."""
+    out = []
+    if not rows:
+        return out
+    t = np.array([r.t_state for _, r in rows])
+    t_ref = rows[0][0] * 1e-9
+    for sp in steps:
+        i0 = max(int(np.searchsorted(t, sp["t_s"])) - 1, 0)
+        i1 = min(int(np.searchsorted(t, sp["t_s"] + settle_s)), len(rows) - 1)
+        a, b = rows[i0][1], rows[i1][1]
+        out.append({"t_s": t_ref + sp["t_s"], "onset_t_cam_s": t_ref + sp["onset_t_cam_s"],
+                    "size_s": b.td - a.td,
+                    "sigma_s": float(np.hypot(a.sigma, b.sigma)),
+                    "innovation_s": sp["innovation_s"], "window_sigma_s": sp["window_sigma_s"],
+                    "size_words": f"td moved {1e3 * (b.td - a.td):+.2f} ms "
+                                  f"(camera stamps {'later' if b.td < a.td else 'earlier'})"})
+    return out
+
+
+def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> dict:
+    seq, cfg, init = info.seq, info.cfg, st.init
+    n = cam_t.shape[0]
+    wall = time.perf_counter() - info.t_wall0
+    cpu = time.process_time() - info.t_cpu0
+    # the span actually processed (all of it when complete)
+    last_f = min(st.f, n - 1) if n else 0
+    duration = float(cam_t[last_f] - cam_t[0]) if n > 1 else 0.0
     counters = dict(seq.counters)
     counters.update({k: v for k, v in est.counters.__dict__.items()})
-    counters["frames_skipped_outside_imu"] = skipped
-    counters["frames_before_init"] = int(init.start_frame - initer.first)
+    counters["frames_skipped_outside_imu"] = st.skipped
+    counters["poses_left_out_out_of_order"] = st.poses_out_of_order
+    if init is not None:
+        counters["frames_before_init"] = int(init.start_frame - initer.first)
+    theta = est.theta()
+    if rows:
+        last = rows[-1][1]
+        td, sig, th, th_sig = last.td, last.sigma, last.theta, last.theta_sigma
+    else:
+        td, sig, th, th_sig = float(theta[0]), None, theta, [None] * len(theta)
     summary = {
-        "sequence": str(Path(source).resolve()),
-        "td_mode": td_mode,
-        "models": models,
-        "td_init_s": td_init_ms * 1e-3,
-        "td_init_from": td_init_from,
-        "calib_td": calib_report,
-        "td_final_s": last.td,
-        "td_sigma_s": last.sigma,
-        "td_final_words": td_words(last.td, last.sigma),
+        "sequence": str(Path(info.source).resolve()),
+        "td_mode": info.td_mode,
+        "models": info.models,
+        "td_init_s": info.td_init_ms * 1e-3,
+        "td_init_from": info.td_init_from,
+        "calib_td": info.calib_report,
+        "td_final_s": td,
+        "td_sigma_s": sig,
+        "td_final_words": td_words(td, sig) if sig is not None else td_words(td),
         "td_last_good_s": est.last_good_td,
-        "theta": {name: {"value": float(v), "sigma": float(s)} for name, v, s in zip(est.theta_models, last.theta, last.theta_sigma)},
-        "frames": frames_used,
+        "theta": {name: {"value": float(v), "sigma": (None if s is None else float(s))}
+                  for name, v, s in zip(est.theta_models, th, th_sig)},
+        "frames": st.frames_used,
         "duration_s": duration,
         "wall_time_s": wall,
         "realtime_factor": duration / wall if wall > 0 else None,
-        "cpu_time_s": time.process_time() - t_cpu0,
-        "realtime_per_cpu_s": duration / max(time.process_time() - t_cpu0, 1e-9),
-        "initialisation": init.kind,
-        "init_time_s": float(cam_t[init.start_frame] - cam_t[initer.first]),
-        "init_decided_at_s": float(cam_t[init.decided_frame] - cam_t[initer.first]),
-        "init_details": dict(init.details, **initer.summary()),
-        "frontend": frontend,
-        "status_counts": {s: sum(1 for _, r in rows if r.status == s) for s in ("estimating", "held", "fixed")},
-        "stage_times_s": dict(est.times.as_dict(), io=round(t_io, 4)),
+        "cpu_time_s": cpu,
+        "realtime_per_cpu_s": duration / max(cpu, 1e-9),
+        "initialisation": init.kind if init is not None else None,
+        "init_time_s": (float(cam_t[init.start_frame] - cam_t[initer.first])
+                        if init is not None else None),
+        "init_decided_at_s": (float(cam_t[init.decided_frame] - cam_t[initer.first])
+                              if init is not None else None),
+        "init_details": dict(init.details if init is not None else {}, **initer.summary()),
+        "frontend": info.frontend,
+        "status_counts": {s: sum(1 for _, r in rows if r.status == s)
+                          for s in ("estimating", "held", "fixed", "step")},
+        "clock_steps": _clock_steps(est.steps, rows),
+        "stage_times_s": dict(est.times.as_dict(), io=round(info.t_io, 4)),
         "counters": counters,
-        "preprocess": pre_report,
+        "preprocess": info.pre_report,
         "window": cfg["window"]["size"],
     }
-    if "clock_drift" in est.theta_models:
+    if "clock_drift" in est.theta_models and rows:
         k = est.theta_models.index("clock_drift")
-        summary["clock_drift_ppm"] = {"value": float(last.theta[k] * 1e6), "sigma": float(last.theta_sigma[k] * 1e6)}
+        summary["clock_drift_ppm"] = {"value": float(th[k] * 1e6), "sigma": float(th_sig[k] * 1e6)}
     if est.ext:
-        T_est = est.T_bc().matrix()
-        summary["extrinsics"] = {"T_BS_estimated": T_est.tolist(), "T_BS_written": np.asarray(seq.cam.T_BS).tolist()}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if cfg["output"]["mcap"]:
-        try:
-            from .mcap_out import write_run_mcap
-            write_run_mcap(out)
-        except ImportError:
-            pass
+        summary["extrinsics"] = {"T_BS_estimated": est.T_bc().matrix().tolist(),
+                                 "T_BS_written": np.asarray(seq.cam.T_BS).tolist()}
     return summary
 
 
 def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models, cfg):
-    poses = sorted(est.finished_poses, key=lambda p: p[0])
-    with open(out / "trajectory.tum", "w") as fh:
-        fh.write("# timestamp tx ty tz qx qy qz qw  (body in world, IMU clock, s)\n")
-        for t, P in poses:
-            q = P.rotation().toQuaternion()
-            tr = P.translation()
-            ts = (t_ref_ns + t * 1e9) * 1e-9
-            fh.write(f"{ts:.9f} {tr[0]:.9f} {tr[1]:.9f} {tr[2]:.9f} {q.x():.9f} {q.y():.9f} {q.z():.9f} {q.w():.9f}\n")
-    with open(out / "td.csv", "w") as fh:
-        fh.write("#t [s],td [s],sigma [s],excitation,status\n")
-        for tr, r in rows:
-            ts = (tr + r.t_state * 1e9) * 1e-9
-            fh.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
+    """The outputs written at the end (trajectory.tum and td.csv are streamed)."""
     covs = [(tr * 1e-9 + r.t_state, r.pose_cov) for tr, r in rows if r.pose_cov is not None]
     if covs:
         np.savez_compressed(out / "cov.npz", t_s=np.array([c[0] for c in covs]),
                             pose_cov=np.array([c[1] for c in covs]), order="rot_trans", frame="body")
-    if est.residual_log:
+    R = None
+    part = out / RESIDUALS_PART
+    if part.exists() and part.stat().st_size:
+        # streamed during the run: read back through a memory map, one column at a time
+        R = np.memmap(part, dtype=np.float64, mode="r").reshape(-1, 10)
+    elif est.residual_log:
         R = np.concatenate(est.residual_log)
+    if R is not None:
         np.savez_compressed(out / "residuals.npz", t_cam_s=(t_ref_ns * 1e-9 + R[:, 0]), track_id=R[:, 1].astype(np.int64),
                             row_minus_half_px=R[:, 2], xy=R[:, 3:5], vel_xy=R[:, 5:7], residual_xy=R[:, 7:9],
                             depth_m=R[:, 9], focal_px=est.focal, pixel_sigma_px=cfg["vision"]["pixel_sigma_px"])
+        del R
+    if part.exists():
+        part.unlink()
     if len(est.theta_models) > 1:
         with open(out / "theta.csv", "w") as fh:
             fh.write("#t [s]," + ",".join(f"{m},{m}_sigma" for m in est.theta_models) + ",status\n")

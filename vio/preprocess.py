@@ -93,3 +93,32 @@ def check_imu_monotonic(seq: Sequence) -> None:
         seq.count("imu0:equal_stamps_kept", eq)
     if np.any(d < 0):
         raise VioError(f"imu0/data.csv: {int(np.sum(d < 0))} non-monotonic IMU stamps remain")
+
+
+def check_coverage(seq: Sequence, source, frontend: str) -> None:
+    """One-line errors, naming the file, for inputs that cannot give a run: a tracks file
+    with no observations (and no images to track instead), no IMU samples at all, or a
+    camera span that the IMU never overlaps."""
+    src = str(source)
+    if seq.imu is None or len(seq.imu.t_ns) < 2:
+        raise VioError(f"{src}: imu0/data.csv has no IMU samples (need at least 2)")
+    if len(seq.frames.t_ns) == 0:
+        raise VioError(f"{src}: cam0/data.csv has no camera frames")
+    has_images = any(p is not None for p in seq.frames.paths)
+    if frontend != "klt" and seq.tracks is not None and len(seq.tracks.t_ns) == 0:
+        hint = ("use --frontend klt to track the images instead" if has_images
+                else "there are no images in cam0/data/ to track instead")
+        raise VioError(f"{src}: cam0/tracks.csv has no observations (a header and no rows); "
+                       f"{hint}")
+    t_imu0, t_imu1 = int(seq.imu.t_ns[0]), int(seq.imu.t_ns[-1])
+    t_cam0, t_cam1 = int(seq.frames.t_ns[0]), int(seq.frames.t_ns[-1])
+    inside = (seq.frames.t_ns > t_imu0) & (seq.frames.t_ns < t_imu1)
+    if not inside.any():
+        raise VioError(
+            f"{src}: the camera (cam0/data.csv, {t_cam0 * 1e-9:.3f} .. {t_cam1 * 1e-9:.3f} s) never "
+            f"overlaps the IMU (imu0/data.csv, {t_imu0 * 1e-9:.3f} .. {t_imu1 * 1e-9:.3f} s): "
+            f"different clocks? (a constant offset that large is not a td to estimate)")
+    n_in = int(np.sum((seq.imu.t_ns >= t_cam0) & (seq.imu.t_ns <= t_cam1)))
+    if n_in < 2:
+        raise VioError(f"{src}: imu0/data.csv has {n_in} sample(s) within the camera span "
+                       f"({t_cam0 * 1e-9:.3f} .. {t_cam1 * 1e-9:.3f} s)")

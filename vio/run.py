@@ -16,8 +16,7 @@ import sys
 from vio_datasets.errors import VioError
 from vio_datasets.timefmt import td_words
 
-MODELS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
-          "frame_drops", "extrinsics")
+from .pipeline import MODEL_NAMES as MODELS
 
 
 def theta_lines(summary: dict, prefix: str = "  ") -> list[str]:

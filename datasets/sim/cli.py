@@ -9,6 +9,7 @@ Effects (--effect NAME[:param=value,...], repeatable; names as in `vio run --mod
   rolling_shutter:line_us=30    rows exposed one after another
   frame_drops:rate=0.05[,seed=S]    dropped frames, stamps from the driver's local count
   extrinsics:rot_deg=1,trans_cm=2   wrong camera-IMU extrinsics written to cam0/sensor.yaml
+  clock_step:t_s=12,ms=40       camera stamps 40 ms later from 12 s on (a clock correction)
 
 Realism knobs (all off by default; see datasets/sim/knobs.py for the models):
   --vibration RMS [--vibration-hz 120] [--vibration-gyro RMS]   rotor vibration of the IMU,
@@ -105,6 +106,10 @@ def describe_truth(truth: dict) -> list[str]:
     if "clock_drift" in effs:
         P = effs["clock_drift"]["ppm"]
         lines.append(f"clock_drift: camera clock fast by {P:g} ppm, td changes by {-P * 1e-3:+.3f} ms per s")
+    if "clock_step" in effs:
+        c = effs["clock_step"]
+        lines.append(f"clock_step: camera stamps {c['ms']:g} ms later from {c['t_s']:g} s after the first "
+                     f"frame on (td drops by {c['ms']:g} ms there)")
     if "imu_batch" in effs:
         e = effs["imu_batch"]
         lines.append(f"imu_batch: IMU samples in bursts of {e['size']}, stamped at the last sample "

@@ -17,6 +17,8 @@ Effect strings: "NAME" or "NAME:param=value,param=value" (see ``parse_effect``).
                               its local count of delivered frames, so after each drop later
                               stamps are one period too early; sequence.csv keeps the sensor's
                               own counter (the true frame index)
+  clock_step:t_s=T,ms=M      camera stamps of the frames captured T s or more after the first
+                              frame are M ms later (a PTP/NTP correction): td drops by M there
   extrinsics:rot_deg=R,trans_cm=T   the WRITTEN cam0 T_BS is rotated by R deg about a fixed
                               random axis and its lever arm moved T cm in a fixed random direction
 
@@ -43,9 +45,10 @@ EFFECT_PARAMS: dict[str, dict] = {
     "rolling_shutter": {"line_us": 30.0},
     "frame_drops": {"rate": 0.05, "seed": None},
     "extrinsics": {"rot_deg": 1.0, "trans_cm": 2.0},
+    "clock_step": {"t_s": None, "ms": None},
 }
 ORDER = ("rolling_shutter", "frame_drops", "time_offset", "exposure", "clock_drift",
-         "imu_batch", "extrinsics")
+         "clock_step", "imu_batch", "extrinsics")
 _INT_PARAMS = {"size", "seed"}
 
 
@@ -141,6 +144,9 @@ def camera_stamps(t_true_ns: np.ndarray, exposure_ns: np.ndarray, t_first_ns: in
     if "clock_drift" in effects:
         ppm = effects["clock_drift"]["ppm"]
         out += np.rint(ppm * 1e-6 * (t - t_first_ns).astype(np.float64)).astype(np.int64)
+    if "clock_step" in effects:
+        cs = effects["clock_step"]
+        out[t - t_first_ns >= ms_to_ns(cs["t_s"] * 1e3)] += ms_to_ns(cs["ms"])
     return out
 
 

@@ -1,0 +1,77 @@
+"""Faults real recordings have, injected into a written sequence folder (in place), for the
+tests and bench/faults_bench.py. Each returns what it did. Times are seconds after the
+first IMU sample (the IMU clock = true time in the simulator).
+
+  drop_imu(d, t0, t1)           IMU rows in [t0, t1) removed (a USB hiccup)
+  camera_blackout(d, t0, t1)    tracks of the frames in [t0, t1) removed (lens covered, a wall)
+  camera_delay(d, ms)           every camera stamp (data, tracks, exposure, sequence) later by ms
+  camera_step(d, t, ms)         camera stamps from t on later by ms (a PTP/NTP correction)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+CAM_FILES = ("data.csv", "tracks.csv", "exposure.csv", "sequence.csv")
+
+
+def _rows(p: Path):
+    lines = p.read_text().splitlines()
+    return lines, [ln for ln in lines if ln and not ln.startswith("#")]
+
+
+def _t_first_imu(d: Path) -> int:
+    _, rows = _rows(Path(d) / "mav0" / "imu0" / "data.csv")
+    return int(rows[0].split(",", 1)[0])
+
+
+def drop_imu(d, t0_s: float, t1_s: float) -> int:
+    p = Path(d) / "mav0" / "imu0" / "data.csv"
+    lines, _ = _rows(p)
+    t_first = _t_first_imu(d)
+    keep = [ln for ln in lines if not ln or ln.startswith("#")
+            or not (t0_s <= (int(ln.split(",", 1)[0]) - t_first) * 1e-9 < t1_s)]
+    p.write_text("\n".join(keep) + "\n")
+    return len(lines) - len(keep)
+
+
+def camera_blackout(d, t0_s: float, t1_s: float) -> int:
+    p = Path(d) / "mav0" / "cam0" / "tracks.csv"
+    lines, _ = _rows(p)
+    t_first = _t_first_imu(d)
+    keep = [ln for ln in lines if not ln or ln.startswith("#")
+            or not (t0_s <= (int(ln.split(",", 1)[0]) - t_first) * 1e-9 < t1_s)]
+    p.write_text("\n".join(keep) + "\n")
+    return len(lines) - len(keep)
+
+
+def _shift_camera(d, ms: float, from_s: float | None) -> int:
+    t_first = _t_first_imu(d)
+    sh = int(round(ms * 1e6))
+    n = 0
+    for name in CAM_FILES:
+        p = Path(d) / "mav0" / "cam0" / name
+        if not p.exists():
+            continue
+        lines, _ = _rows(p)
+        out = []
+        for ln in lines:
+            if not ln or ln.startswith("#"):
+                out.append(ln)
+                continue
+            t, rest = ln.split(",", 1)
+            t = int(t)
+            if from_s is None or (t - t_first) * 1e-9 >= from_s:
+                t += sh
+                n += name == "data.csv"
+            out.append(f"{t},{rest}")
+        p.write_text("\n".join(out) + "\n")
+    return n
+
+
+def camera_delay(d, ms: float) -> int:
+    """Stamps ms later: the true td becomes td - ms (t_imu = t_cam + td)."""
+    return _shift_camera(d, ms, None)
+
+
+def camera_step(d, t_s: float, ms: float) -> int:
+    return _shift_camera(d, ms, t_s)

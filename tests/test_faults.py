@@ -1,0 +1,159 @@
+"""Faults real recordings have (issue: survive what real recordings do): inputs that cannot
+give a run fail with one line naming the file; an interrupted run leaves a valid, partial
+run directory that `vio eval` reads."""
+from __future__ import annotations
+
+import json
+
+import vio  # noqa: F401
+import numpy as np
+import pytest
+
+from vio.pipeline import run_sequence
+from vio_datasets.errors import VioError
+from vio_datasets.sim import core as sim_core
+from vio_datasets.sim import faults
+
+NO_OUT = {"output": {"mcap": False, "progress": False}}
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    sim = sim_core.simulate(route="slalom", speed=2.0, duration=6.0, seed=11)
+    return sim.write(tmp_path_factory.mktemp("faults") / "seq")
+
+
+def _copy(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_empty_tracks_file_names_the_file(seq_dir, tmp_path):
+    d = _copy(seq_dir, tmp_path / "seq")
+    tr = d / "mav0" / "cam0" / "tracks.csv"
+    tr.write_text(tr.read_text().splitlines()[0] + "\n")        # header only
+    with pytest.raises(VioError) as e:
+        run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    msg = str(e.value)
+    assert "cam0/tracks.csv has no observations" in msg and "\n" not in msg
+
+
+def test_camera_that_never_overlaps_the_imu(seq_dir, tmp_path):
+    d = _copy(seq_dir, tmp_path / "seq")
+    for name in ("data.csv", "tracks.csv", "exposure.csv", "sequence.csv"):
+        p = d / "mav0" / "cam0" / name
+        if not p.exists():
+            continue
+        out = []
+        for line in p.read_text().splitlines():
+            if line.startswith("#") or not line.strip():
+                out.append(line)
+                continue
+            t, rest = line.split(",", 1)
+            out.append(f"{int(t) + 3_600 * 10**9},{rest}")          # one hour later
+        p.write_text("\n".join(out) + "\n")
+    with pytest.raises(VioError) as e:
+        run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert "never overlaps the IMU" in str(e.value)
+
+
+def test_interrupted_run_leaves_a_valid_partial_run(seq_dir, tmp_path, monkeypatch):
+    from vio.estimator import Estimator
+    from vio_eval.cli_eval import evaluate_run
+    calls = {"n": 0}
+    orig = Estimator.optimise
+
+    def optimise(self):
+        calls["n"] += 1
+        if calls["n"] == 60:              # ~3 s into the run: Ctrl-C
+            raise KeyboardInterrupt
+        return orig(self)
+
+    monkeypatch.setattr(Estimator, "optimise", optimise)
+    run = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        run_sequence(seq_dir, run, progress=False, **NO_OUT)
+    s = json.loads((run / "summary.json").read_text())
+    assert s["complete"] is False and s["stopped_because"] == "interrupted"
+    assert 2.0 < s["stopped_at_s"] < 4.0
+    traj = np.loadtxt(run / "trajectory.tum", comments="#")
+    td = np.loadtxt(run / "td.csv", delimiter=",", comments="#", usecols=(0, 1, 2))
+    assert len(td) == 59 and len(traj) >= 50          # the window's poses are flushed too
+    assert np.all(np.diff(traj[:, 0]) > 0)
+    ev = evaluate_run(run)                              # vio eval reads a partial run
+    assert ev["ate_rmse_m"] < 0.2
+
+
+def test_complete_run_says_so(seq_dir, tmp_path):
+    s = run_sequence(seq_dir, tmp_path / "run", progress=False, **NO_OUT)
+    assert s["complete"] is True
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["complete"] is True
+
+
+@pytest.fixture(scope="module")
+def fast_slalom(tmp_path_factory):
+    sim = sim_core.simulate(route="slalom", speed=3.4, duration=14.0, seed=12,
+                            effects=["time_offset:td_ms=-12"])
+    root = tmp_path_factory.mktemp("gap")
+    d = sim.write(root / "seq")
+    clean = run_sequence(d, root / "run", progress=False, **NO_OUT)
+    from vio_eval.cli_eval import evaluate_run
+    return sim, d, evaluate_run(root / "run")["ate_rmse_m"], clean
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gap_s,factor", [(0.4, 2.0), (2.0, 5.0)])
+def test_imu_gap_is_bridged(fast_slalom, tmp_path, gap_s, factor, capfd):
+    from vio_eval.cli_eval import evaluate_run
+    sim, d0, ate_clean, _ = fast_slalom
+    d = _copy(d0, tmp_path / "seq")
+    n = faults.drop_imu(d, 7.0, 7.0 + gap_s)
+    assert n > 0.9 * gap_s * 200
+    s = run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert abs(s["counters"]["imu0:gap_seconds"] - gap_s) < 0.02
+    assert "IMU gap" in capfd.readouterr().err
+    ate = evaluate_run(tmp_path / "run")["ate_rmse_m"]
+    # a 0.4 s gap costs at most 2x the clean ATE; a 2 s gap does not diverge
+    assert ate <= factor * max(ate_clean, 0.02), (ate, ate_clean)
+    assert abs(s["td_final_s"] + 0.012) < 1e-3
+
+
+@pytest.mark.slow
+def test_clock_step_is_detected_and_followed(fast_slalom, tmp_path):
+    # a PTP/NTP correction: camera stamps from t = 7 s on are 40 ms later, so td drops from
+    # -12 to -52 ms (t_imu = t_cam + td); the random walk alone never follows that
+    _, d0, ate_clean, clean = fast_slalom
+    assert clean["clock_steps"] == []                 # no false alarm on the clean run
+    d = _copy(d0, tmp_path / "seq")
+    faults.camera_step(d, 7.0, 40.0)
+    s = run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert len(s["clock_steps"]) == 1, s["clock_steps"]
+    t_first = int((d / "mav0" / "imu0" / "data.csv").read_text().splitlines()[1].split(",")[0])
+    step = s["clock_steps"][0]
+    assert -0.5 < step["t_s"] - t_first * 1e-9 - 7.0 < 2.0
+    assert abs(step["size_s"] + 0.040) < 5e-3, step
+    assert abs(s["td_final_s"] + 0.052) < 1.5e-3, s["td_final_words"]
+    st = np.genfromtxt(tmp_path / "run" / "td.csv", delimiter=",", dtype=str, comments="#")[:, 4]
+    assert (st == "step").sum() == 1
+
+
+def test_simulator_clock_step_effect():
+    sim = sim_core.simulate(route="slalom", speed=2.0, duration=6.0, seed=13,
+                            effects=["time_offset:td_ms=-12", "clock_step:t_s=3,ms=40"])
+    td = np.array(sim.truth["td_true_per_frame_s"]) * 1e3
+    ft = np.array(sim.truth["frames"]["t_true_ns"])
+    t = (ft - ft[0]) * 1e-9
+    np.testing.assert_allclose(td[t < 2.99], -12.0, atol=1e-6)
+    np.testing.assert_allclose(td[t > 3.01], -52.0, atol=1e-6)
+    assert sim.truth["td_true_s"] is None          # no longer one constant td
+
+
+def test_diagnose_names_a_detected_clock_step():
+    from vio_eval.diagnose_checks import clock_step_check
+    steps = [{"t_s": 1700000012.1, "size_s": -0.0397, "sigma_s": 0.0005}]
+    c = clock_step_check(steps, None, "online")
+    assert c["testable"] and c["confidence"] == 1.0 and "-39.7 ms" in c["evidence"]
+    c = clock_step_check([], None, "online")
+    assert c["testable"] and c["confidence"] == 0.0
+    assert not clock_step_check(None, None, "fixed")["testable"]
