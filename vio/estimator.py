@@ -478,6 +478,15 @@ class Estimator:
                 if t_cam < t_cam_onset - 1e-9:
                     lst[i] = (t_cam + float(coeff @ th), np.zeros_like(coeff), rel)
 
+    def _prior_offset(self, key) -> int:
+        """Index of key's first dimension in the prior's H and g."""
+        o = 0
+        for k, d in zip(self.prior.keys, self.prior.dims):
+            if k == key:
+                return o
+            o += d
+        raise KeyError(key)
+
     def _reopen_prior_td(self, var: float):
         """After a clock step the prior's td is not just uncertain, it is another quantity:
         its information about td AND its coupling to the states (fitted under the old offset,
@@ -488,11 +497,7 @@ class Estimator:
         pr = self.prior
         if pr is None or T(0) not in pr.keys:
             return
-        o = 0
-        for k, d in zip(pr.keys, pr.dims):
-            if k == T(0):
-                break
-            o += d
+        o = self._prior_offset(T(0))
         h = pr.H[:, o].copy()
         hoo = float(h[o])
         if hoo > 0:
@@ -514,11 +519,7 @@ class Estimator:
         pr = self.prior
         if T(0) not in pr.keys:
             return
-        o = 0
-        for k, d in zip(pr.keys, pr.dims):
-            if k == T(0):
-                break
-            o += d
+        o = self._prior_offset(T(0))
         He = pr.H[:, o].copy()
         denom = 1.0 / q + He[o]
         pr.H = pr.H - np.outer(He, He) / denom

@@ -24,24 +24,22 @@ def _t_first_imu(d: Path) -> int:
     return int(rows[0].split(",", 1)[0])
 
 
-def drop_imu(d, t0_s: float, t1_s: float) -> int:
-    p = Path(d) / "mav0" / "imu0" / "data.csv"
+def _drop_rows(p: Path, d, t0_s: float, t1_s: float) -> int:
+    """Remove the rows of the CSV p stamped in [t0, t1) (seconds after the first IMU sample)."""
     lines, _ = _rows(p)
     t_first = _t_first_imu(d)
     keep = [ln for ln in lines if not ln or ln.startswith("#")
             or not (t0_s <= (int(ln.split(",", 1)[0]) - t_first) * 1e-9 < t1_s)]
     p.write_text("\n".join(keep) + "\n")
     return len(lines) - len(keep)
+
+
+def drop_imu(d, t0_s: float, t1_s: float) -> int:
+    return _drop_rows(Path(d) / "mav0" / "imu0" / "data.csv", d, t0_s, t1_s)
 
 
 def camera_blackout(d, t0_s: float, t1_s: float) -> int:
-    p = Path(d) / "mav0" / "cam0" / "tracks.csv"
-    lines, _ = _rows(p)
-    t_first = _t_first_imu(d)
-    keep = [ln for ln in lines if not ln or ln.startswith("#")
-            or not (t0_s <= (int(ln.split(",", 1)[0]) - t_first) * 1e-9 < t1_s)]
-    p.write_text("\n".join(keep) + "\n")
-    return len(lines) - len(keep)
+    return _drop_rows(Path(d) / "mav0" / "cam0" / "tracks.csv", d, t0_s, t1_s)
 
 
 def _shift_camera(d, ms: float, from_s: float | None) -> int:
