@@ -73,9 +73,12 @@ def _case(work: Path, name: str) -> dict:
     c["seq"], c["truth"] = seq, sim.truth
     run = work / f"{name}_run"
     c["run"] = run
+    from vio_datasets.errors import VioError
     try:
         _run(seq, run, td_mode="fixed" if name == "time_offset" else "online", td_init_ms=0.0, models=[])
-    except Exception as err:   # noqa: BLE001 - recorded and reported by the tests as xfail
+    except VioError as err:
+        # a run the data defeats (it says why) is a known limitation, reported as xfail; any
+        # other exception is a bug and fails the test (a TypeError once hid as 23 xfails)
         c["run_error"] = f"{type(err).__name__}: {err}"
         _CACHE[name] = c
         return c
