@@ -14,8 +14,7 @@ td:
   step_min_ms: 5.0        # [ms] ... and more than this ...
   step_frames: 3          # [frames] ... (how many newest frames are tested)
   step_count: 2           # [frames] ... in this many consecutive frames
-  step_sigma_ms: 30.0     # [ms] then td is re-opened with this prior sigma (status 'step' in td.csv) ...
-  step_prior_weight: 1.0  # [-] ... and the marginal prior multiplied by this (1: kept; 0.1 measured worse: ATE 0.11 -> 0.25 m after a 40 ms step)
+  step_sigma_ms: 30.0     # [ms] then td is re-opened with this prior sigma (status 'step' in td.csv)
 
 models:                   # extra effect models (names of shared/FORMATS.md); `--model NAME` adds one
   enabled: []
@@ -61,7 +60,6 @@ static:                   # zero-velocity detection (a parked robot must not dri
   accel_max_m_s2: 0.04    # [m/s^2] max |mean accel - accel bias - gravity in body| over the interval
   max_velocity_m_s: 0.1   # [m/s] only a platform estimated slower than this can be declared static
   image_max_px: 2.0       # [px] max median feature displacement between frames (noise included)
-  spread_k: 0.0           # [-] >0: the accel/gyro tolerances above grow to this x (sample std / sqrt(n)) on a vibrating platform. Off: on real EuRoC V1_01 (rotors running while parked) 3.0 declared 108 frames static instead of 12 and ATE rose 44 -> 64 mm (the park is held by the still features anyway)
   zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint
   still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion pose constraint (rotation: /1 m)
 

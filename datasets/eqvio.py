@@ -200,6 +200,19 @@ def _count(counters: dict, key: str, n: int) -> None:
         counters[key] = counters.get(key, 0) + int(n)
 
 
+def _convert(row, ix, cols, conv, what):
+    """Fields `cols` of a row through conv: (values, None) or (partial values, the problem of
+    the first field that does not convert, naming its 1-based column)."""
+    out = []
+    for c in cols:
+        f = row[ix[c]]
+        try:
+            out.append(conv(f))
+        except ValueError:
+            return out, f"column {ix[c] + 1} ({c}) is not {what}: {f!r}"
+    return out, None
+
+
 def read_eqvio(path=None, repair: bool = False) -> EqvioData:
     """Parse an EqVIO processed CSV (default: the one inside the installed gtsam)."""
     path = Path(path) if path is not None else gtsam_eqvio_path()
@@ -286,24 +299,9 @@ def read_eqvio(path=None, repair: bool = False) -> EqvioData:
             cols = ("gx", "gy", "gz", "ax", "ay", "az")
         else:
             cols = ("u_norm", "v_norm")
-        vals = []
-        problem = None
-        for c in cols:
-            f = row[ix[c]]
-            try:
-                vals.append(float(f))
-            except ValueError:
-                problem = f"column {ix[c] + 1} ({c}) is not a number: {f!r}"
-                break
+        vals, problem = _convert(row, ix, cols, float, "a number")
         if problem is None and kind == "vision_feature":
-            ints = []
-            for c in ("frame_idx", "landmark_id"):
-                f = row[ix[c]]
-                try:
-                    ints.append(int(f))
-                except ValueError:
-                    problem = f"column {ix[c] + 1} ({c}) is not an integer: {f!r}"
-                    break
+            ints, problem = _convert(row, ix, ("frame_idx", "landmark_id"), int, "an integer")
         if problem is None and t_ns is None:
             try:
                 Decimal(ts)

@@ -353,7 +353,10 @@ def clock_step_check(run_steps, probe_steps, td_mode: str) -> dict:
                             + ("run" if td_mode == "online" else "probe")}
     z = [abs(st["size_s"]) / max(st.get("sigma_s") or 1e-4, 1e-5) for st in steps]
     conf = float(min(1.0, max(z) / 10.0))
-    parts = [f"{1e3 * st['size_s']:+.1f} ms at t = {st['t_s']:.2f} s" for st in steps]
+    # t_imu = t_cam + td: td falling means the camera stamps became later
+    parts = [f"{1e3 * st['size_s']:+.1f} ms at t = {st['t_s']:.2f} s (camera stamps "
+             f"{abs(1e3 * st['size_s']):.1f} ms {'later' if st['size_s'] < 0 else 'earlier'})"
+             for st in steps]
     return {"effect": "clock_step", "testable": True, "confidence": conf, "steps": steps,
             "evidence": f"td jumped {len(steps)} time(s): " + "; ".join(parts)
                         + " (a clock correction or a driver restart, not drift; td online follows it)"}

@@ -872,6 +872,7 @@ class Estimator:
                 if status not in ("estimating", "step"):
                     free[th0:th0 + self.n_theta] = False
             last = (H, g)
+            last_nonvis = (Hf + Hp, gf + gp)    # reused by the clock-step test
             accepted = False
             converged = False
             for _ in range(6):
@@ -894,7 +895,8 @@ class Estimator:
         self.values = values
         self.lam = min(max(lam, 1e-8), 1e-2)
         self.ch_P[ob["uniq"]] = P
-        if status == "estimating" and self.cfg["td"]["detect_steps"] and self._clock_step(ob, values, P):
+        if (status == "estimating" and self.cfg["td"]["detect_steps"]
+                and self._clock_step(ob, values, P, last_nonvis)):
             status = "step"
         self._reject_outliers(ob, P)
         self.times.linearise_optimise += time.perf_counter() - t0
@@ -930,10 +932,12 @@ class Estimator:
         return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
                           pose_cov)
 
-    def _split_td(self, ob, values, P, k: int):
+    def _split_td(self, ob, values, P, k: int, nonvis):
         """Test of a td change inside the window: the newest k frames get a td of their own,
         td + delta, and delta is estimated with everything else (poses, landmarks, td, the
-        prior) free, from the converged linearisation. Returns (delta, sigma) in seconds.
+        prior) free: the vision at the converged state, the IMU/static factors and the prior
+        as linearised in the last iteration (nonvis = (H, g); one step away, and re-building
+        them costs a GTSAM linearisation per frame). Returns (delta, sigma) in seconds.
         (The window-alone td step is no test for this: a single td for a window that
         straddles a step explains neither side, and the poses absorb the step instead.)"""
         nW = len(self.window)
@@ -954,7 +958,6 @@ class Estimator:
         Hv, gv, _ = self._schur_vision(vis)
         off, N = self._layout()
         vidx = self._vis_index(off)
-        th0 = 15 * nW
         # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
         nv = Hv.shape[0]
         d_pos = 6 * nW + self.n_theta
@@ -962,12 +965,10 @@ class Estimator:
         base = [i for i in range(nv) if i != d_pos]
         idx[base] = vidx
         idx[d_pos] = N
-        Hf, gf, _, _ = self._factor_system(values, off, N, split_tag="theta_prior")
-        Hp, gp, _ = self._prior_system(values, off, N)
         H = np.zeros((N + 1, N + 1))
         g = np.zeros(N + 1)
-        H[:N, :N] = Hf + Hp
-        g[:N] = gf + gp
+        H[:N, :N] = nonvis[0]
+        g[:N] = nonvis[1]
         H[np.ix_(idx, idx)] += Hv
         g[idx] += gv
         h = H[:N, N]
@@ -980,10 +981,9 @@ class Estimator:
         if not info > 0:
             return 0.0, np.inf
         delta = float((g[N] - h @ x[:, 1]) / info)
-        del th0
         return delta, float(1.0 / np.sqrt(info))
 
-    def _clock_step(self, ob, values, P) -> bool:
+    def _clock_step(self, ob, values, P, nonvis) -> bool:
         """A step of the camera-IMU offset (a PTP/NTP correction, a driver restart) is not
         drift: the random walk allows microseconds. The newest td.step_frames frames are given
         a td of their own (``_split_td``); when it differs from the window's by more than
@@ -995,7 +995,7 @@ class Estimator:
             self._step_cooldown -= 1
             return False
         k = int(tc["step_frames"])
-        delta, sig = self._split_td(ob, values, P, k)
+        delta, sig = self._split_td(ob, values, P, k, nonvis)
         big = abs(delta) > float(tc["step_k"]) * sig and abs(delta) > float(tc["step_min_ms"]) * 1e-3
         if not big or (self._step_hist and np.sign(delta) != self._step_hist[-1][0]):
             self._step_hist = []
@@ -1012,10 +1012,6 @@ class Estimator:
         self.counters.clock_steps += 1
         self._freeze_before(onset)
         self._reopen_prior_td((float(tc["step_sigma_ms"]) * 1e-3) ** 2)
-        if self.prior is not None:
-            w_ = float(tc["step_prior_weight"])
-            self.prior.H = self.prior.H * w_
-            self.prior.g = self.prior.g * w_
         return True
 
     def _prior_theta_cov(self):
@@ -1034,7 +1030,7 @@ class Estimator:
         E[o:o + self.n_theta] = np.eye(self.n_theta)
         return np.linalg.solve(Hr, E)[o:o + self.n_theta]
 
-    def _window_td_sigma(self, values, off, N, Hv, vidx, Hf, g=None):
+    def _window_td_sigma(self, values, off, N, Hv, vidx, Hf):
         """Marginal sigma of td from the window's own information: vision + IMU + static
         factors + the prior with its theta information removed. It sees td's correlation
         with poses and landmarks, so a straight constant-speed drive (where a time shift is
@@ -1057,14 +1053,9 @@ class Estimator:
         try:
             x = np.linalg.solve(H + reg * np.eye(n), e)
         except np.linalg.LinAlgError:
-            return (np.inf, 0.0) if g is not None else np.inf
+            return np.inf
         var = float(x[th0])
-        sig = float(np.sqrt(var)) if var > 0 else np.inf
-        if g is None:
-            return sig
-        # the step the window alone would take in td (H symmetric: x' g = e' H^-1 g): a
-        # clock step shows here first, while the prior still holds td at its old value
-        return sig, float(x @ g[keep])
+        return float(np.sqrt(var)) if var > 0 else np.inf
 
     def _solve(self, H, g, vis, free, lam, vidx, N):
         Hd = H + lam * np.diag(np.maximum(np.diag(H), 1e-6))

@@ -111,11 +111,7 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     f_expected = pose.rotation().unrotate(-est.gravity)
     acc_res = np.linalg.norm(ac.mean(0) - bias.accelerometer() - f_expected)
     gyr_res = np.linalg.norm(gy.mean(0) - bias.gyroscope())
-    # a vibrating platform (rotors, engine idle) reads a noisy mean over one frame interval:
-    # the tolerance grows with what the sample spread explains for a mean of n samples
-    acc_tol = max(sc["accel_max_m_s2"], sc["spread_k"] * float(ac.std(0).max()) / np.sqrt(n))
-    gyr_tol = max(sc["gyro_max_rad_s"], sc["spread_k"] * float(gy.std(0).max()) / np.sqrt(n))
-    if acc_res > acc_tol or gyr_res > gyr_tol:
+    if acc_res > sc["accel_max_m_s2"] or gyr_res > sc["gyro_max_rad_s"]:
         return False
     # constant-velocity motion reads like standstill on an IMU: also require a slow estimate
     if np.linalg.norm(est.values.atVector(V(kf.id))) > sc["max_velocity_m_s"]:
