@@ -5,7 +5,12 @@ runs `vio run` from td_init = 0 and prints, per case: how it initialised, when (
 state after the first frame, and the newest frame the decision used), the final td error
 and the ATE (SE3, evo-style) against the simulator's ground truth. Nothing asserted.
 
-    python bench/init_bench.py [--cases f8_1.2,slalom_1.4] [--jobs 2] [--out /tmp/init_bench]
+    python bench/init_bench.py [--cases f8_1.2,slalom_1.4] [--seeds 0,1] [--jobs 2]
+                               [--config my.yaml] [--out /tmp/init_bench]
+
+--config is passed to every `vio run` (to compare configurations on the same sequences:
+sequences already simulated under --out are reused). With several seeds the last rows give,
+per case, the mean |td error| and the mean ATE over the seeds.
 
 CPU seconds are per case (process time of the run), OMP_NUM_THREADS=1.
 """
@@ -16,9 +21,10 @@ import json
 import os
 import subprocess
 import sys
-import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -39,25 +45,29 @@ CASES = {
 }
 
 
-def run_case(name: str, out: Path, duration: float) -> dict:
+def run_case(job) -> dict:
+    name, seed, out, duration, config, tag = job
     vio = str(Path(sys.executable).with_name("vio"))
-    seq = out / name
-    sim = [vio, "simulate", *CASES[name], "--duration", str(duration), "--effect",
-           f"time_offset:td_ms={TD_MS:g}", "--out", str(seq), "--force"]
-    r = subprocess.run(sim, capture_output=True, text=True)
+    seq = out / f"{name}_s{seed}_{duration:g}s"
+    if not seq.with_name(seq.name + ".truth.json").exists():    # written last by simulate
+        sim = [vio, "simulate", *CASES[name], "--duration", str(duration), "--seed", str(seed),
+               "--effect", f"time_offset:td_ms={TD_MS:g}", "--out", str(seq), "--force"]
+        r = subprocess.run(sim, capture_output=True, text=True)
+        if r.returncode:
+            return {"case": name, "seed": seed,
+                    "error": "simulate: " + r.stderr.strip().splitlines()[-1]}
+    run = out / f"{seq.name}_run{tag}"
+    cmd = [vio, "run", str(seq), "--out", str(run), "--td-init-ms", "0", "--no-progress", "--no-mcap"]
+    if config:
+        cmd += ["--config", config]
+    r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode:
-        return {"case": name, "error": "simulate: " + r.stderr.strip().splitlines()[-1]}
-    run = out / (name + "_run")
-    t0 = time.process_time()
-    r = subprocess.run([vio, "run", str(seq), "--out", str(run), "--td-init-ms", "0",
-                        "--no-progress"], capture_output=True, text=True)
-    if r.returncode:
-        return {"case": name, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
+        return {"case": name, "seed": seed, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
     r = subprocess.run([vio, "eval", str(run)], capture_output=True, text=True)
     s = json.loads((run / "summary.json").read_text())
     e = json.loads((run / "eval.json").read_text()) if (run / "eval.json").exists() else {}
     cpu = s.get("cpu_time_s")
-    return {"case": name, "init": s.get("initialisation"), "init_time_s": s.get("init_time_s"),
+    return {"case": name, "seed": seed, "init": s.get("initialisation"), "init_time_s": s.get("init_time_s"),
             "decided_s": s.get("init_decided_at_s"),
             "td_err_ms": (s["td_final_s"] - TD_MS * 1e-3) * 1e3, "td_sigma_ms": s["td_sigma_s"] * 1e3,
             "ate_m": e.get("ate_rmse_m"), "rt_per_cpu": s.get("realtime_per_cpu_s"),
@@ -90,24 +100,46 @@ def main():
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--config", default=None, help="YAML overlaid on the default config of every run")
     ap.add_argument("--out", default="/tmp/init_bench")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     names = [c for c in a.cases.split(",") if c]
+    unknown = [c for c in names if c not in CASES]
+    if unknown:
+        ap.error(f"unknown case(s) {unknown}; known: {', '.join(CASES)}")
+    seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
+    config = str(Path(a.config).resolve()) if a.config else None
+    tag = "_" + Path(config).stem if config else ""
+    jobs = [(n, sd, out, a.duration, config, tag) for n in names for sd in seeds]
     with ProcessPoolExecutor(a.jobs) as ex:
-        res = list(ex.map(run_case, names, [out] * len(names), [a.duration] * len(names)))
-    print(f"{'case':16s} {'init':7s} {'t0[s]':>6s} {'dec[s]':>6s} {'td err[ms]':>11s} "
+        res = list(ex.map(run_case, jobs))
+    print(f"config: {config or 'default'}; seeds {seeds}; {a.duration:g} s; td = {TD_MS:g} ms "
+          f"(camera stamps {-TD_MS:g} ms late), td_init 0")
+    print(f"{'case':16s} {'seed':>4s} {'init':7s} {'t0[s]':>6s} {'dec[s]':>6s} {'td err[ms]':>11s} "
           f"{'ATE[m]':>7s} {'park[m]':>8s} {'x rt/cpu':>8s}")
     for r in res:
         if "error" in r:
-            print(f"{r['case']:16s} FAILED: {r['error']}")
+            print(f"{r['case']:16s} {r['seed']:4d} FAILED: {r['error']}")
             continue
         f = lambda v, fmt: (fmt % v) if v is not None else "-"
-        print(f"{r['case']:16s} {r['init']:7s} {f(r['init_time_s'], '%6.2f')} {f(r['decided_s'], '%6.2f')} "
+        print(f"{r['case']:16s} {r['seed']:4d} {r['init']:7s} {f(r['init_time_s'], '%6.2f')} {f(r['decided_s'], '%6.2f')} "
               f"{r['td_err_ms']:+7.2f}±{r['td_sigma_ms']:.2f} {f(r['ate_m'], '%7.3f')} "
               f"{f(r['parked_drift_m'], '%8.3f')} {f(r['rt_per_cpu'], '%8.2f')}")
-    (out / "init_bench.json").write_text(json.dumps(res, indent=2))
+    if len(seeds) > 1:
+        print("mean over seeds (failed runs count as such):")
+        for n in names:
+            rr = [r for r in res if r["case"] == n and "error" not in r]
+            nf = sum(1 for r in res if r["case"] == n and "error" in r)
+            if not rr:
+                print(f"  {n:16s} all failed")
+                continue
+            m = lambda k: float(np.mean([abs(r[k]) for r in rr if r[k] is not None] or [np.nan]))
+            print(f"  {n:16s} init {m('init_time_s'):5.2f} s  |td err| {m('td_err_ms'):5.2f} ms  "
+                  f"ATE {m('ate_m'):6.3f} m  failed {nf}")
+    (out / f"init_bench{tag}.json").write_text(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

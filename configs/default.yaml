@@ -14,6 +14,7 @@ td:
   step_min_ms: 5.0        # [ms] ... and more than this ...
   step_frames: 3          # [frames] ... (how many newest frames are tested)
   step_count: 2           # [frames] ... in this many consecutive frames
+  step_max_ms: 250.0      # [ms] ... and less than this (beyond, the linearised test is no evidence); the newest frames must pin their own td to gate_sigma_ms
   step_sigma_ms: 30.0     # [ms] then td is re-opened with this prior sigma (status 'step' in td.csv)
 
 models:                   # extra effect models (names of shared/FORMATS.md); `--model NAME` adds one
@@ -54,10 +55,12 @@ imu:
   gap_periods: 5.0        # [-] IMU sample steps longer than this x the median period are gaps
   gap_accel_sigma: 2.0    # [m/s^2] across a gap the acceleration is unknown with this std ...
   gap_gyro_sigma: 0.5     # [rad/s] ... and the rotation rate with this (the window relies on vision there)
+  rate_window_ms: 25.0    # [ms] body rates at a frame (image velocity for td, re-cut shifts) are IMU means over +- this (averages out rotor vibration)
 
 static:                   # zero-velocity detection (a parked robot must not drift)
-  gyro_max_rad_s: 0.005   # [rad/s] max |mean gyro - gyro bias| over the frame interval
-  accel_max_m_s2: 0.04    # [m/s^2] max |mean accel - accel bias - gravity in body| over the interval
+  gyro_max_rad_s: 0.005   # [rad/s] max |mean gyro - gyro bias| over the frame interval ...
+  accel_max_m_s2: 0.04    # [m/s^2] max |mean accel - accel bias - gravity in body| over the interval ...
+  imu_window_s: 0.2       # [s] ... or over this much IMU before the frame when the interval is shorter (vibration averages out)
   max_velocity_m_s: 0.1   # [m/s] only a platform estimated slower than this can be declared static
   image_max_px: 2.0       # [px] max median feature displacement between frames (noise included)
   zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint

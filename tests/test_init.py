@@ -474,3 +474,29 @@ def test_td_scan_finds_large_offsets(td_ms):
     tk = np.round((t_true - td_ms * 1e-3) * 1e9).astype(np.int64)
     d, _ = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.25)
     assert abs(d * 1e3 - td_ms) < 1.5, d
+
+
+def test_gyro_orientation_lookup_matches_the_preintegration():
+    # the td scan's one-pass gyro orientation gives, between any two instants (off the
+    # sample grid included), GTSAM's preintegrated rotation of the same piecewise-linear gyro
+    from vio.init import _GyroOrientation, preintegrate
+    m = Motion()
+    bg = np.array([0.01, -0.02, 0.005])
+    imu = make_imu(m, 4.0, bg=bg)
+    orient = _GyroOrientation(imu, int(0.2e9), int(3.8e9), bg)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a, b = np.sort(rng.uniform(0.3, 3.7, 2))
+        ta, tb = int(a * 1e9) + 1234, int(b * 1e9) + 777
+        Ra, Rb = orient.at(np.array([ta, tb]))
+        ref = preintegrate(imu, ta, tb, make_preint_params(G), bg).deltaRij().matrix()
+        err = Rotation.from_matrix(ref.T @ (Ra.T @ Rb)).magnitude()
+        # GTSAM's tangent-space integration is itself ~1e-5 rad off the truth over 3 s
+        assert err < 2e-5, (a, b, err)         # 20 urad: 0.01 px at 460 px focal
+    # against the true motion (noise-free gyro): the integration itself, not only agreement
+    clean = make_imu(m, 4.0, noise=False)
+    orient = _GyroOrientation(clean, int(0.2e9), int(3.8e9), np.zeros(3))
+    for a, b in ((0.3, 3.6), (1.0, 2.0), (0.5, 0.9)):
+        Rt = m.R(np.array([a, b]))
+        Ro = orient.at(np.array([int(a * 1e9), int(b * 1e9)]))
+        assert Rotation.from_matrix((Rt[0].T @ Rt[1]).T @ (Ro[0].T @ Ro[1])).magnitude() < 5e-6

@@ -90,3 +90,32 @@ def test_gives_up_early_with_the_reason(tmp_path):
     assert "could not initialise in the first 4 s" in msg
     assert "acceleration" in msg or "parallax" in msg
     assert "\n" not in msg
+
+
+@pytest.mark.slow
+def test_vibrating_park_mid_run_is_parked_and_raises_no_clock_step(tmp_path):
+    # rotor vibration at 113 Hz (not a multiple of the 20 Hz frame rate, so no stroboscopic
+    # luck): once made the zero-velocity test flicker over the park and the +-6 ms gyro means
+    # put 20 px/s of made-up image velocity on a parked camera; a false 5 s "clock step"
+    # followed and td ran off to -4 s
+    sim = sim_core.simulate(route="drive_park_drive", speed=1.4, duration=20.0, still_start_s=2.0,
+                            seed=0, vibration=0.3, vibration_hz=113.0,
+                            effects=["time_offset:td_ms=-12"])
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    gt = sim.seq.gt
+    tg = gt.t_ns * 1e-9
+    ft = sim.seq.frames.t_ns * 1e-9
+    parked = np.interp(ft, tg, np.linalg.norm(gt.v, axis=1)) < 1e-3
+    assert s["counters"]["static_intervals"] >= 0.8 * parked.sum()
+    assert s["clock_steps"] == []
+    assert abs(s["td_final_s"] + 0.012) < max(2e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+    # the mid-run park (after the drive began) stays put
+    moving = np.nonzero(~parked)[0]
+    mid = parked & (np.arange(len(ft)) > moving[0])
+    t_mid = ft[mid] - s["td_final_s"]
+    est = np.loadtxt(tmp_path / "run" / "trajectory.tum", comments="#")
+    sel = (est[:, 0] > t_mid.min() + 0.3) & (est[:, 0] < t_mid.max() - 0.3)
+    assert sel.sum() > 50
+    drift = np.max(np.linalg.norm(est[sel, 1:4] - est[sel][0, 1:4], axis=1))
+    assert drift < 0.05, drift

@@ -166,6 +166,7 @@ class Estimator:
             self.rw_var_per_s *= float(cfg["models"].get("clock_drift_rw_factor", 0.01))
         self.gate_sigma = tdc["gate_sigma_ms"] * 1e-3
         self.recut = tdc["recut_threshold_ms"] * 1e-3
+        self.rate_window_s = float(cfg["imu"]["rate_window_ms"]) * 1e-3
         self.W = int(cfg["window"]["size"])
 
         self.values = gtsam.Values()
@@ -653,9 +654,9 @@ class Estimator:
         vw = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window])
         om = np.zeros((len(self.window), 3))
         for w, kf in enumerate(self.window):
-            gy, _ = self.imu.window(kf.t_state - 0.006, kf.t_state + 0.006)
-            if gy.shape[0]:
-                om[w] = gy.mean(0) - self.values.atConstantBias(B(kf.id)).gyroscope()
+            rates = self._body_rates(kf, self.values.atConstantBias(B(kf.id)))
+            if rates is not None:
+                om[w] = rates[0]
         Tbc = self.T_bc()
         Rbc = Tbc.rotation().matrix()
         P_b = np.einsum("nji,nj->ni", Rs[ws], P_w - ps[ws])
@@ -664,6 +665,19 @@ class Estimator:
         dPc = dPb @ Rbc
         z = P_c[:, 2:3]
         return dPc[:, :2] / z - P_c[:, :2] * dPc[:, 2:3] / (z * z)
+
+    def _body_rates(self, kf: Keyframe, bias):
+        """(angular rate, specific force) of the body at kf's instant, bias removed: the mean
+        of the IMU samples within +-imu.rate_window_ms. Both uses (the image velocity that
+        multiplies td, the state shift of a re-cut) need the SMOOTH motion: a rotor vibration
+        (100+ Hz, 0.05 rad/s) in a +-6 ms mean put 20 px/s of made-up image velocity on a
+        parked, vibrating platform and pulled td by 6 ms; +-25 ms averages it out and
+        attenuates a 3 Hz motion by 4 %. None when there is no sample."""
+        h = self.rate_window_s
+        gy, ac = self.imu.window(kf.t_state - h, kf.t_state + h)
+        if not gy.shape[0]:
+            return None
+        return gy.mean(0) - bias.gyroscope(), ac.mean(0) - bias.accelerometer()
 
     def _pose_arrays(self, values):
         Rs = np.empty((len(self.window), 3, 3))
@@ -996,7 +1010,12 @@ class Estimator:
             return False
         k = int(tc["step_frames"])
         delta, sig = self._split_td(ob, values, P, k, nonvis)
-        big = abs(delta) > float(tc["step_k"]) * sig and abs(delta) > float(tc["step_min_ms"]) * 1e-3
+        # evidence only from newest frames that pin their own td as well as the gate asks of
+        # the window, and only within the linearisation's reach (image velocity x delta): a
+        # parked, vibrating platform once gave delta = 12 s at sigma 12 ms (a false step)
+        measurable = sig <= self.gate_sigma and abs(delta) <= float(tc["step_max_ms"]) * 1e-3
+        big = (measurable and abs(delta) > float(tc["step_k"]) * sig
+               and abs(delta) > float(tc["step_min_ms"]) * 1e-3)
         if not big or (self._step_hist and np.sign(delta) != self._step_hist[-1][0]):
             self._step_hist = []
         if not big:
@@ -1122,10 +1141,9 @@ class Estimator:
             pose = self.values.atPose3(X(kf.id))
             vel = np.asarray(self.values.atVector(V(kf.id)))
             bias = self.values.atConstantBias(B(kf.id))
-            gy, ac = self.imu.window(kf.t_state - 0.01, kf.t_state + 0.01)
-            if gy.shape[0]:
-                w_b = gy.mean(0) - bias.gyroscope()
-                a_b = ac.mean(0) - bias.accelerometer()
+            rates = self._body_rates(kf, bias)
+            if rates is not None:
+                w_b, a_b = rates
             else:
                 w_b = np.zeros(3); a_b = -pose.rotation().unrotate(self.gravity)
             Rm = pose.rotation().matrix()

@@ -663,7 +663,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     tk = frame_t_ns[posed]
     R_c0_b = [sfm.R[k].T @ R_bc.T for k in posed]
     pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]
-    bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
+    bg = _gyro_bias(imu, tk, R_c0_b, bg0)
     depth = float(np.median(np.linalg.norm(np.array(list(sfm.points.values())), axis=1)))
     sig0 = 0.5 / focal_px * depth / np.sqrt(len(sfm.points))
     try:
@@ -701,12 +701,12 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     # that pins scale; so td is found first, from rotations alone (no scale involved).
     td_shift, td_sigma = 0.0, float("nan")
     if td_search_s > 0:
-        bg_pre = _gyro_bias(imu, tk, R_c0_b, params, bg0)
+        bg_pre = _gyro_bias(imu, tk, R_c0_b, bg0)
         R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
         td_shift, td_sigma = td_scan(imu, tk, R_rel, params, bg_pre, td_search_s)
         if td_shift != 0.0:
             tk = tk + int(round(td_shift * 1e9))
-    bg = _gyro_bias(imu, tk, R_c0_b, params, bg0)
+    bg = _gyro_bias(imu, tk, R_c0_b, bg0)
     Cq = sfm.centre_covariance(posed[1:])
     if Cq is None:
         Cq = np.eye(3 * (n - 1)) * (max(rms_px, 0.3) / focal_px * depth) ** 2
@@ -756,19 +756,20 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     return result
 
 
-def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
+def _gyro_bias(imu, tk, R_c0_b, bg0, iterations=3):
     """Gyro bias from the visual body rotations: Gauss-Newton on the residuals
     Log(deltaRij(bg)^T R_bi^T R_bj) over consecutive frames, with the Jacobian by finite
-    differences of the re-preintegration (GTSAM's Python wrapper does not expose the
-    preintegration's bias Jacobians)."""
-    n = len(tk)
+    differences of the re-integration (GTSAM's Python wrapper does not expose the
+    preintegration's bias Jacobians; the one-pass _GyroOrientation makes each re-integration
+    one loop over the window's samples)."""
+    tk = np.asarray(tk, np.int64)
+    R_c0_b = np.asarray(R_c0_b, float)
+    R_vis = np.einsum("nji,njk->nik", R_c0_b[:-1], R_c0_b[1:])       # R_bi^T R_bj
 
     def residuals(bg):
-        r = []
-        for i in range(n - 1):
-            p = preintegrate(imu, int(tk[i]), int(tk[i + 1]), params, bg)
-            r.append(_so3_log(p.deltaRij().matrix().T @ (R_c0_b[i].T @ R_c0_b[i + 1])))
-        return np.concatenate(r)
+        Rk = _GyroOrientation(imu, int(tk[0]), int(tk[-1]), bg).at(tk)
+        dR = np.einsum("nji,njk->nik", Rk[:-1], Rk[1:])
+        return Rotation.from_matrix(np.einsum("nji,njk->nik", dR, R_vis)).as_rotvec().ravel()
 
     bg = np.asarray(bg0, float).copy()
     h = 1e-4
@@ -782,6 +783,42 @@ def _gyro_bias(imu, tk, R_c0_b, params, bg0, iterations=3):
     return bg
 
 
+class _GyroOrientation:
+    """The gyro's orientation R(t) (relative to t0) over [t0_ns, t1_ns], bias bg removed,
+    integrated once so that the rotation between ANY two instants inside is two lookups.
+    The samples are read as the piecewise-linear signal preintegrate() uses (each step with
+    the mean of its end values): between two instants this gives preintegrate's deltaRij to
+    second order in the sample step. Written here because the td scan needs the same
+    rotation for ~50 shifts x every interval, and a GTSAM preintegration per (shift,
+    interval) cost ~0.6 s per initialisation attempt."""
+
+    def __init__(self, imu, t0_ns: int, t1_ns: int, bg):
+        t = imu.t_ns
+        self.t0 = max(int(t0_ns), int(t[0]))
+        self.t1 = min(int(t1_ns), int(t[-1]))
+        lo = max(int(np.searchsorted(t, self.t0, "right")) - 1, 0)
+        hi = min(int(np.searchsorted(t, self.t1, "left")) + 1, len(t))
+        self.ts = t[lo:hi].astype(np.int64)
+        self.w = imu.gyro[lo:hi] - np.asarray(bg, float)[None]
+        dt = np.diff(self.ts) * 1e-9
+        steps = Rotation.from_rotvec(0.5 * (self.w[1:] + self.w[:-1]) * dt[:, None]).as_matrix()
+        R = np.empty((len(self.ts), 3, 3))
+        R[0] = np.eye(3)
+        for k in range(len(steps)):          # a cumulative product has no vectorised form
+            R[k + 1] = R[k] @ steps[k]
+        self.R = R
+
+    def at(self, tq_ns: np.ndarray) -> np.ndarray:
+        tq = np.asarray(tq_ns, np.int64)
+        j = np.clip(np.searchsorted(self.ts, tq, "right") - 1, 0, len(self.ts) - 2)
+        span = (self.ts[j + 1] - self.ts[j]).astype(float)
+        h = (tq - self.ts[j]) * 1e-9
+        a = np.where(span > 0, (tq - self.ts[j]) / np.maximum(span, 1.0), 0.0)[:, None]
+        w_end = (1.0 - a) * self.w[j] + a * self.w[j + 1]
+        part = Rotation.from_rotvec(0.5 * (self.w[j] + w_end) * h[:, None]).as_matrix()
+        return np.einsum("nij,njk->nik", self.R[j], part)
+
+
 def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, min_ratio=9.0):
     """Time offset of the frame instants tk (ns) against the IMU from rotations alone.
     R_rel[i] is the visual body rotation from frame i to frame i+1 (R_bi_bi+1). For each
@@ -793,17 +830,19 @@ def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, min_ratio=9
     evidence is weak (weak rotational excitation: td then stays where it was and the
     estimator finds it)."""
     n = len(tk)
-    R_vis = list(R_rel)
+    R_vis = np.asarray(R_rel, float)
     dts = np.diff(tk) * 1e-9
     A = np.vstack([dt * np.eye(3) for dt in dts])
+    reach = int(round((max(half_range_s, 2 * step_s) + 0.02) * 1e9))
+    orient = _GyroOrientation(imu, int(tk[0]) - reach, int(tk[-1]) + reach, bg)
 
     def cost(d):
         sh = int(round(d * 1e9))
-        if tk[0] + sh < imu.t_ns[0] or tk[-1] + sh > imu.t_ns[-1]:
+        if tk[0] + sh < orient.t0 or tk[-1] + sh > orient.t1:
             return np.inf
-        r = np.concatenate([
-            _so3_log(preintegrate(imu, int(tk[i]) + sh, int(tk[i + 1]) + sh, params, bg)
-                     .deltaRij().matrix().T @ R_vis[i]) for i in range(n - 1)])
+        Rk = orient.at(np.asarray(tk, np.int64) + sh)             # (n,3,3) R(t_k + d)
+        dR = np.einsum("nji,njk->nik", Rk[:-1], Rk[1:])           # R_k^T R_k+1
+        r = Rotation.from_matrix(np.einsum("nji,njk->nik", dR, R_vis)).as_rotvec().ravel()
         b = np.linalg.lstsq(A, r, rcond=None)[0]
         e = r - A @ b
         return float(e @ e)

@@ -101,7 +101,10 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     be small (an IMU cannot tell constant velocity from standstill) and the features must not
     move more than the pixel noise explains."""
     sc = cfg["static"]
-    gy, ac = imu.window(t0, t1)
+    # the IMU means span at least static.imu_window_s (ending at this frame): over one 50 ms
+    # frame interval a rotor vibration (0.3 m/s^2 at 113 Hz) leaves 0.02-0.07 m/s^2 in the
+    # mean, as much as the test allows, so a vibrating park flickered between static and not
+    gy, ac = imu.window(min(t0, t1 - float(sc["imu_window_s"])), t1)
     n = gy.shape[0]
     if n < 2:
         return False
