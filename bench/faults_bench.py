@@ -32,15 +32,20 @@ def faults_table():
         ("camera blackout 2 s", lambda d: F.camera_blackout(d, 10.0, 12.0), TD_MS),
         ("camera clock step +40 ms", lambda d: F.camera_step(d, 12.0, 40.0), TD_MS - 40.0),
         ("camera 150 ms late", lambda d: F.camera_delay(d, 138.0), TD_MS - 138.0),
+        ("accel saturated 0.5 s", lambda d: F.imu_saturate(d, 10.0, 10.5), TD_MS),
+        ("accel junk 0.5 s", lambda d: F.imu_saturate(d, 10.0, 10.5, None), TD_MS),
+        # the saturation again, not removed on input: the failure checks and re-initialisation
+        ("diverged (sat. kept)", lambda d: F.imu_saturate(d, 10.0, 10.5), TD_MS,
+         {"imu": {"remove_bad_samples": False}}),
     ]
 
 
-def run_one(d: Path, out: Path, td_true_ms: float):
+def run_one(d: Path, out: Path, td_true_ms: float, cfg: dict | None = None):
     from vio.pipeline import run_sequence
     from vio_datasets.errors import VioError
     from vio_eval.cli_eval import evaluate_run
     try:
-        s = run_sequence(d, out, progress=False, td_init_ms=0.0, **NO_OUT)
+        s = run_sequence(d, out, progress=False, td_init_ms=0.0, **NO_OUT, **(cfg or {}))
     except VioError as e:
         return {"error": str(e)}
     ate = evaluate_run(out)["ate_rmse_m"]
@@ -50,6 +55,12 @@ def run_one(d: Path, out: Path, td_true_ms: float):
         said.append(f"{c['imu0/data.csv:gaps']} IMU gap(s), {c.get('imu0:gap_seconds', 0):.2f} s")
     if c.get("cam0/data.csv:gaps"):
         said.append(f"{c['cam0/data.csv:gaps']} camera gap(s)")
+    for k in ("imu0:saturated_samples_removed", "imu0:junk_samples_removed"):
+        if c.get(k):
+            said.append(f"{c[k]} {k.split(':')[1].split('_')[0]} IMU samples removed")
+    for r in s.get("reinitialisations") or []:
+        said.append(f"failure at {r['t_s']:.1f} s ({r['reason'].split(' ')[0]}), "
+                    f"re-initialised at {r.get('resumed_at_s', float('nan')):.1f} s")
     for cs in s.get("clock_steps") or []:
         said.append(f"clock step {1e3 * cs['size_s']:+.1f} ms detected")
     if s.get("counters", {}).get("frames_skipped_outside_imu"):
@@ -81,11 +92,12 @@ def main():
             d0 = sim.write(out / tag / "clean")
             clean = run_one(d0, out / tag / "run_clean", TD_MS)
             results.append((tag, "clean", clean, clean))
-            for name, inject, td_true in faults_table():
-                d = out / tag / name.replace(" ", "_")
+            for name, inject, td_true, *cfg in faults_table():
+                d = out / tag / name.replace(" ", "_").replace("(", "").replace(")", "")
                 shutil.copytree(d0, d)
                 inject(d)
-                results.append((tag, name, run_one(d, out / tag / ("run_" + d.name), td_true), clean))
+                results.append((tag, name, run_one(d, out / tag / ("run_" + d.name), td_true,
+                                                   cfg[0] if cfg else None), clean))
     print(f"{'sequence':16s} {'fault':26s} {'ATE[m]':>7s} {'x clean':>7s} {'td err[ms]':>12s}  reported")
     for tag, name, r, clean in results:
         if "error" in r:

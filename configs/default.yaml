@@ -30,7 +30,7 @@ models:                   # extra effect models (names of shared/FORMATS.md); `-
 
 window:
   size: 10                # [keyframes] sliding-window length
-  kf_parallax_px: 10.0    # [px] a frame stays a keyframe if features moved this much since the last (0: every frame)
+  kf_parallax_px: 20.0    # [px] a frame stays a keyframe if features moved this much since the last (0: every frame); 20 px: the window spans twice the time at the same cost (measured: ATE 0.105 -> 0.069 m on a 1.2 m/s figure-8, 0.131 -> 0.041 m on a 1.0 m/s slalom)
   kf_max_interval_s: 0.5  # [s] ... or this long has passed since the last keyframe
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)
   max_iterations_td_moving: 6  # [-] ... while td moves by more than td.recut_threshold_ms in the frame
@@ -55,7 +55,25 @@ imu:
   gap_periods: 5.0        # [-] IMU sample steps longer than this x the median period are gaps
   gap_accel_sigma: 2.0    # [m/s^2] across a gap the acceleration is unknown with this std ...
   gap_gyro_sigma: 0.5     # [rad/s] ... and the rotation rate with this (the window relies on vision there)
+  remove_bad_samples: true  # drop clipped (saturated) and junk IMU samples, counted; the gaps are bridged
+  spike_accel_m_s2: 30.0  # [m/s^2] a sample this far from the median of its 7 neighbours is junk (0: off)
+  spike_gyro_rad_s: 5.0   # [rad/s] ... for the gyro
   rate_window_ms: 25.0    # [ms] body rates at a frame (image velocity for td, re-cut shifts) are IMU means over +- this (averages out rotor vibration)
+
+failure:                  # failure detection after each frame (vio.health); on a failure the run re-initialises
+  enabled: true
+  max_accel_bias_m_s2: 2.5   # [m/s^2] |accelerometer bias| above this is a failure (VINS-Mono's limit)
+  max_gyro_bias_rad_s: 1.0   # [rad/s] |gyro bias| above this is a failure (VINS-Mono's limit)
+  max_speed_m_s: 50.0        # [m/s] |velocity| above this is a failure
+  max_jump_m: 5.0            # [m] the newest pose moving more than this in one frame is a failure (VINS-Mono's limit)
+  max_rotation_jump_deg: 50.0  # [deg] ... or turning more than this (VINS-Mono's limit)
+  max_td_change_ms: 500.0    # [ms] td further than this from its start value is a failure
+  max_vision_rms: 0.0        # [sigma] the window's whitened reprojection RMS above this ... (0: off; sane ~1.0, but real V1_01 reads 5-9 for 10 frames at take-off and recovers alone)
+  vision_frames: 3           # [frames] ... in this many consecutive frames is a failure
+  rewind_s: 1.0              # [s] re-anchor on the state at least this long before the failure (a divergence builds up over frames)
+  reinit_delay_s: 1.0        # [s] the re-initialisation uses data from this long after the failure on (what broke the estimate may not be over)
+  propagation_tolerance_m_s: 1.0  # [m/s] the IMU carries the old state to the new start only if its velocity there matches the new initialisation's within this (+ 3 sigma)
+  max_reinits: 20            # [count] give up after this many re-initialisations
 
 static:                   # zero-velocity detection (a parked robot must not drift)
   gyro_max_rad_s: 0.005   # [rad/s] max |mean gyro - gyro bias| over the frame interval ...

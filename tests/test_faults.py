@@ -157,3 +157,61 @@ def test_diagnose_names_a_detected_clock_step():
     c = clock_step_check([], None, "online")
     assert c["testable"] and c["confidence"] == 0.0
     assert not clock_step_check(None, None, "fixed")["testable"]
+
+
+@pytest.mark.slow
+def test_saturated_accelerometer_is_removed_and_bridged(fast_slalom, tmp_path, capfd):
+    # an impact: accel x pinned at 16 g for 0.5 s. Integrated, it put 80 m/s into the
+    # velocity (measured: ATE 346 m on a 24 s run); the samples are not measurements
+    from vio_eval.cli_eval import evaluate_run
+    _, d0, ate_clean, _ = fast_slalom
+    d = _copy(d0, tmp_path / "seq")
+    n = faults.imu_saturate(d, 7.0, 7.5)
+    assert n == 100
+    s = run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert s["counters"]["imu0:saturated_samples_removed"] == n
+    assert "100 saturated" in capfd.readouterr().err
+    assert s["reinitialisations"] == []
+    ate = evaluate_run(tmp_path / "run")["ate_rmse_m"]
+    assert ate <= 2.0 * max(ate_clean, 0.02), (ate, ate_clean)
+    assert abs(s["td_final_s"] + 0.012) < 1e-3
+
+
+@pytest.mark.slow
+def test_junk_imu_samples_are_removed_and_bridged(fast_slalom, tmp_path):
+    # 0.5 s of junk on accel x (uniform +-16 g, no clipping to recognise): measured ATE 31 m
+    # and td -62 ms on a 24 s run before; the local-median test finds it
+    from vio_eval.cli_eval import evaluate_run
+    _, d0, ate_clean, _ = fast_slalom
+    d = _copy(d0, tmp_path / "seq")
+    faults.imu_saturate(d, 7.0, 7.5, accel_m_s2=None)
+    s = run_sequence(d, tmp_path / "run", progress=False, **NO_OUT)
+    assert s["counters"]["imu0:junk_samples_removed"] >= 90
+    ate = evaluate_run(tmp_path / "run")["ate_rmse_m"]
+    assert ate <= 2.0 * max(ate_clean, 0.02), (ate, ate_clean)
+    assert abs(s["td_final_s"] + 0.012) < 1e-3
+
+
+@pytest.mark.slow
+def test_a_diverged_estimate_is_detected_and_reinitialised(fast_slalom, tmp_path, capfd):
+    # the saturated accelerometer again, now NOT removed on input: the velocity runs past
+    # failure.max_speed_m_s within 0.3 s; without failure detection the run ends 346 m off
+    # (measured, 24 s), with it the run re-initialises from motion once the impact is over,
+    # re-anchored on the state from before it, and continues in the same frame
+    from vio_eval.cli_eval import evaluate_run
+    _, d0, ate_clean, clean = fast_slalom
+    assert clean["reinitialisations"] == []               # no false alarm on the clean run
+    d = _copy(d0, tmp_path / "seq")
+    faults.imu_saturate(d, 7.0, 7.5)
+    s = run_sequence(d, tmp_path / "run", progress=False, imu={"remove_bad_samples": False}, **NO_OUT)
+    assert s["complete"] is True
+    assert 1 <= len(s["reinitialisations"]) <= 2, s["reinitialisations"]
+    r = s["reinitialisations"][0]
+    assert 7.0 <= r["t_s"] <= 7.6 and "speed" in r["reason"], r   # s from the first IMU sample
+    assert r["anchored_at_s"] is not None and r["anchored_at_s"] < 7.0, r
+    assert r["resumed_at_s"] >= r["t_s"] + 0.9, r                   # failure.reinit_delay_s
+    assert s["counters"]["reinitialisations"] == len(s["reinitialisations"])
+    assert "re-initialising" in capfd.readouterr().err
+    ate = evaluate_run(tmp_path / "run")["ate_rmse_m"]
+    assert ate < 0.5, ate
+    assert abs(s["td_final_s"] + 0.012) < 1.5e-3, s["td_final_words"]

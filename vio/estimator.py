@@ -86,6 +86,8 @@ class StepResult:
     theta: np.ndarray
     theta_sigma: np.ndarray
     pose_cov: np.ndarray | None = None   # (6,6) newest keyframe, [rot, trans], body frame
+    vision_rms: float = float("nan")     # whitened (robust) RMS of the window's reprojection
+                                         # residuals at the last linearisation (~1 when sane)
 
 
 @dataclass
@@ -141,6 +143,8 @@ class Estimator:
     def __init__(self, cfg: dict, imu: ImuBuffer, imu_calib, T_bc: np.ndarray, focal: float,
                  theta_models: list[str], estimate_extrinsics: bool, td_init_s: float,
                  td_mode: str, t_drift_ref: float = 0.0):
+        self._init_args = (cfg, imu, imu_calib, T_bc, focal, theta_models, estimate_extrinsics,
+                           td_init_s, td_mode, t_drift_ref)
         self.cfg = cfg
         self.imu = imu
         self.imu_calib = imu_calib
@@ -297,6 +301,21 @@ class Estimator:
             es = np.r_[[np.deg2rad(mc["extrinsics_prior_sigma_deg"])] * 3, [mc["extrinsics_prior_sigma_cm"] * 0.01] * 3]
             self._add_factor(gtsam.PriorFactorPose3(C(0), self.T_bc0, gtsam.noiseModel.Diagonal.Sigmas(es)), set(), "ext_prior")
         self._attach_observations(kf)
+
+    def restart(self, td_s: float):
+        """Forget the window, its prior and its landmarks (the estimate failed, see
+        vio.health) and start from td_s, ready for initialise(). What the run has produced
+        stays: finished poses, counters, stage times, residual records, clock steps. The
+        keyframes still in the window are not written (they are the failed estimate)."""
+        keep = {k: getattr(self, k) for k in ("counters", "times", "finished_poses", "residual_log",
+                                             "residual_sink", "steps", "next_id")}
+        theta = self.theta()
+        self.__init__(*self._init_args)
+        for k, v in keep.items():
+            setattr(self, k, v)
+        theta[0] = float(td_s)
+        self.values.update(T(0), theta)
+        self.last_good_td = float(td_s)
 
     def set_td(self, td_s: float):
         """Start from another td (before initialise: the initialisation found a better
@@ -943,8 +962,10 @@ class Estimator:
             sig[0] = 0.0
         self.status = status
         self._maybe_recut()
+        n_obs = int(ob["w"].size)
+        v_rms = float(np.sqrt(2.0 * cost_v / n_obs)) if n_obs and last is not None else float("nan")
         return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
-                          pose_cov)
+                          pose_cov, v_rms)
 
     def _split_td(self, ob, values, P, k: int, nonvis):
         """Test of a td change inside the window: the newest k frames get a td of their own,

@@ -27,7 +27,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from .estimator import Estimator
 from .initializer import Initialiser
-from . import preprocess
+from . import health, preprocess
 
 RESIDUALS_PART = "residuals.part.f64"   # streamed residual rows, turned into residuals.npz at the end
 MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
@@ -171,6 +171,13 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     if "frame_drops" in models:
         pre_report["frame_drops"] = preprocess.restamp_frames(seq, cfg["models"]["frame_drops_gap_ratio"])
     preprocess.check_imu_monotonic(seq)
+    if cfg["imu"]["remove_bad_samples"]:
+        bad = preprocess.remove_bad_imu(seq, float(cfg["imu"]["spike_accel_m_s2"]),
+                                        float(cfg["imu"]["spike_gyro_rad_s"]))
+        if bad["saturated"] or bad["junk"]:
+            print(f"vio run: imu0/data.csv: {bad['saturated']} saturated (an axis clipped at its "
+                  f"full scale) and {bad['junk']} junk IMU samples removed; the gaps are bridged",
+                  file=sys.stderr)
     preprocess.check_coverage(seq, source, frontend)
     calib_report = None
     if td_init_ms == "calib":
@@ -215,13 +222,17 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     n = cam_t.shape[0]
     initer = Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_init_ms * 1e-3,
                          search_td=td_mode == "online")
-    st = _RunState()
+    st = _RunState(reinits=[], td_start=td_init_ms * 1e-3)
+
+    def make_initer(td_s):
+        # a re-initialisation keeps td (known by then): no search
+        return Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_s, search_td=False)
     writer = _StreamWriter(out, t_ref_ns)
     est.residual_sink = writer.residuals
     bar = tqdm(total=n, desc="vio run", unit="frame", disable=not progress, leave=False)
     try:
         _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg,
-                    rows, writer, bar)
+                    rows, writer, bar, make_initer)
     except BaseException as exc:        # Ctrl-C, SIGTERM, any error: keep what was done
         bar.close()
         reason = ("interrupted" if isinstance(exc, KeyboardInterrupt)
@@ -273,7 +284,14 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
 class _RunState:
     """Where the frame loop is (read by the summary, also after an interruption)."""
     f: int = 0
-    init: object = None
+    init: object = None              # the first initialisation (summary.json)
+    cur: object = None               # the one the estimator runs on now (None: initialising)
+    anchor: object = None            # after a failure: the last good state to re-anchor on
+    last_anchor: object = None       # the anchor of the latest re-initialisation
+    reinits: list = None
+    td_start: float = 0.0
+    vision_bad: int = 0              # consecutive frames with a reprojection RMS too high
+    reinit_not_before: float = 0.0   # camera time before which no re-initialisation is tried
     frames_used: int = 0
     skipped: int = 0
     poses_out_of_order: int = 0
@@ -349,10 +367,17 @@ class _StreamWriter:
 
 
 def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg, rows,
-                writer, bar):
+                writer, bar, make_initer=None):
+    """Feed the frames to the initialiser until it succeeds, then to the estimator. After each
+    frame the state is checked (vio.health); on a failure the estimator restarts, a fresh
+    initialiser (make_initer(td_s)) starts at the next frame and its result is re-anchored on
+    the last good state, IMU-propagated, so the trajectory keeps its frame."""
     n = cam_t.shape[0]
     t_ref_ns = writer.t_ref_ns
     prev_obs = None
+    fc = cfg["failure"]
+    active = initer                  # the initialiser in charge (a fresh one after a failure)
+    history: list = []               # GoodState of the last failure.rewind_s + 1 s
 
     def step_done(res):
         st.frames_used += 1
@@ -362,7 +387,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
 
     while st.f < n:
         f = st.f
-        init = st.init
+        init = st.cur
         if init is None:
             bar.update(1)
         tid, xy, vel, row_c, uv = obs[f]
@@ -373,21 +398,49 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             st.f += 1
             continue
         if init is None:
-            init = initer.step(f)      # raises VioError after init.give_up_after_s
+            if st.reinits and cam_t[f] < st.reinit_not_before:
+                st.f += 1                  # let what broke the estimate pass first
+                continue
+            try:
+                init = active.step(f)      # raises VioError after init.give_up_after_s
+            except VioError as e:
+                if active is initer:
+                    raise
+                raise VioError(f"after the failure at t = {st.reinits[-1]['t_s']:.2f} s the "
+                               f"re-initialisation failed: {e}") from None
             if init is None:
                 st.f += 1
                 continue
-            st.init = init
+            st.cur = init
+            if st.init is None:
+                st.init = init
             # start at the first frame of the data the initialisation used; frames between
             # it and the decision frame are fed again below, now with a state
             s = init.start_frame
             if init.td_shift_s:
-                est.set_td(td_init_ms * 1e-3 + init.td_shift_s)
+                est.set_td(float(est.theta()[0]) + init.td_shift_s)
             kf = est.make_keyframe(cam_t[s], exposure_s[s], *obs[s][:3], obs[s][3])
-            est.initialise(kf, init.R_wb, init.p_wb, init.v_w, init.bg, init.ba,
+            R_wb, p_wb, v_w, lms = init.R_wb, init.p_wb, init.v_w, init.landmarks
+            if st.anchor is not None:
+                # a re-initialisation: its own yaw and origin, put onto the old trajectory
+                # the yaw from the gyro-propagated attitude first, then the new velocity in
+                # that frame tells whether the accelerometer can carry the position
+                target, _ = health.propagate(st.anchor, imu, est.params, kf.t_state)
+                R_a, _ = health.anchor_transform(R_wb, p_wb, target)
+                tol = float(fc["propagation_tolerance_m_s"]) + 3.0 * float(init.velocity_sigma or 0.0)
+                target, how = health.propagate(st.anchor, imu, est.params, kf.t_state,
+                                               v1=R_a @ v_w, tol_m_s=tol)
+                R_a, t_a = health.anchor_transform(R_wb, p_wb, target)
+                R_wb, p_wb, v_w = R_a @ R_wb, R_a @ p_wb + t_a, R_a @ v_w
+                lms = {k: R_a @ np.asarray(P, float) + t_a for k, P in lms.items()}
+                st.reinits[-1].update(kind=init.kind, resumed_at_s=float(kf.t_state),
+                                      blind_s=float(kf.t_state - st.anchor.t_state),
+                                      propagated=how)
+                st.anchor = None
+            est.initialise(kf, R_wb, p_wb, v_w, init.bg, init.ba,
                            moving=init.kind == "motion", velocity_sigma=init.velocity_sigma)
             if cfg["init"]["seed_landmarks"]:
-                est.seed_landmarks(init.landmarks)
+                est.seed_landmarks(lms)
             prev_obs = obs[s]
             step_done(est.optimise())
             st.f = s + 1
@@ -400,6 +453,39 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
         est.select_keyframe()
         prev_obs = obs[f]
         res = est.optimise()
+        now = health.newest_state(est)
+        v_lim = float(fc["max_vision_rms"])
+        st.vision_bad = st.vision_bad + 1 if v_lim > 0 and res.vision_rms > v_lim else 0
+        why = (health.failure_reason(now, history[-1] if history else None, st.td_start, fc,
+                                     st.vision_bad)
+               if fc["enabled"] and make_initer is not None else None)
+        if why is not None:
+            if len(st.reinits) >= int(fc["max_reinits"]):
+                raise VioError(f"the estimate failed again at t = {now.t_state:.2f} s ({why}) "
+                               f"after {len(st.reinits)} re-initialisations; giving up "
+                               f"(failure.max_reinits)")
+            # the last state from at least failure.rewind_s before: a divergence builds up
+            # over several frames before a check fires
+            older = [g for g in history if g.t_state <= now.t_state - float(fc["rewind_s"])]
+            # none that old since the last re-initialisation: the previous anchor, carried
+            # further (the short run since is not trusted either)
+            good = older[-1] if older else st.last_anchor
+            st.reinits.append({"t_s": float(now.t_state), "reason": why,
+                               "anchored_at_s": None if good is None else float(good.t_state)})
+            print(f"vio run: the estimate failed at t = {now.t_state:.2f} s ({why}); "
+                  f"re-initialising", file=sys.stderr)
+            td_good = good.td if good is not None else est.last_good_td
+            est.restart(td_good)
+            st.anchor, st.last_anchor, st.cur = good, good, None
+            active = make_initer(td_good)
+            history.clear()
+            st.vision_bad = 0
+            st.reinit_not_before = cam_t[f] + float(fc["reinit_delay_s"])
+            st.f += 1
+            continue
+        history.append(now)
+        while history and history[0].t_state < now.t_state - float(fc["rewind_s"]) - 1.0:
+            history.pop(0)
         if est.window_full():
             est.marginalise_oldest()
         step_done(res)
@@ -439,6 +525,7 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> d
     counters.update({k: v for k, v in est.counters.__dict__.items()})
     counters["frames_skipped_outside_imu"] = st.skipped
     counters["poses_left_out_out_of_order"] = st.poses_out_of_order
+    counters["reinitialisations"] = len(st.reinits or [])
     if init is not None:
         counters["frames_before_init"] = int(init.start_frame - initer.first)
     theta = est.theta()
@@ -476,6 +563,9 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> d
         "status_counts": {s: sum(1 for _, r in rows if r.status == s)
                           for s in ("estimating", "held", "fixed", "step")},
         "clock_steps": _clock_steps(est.steps, rows),
+        # failures of the estimate (vio.health) and where the run re-initialised (IMU clock,
+        # seconds from the first IMU sample, like td.csv's rows minus the stamp reference)
+        "reinitialisations": list(st.reinits or []),
         "stage_times_s": dict(est.times.as_dict(), io=round(info.t_io, 4)),
         "counters": counters,
         "preprocess": info.pre_report,

@@ -3,7 +3,9 @@
   by its index in the burst at the nominal rate (the last sample keeps the arrival stamp);
 - frame_drops: camera frames stamped by a local counter of *delivered* frames are re-stamped
   from the sensor's own frame counter (cam0/sequence.csv).
-They change stamps only, report what they did, and never drop data silently."""
+They change stamps only, report what they did, and never drop data silently.
+Checks every run does: monotonic IMU stamps, saturated IMU samples (removed and counted:
+the gap they leave is bridged, see vio_factors.imu), and the coverage of the inputs."""
 from __future__ import annotations
 
 import numpy as np
@@ -84,6 +86,78 @@ def restamp_frames(seq: Sequence, gap_ratio: float = 1.5) -> dict:
     fr.t_ns = new
     seq.count("frame_drops:frames_restamped", changed)
     return {"restamped": changed, "counter": True, "dropped_frames": drops, "period_ns": period}
+
+
+# A clipped MEMS axis reads its full scale, the same value sample after sample. Runs of at
+# least SAT_RUN identical samples at the axis' extreme over the sequence are saturation, if
+# that extreme is at least a plausible full scale (a noise-free simulated axis sitting at 0 or
+# at gravity is not): 2 g and 2 rad/s are below every MEMS range in use (+-2..16 g,
+# +-125..2000 deg/s).
+SAT_RUN = 3
+SAT_MIN_ACCEL = 2.0 * 9.81     # m/s^2
+SAT_MIN_GYRO = 2.0             # rad/s
+
+
+def _saturated(x: np.ndarray, floor: float) -> np.ndarray:
+    """(N,) bool: samples of any axis of x (N,3) inside a run of >= SAT_RUN identical values
+    at that axis' extreme |value| (>= floor)."""
+    bad = np.zeros(x.shape[0], bool)
+    for k in range(x.shape[1]):
+        a = x[:, k]
+        ext = float(np.max(np.abs(a))) if a.size else 0.0
+        if ext < floor:
+            continue
+        at = np.abs(a) >= ext * (1 - 1e-9)
+        same = np.r_[False, a[1:] == a[:-1]]
+        # runs of consecutive at-extreme samples with one repeated value
+        start = at & ~(same & np.r_[False, at[:-1]])
+        run_id = np.cumsum(start)
+        ids, counts = np.unique(run_id[at], return_counts=True)
+        for i in ids[counts >= SAT_RUN]:
+            bad |= at & (run_id == i)
+    return bad
+
+
+# Junk samples (a corrupted stream, an electrical spike) are not clipped, so the run test
+# above misses them: a sample further than the spike limit from the median of its SPIKE_WIN
+# neighbours is junk, and where junk is dense (more than SPIKE_DENSITY of the samples within
+# +-SPIKE_SPREAD) the whole neighbourhood is (between the junk, the values that happen to be
+# near the median are junk too). Rotor vibration is far below the limits (EuRoC V1_01 in
+# flight: a few m/s^2, a few tenths of rad/s around the local median).
+SPIKE_WIN = 7
+SPIKE_SPREAD = 10
+SPIKE_DENSITY = 0.2
+
+
+def _spikes(x: np.ndarray, limit: float) -> np.ndarray:
+    from scipy.ndimage import median_filter, uniform_filter1d
+    if limit <= 0 or x.shape[0] < SPIKE_WIN:
+        return np.zeros(x.shape[0], bool)
+    med = median_filter(x, size=(SPIKE_WIN, 1), mode="nearest")
+    bad = np.any(np.abs(x - med) > limit, axis=1)
+    dense = uniform_filter1d(bad.astype(float), 2 * SPIKE_SPREAD + 1, mode="constant") > SPIKE_DENSITY
+    grow = uniform_filter1d(dense.astype(float), 2 * SPIKE_SPREAD + 1, mode="constant") > 0
+    return bad | grow
+
+
+def remove_bad_imu(seq: Sequence, spike_accel_m_s2: float, spike_gyro_rad_s: float) -> dict:
+    """Drop the IMU samples that are not measurements: clipped axes (an impact, a hard
+    landing) and junk (spikes further than the limits from the local median; limit 0 = off).
+    Integrated, either puts tens of m/s into the velocity within half a second. The gap they
+    leave is bridged like any IMU gap. Counted as imu0:saturated_samples_removed and
+    imu0:junk_samples_removed; returns both counts."""
+    imu = seq.imu
+    sat = _saturated(imu.accel, SAT_MIN_ACCEL) | _saturated(imu.gyro, SAT_MIN_GYRO)
+    junk = (_spikes(imu.accel, spike_accel_m_s2) | _spikes(imu.gyro, spike_gyro_rad_s)) & ~sat
+    bad = sat | junk
+    if bad.any():
+        keep = ~bad
+        imu.t_ns, imu.gyro, imu.accel = imu.t_ns[keep], imu.gyro[keep], imu.accel[keep]
+    if sat.any():
+        seq.count("imu0:saturated_samples_removed", int(sat.sum()))
+    if junk.any():
+        seq.count("imu0:junk_samples_removed", int(junk.sum()))
+    return {"saturated": int(sat.sum()), "junk": int(junk.sum())}
 
 
 def check_imu_monotonic(seq: Sequence) -> None:

@@ -6,6 +6,8 @@ first IMU sample (the IMU clock = true time in the simulator).
   camera_blackout(d, t0, t1)    tracks of the frames in [t0, t1) removed (lens covered, a wall)
   camera_delay(d, ms)           every camera stamp (data, tracks, exposure, sequence) later by ms
   camera_step(d, t, ms)         camera stamps from t on later by ms (a PTP/NTP correction)
+  imu_saturate(d, t0, t1, a)    accelerometer x reads a m/s^2 in [t0, t1) (an impact that
+                                saturates the sensor), or junk with a=None (a corrupted stream)
 """
 from __future__ import annotations
 
@@ -73,3 +75,27 @@ def camera_delay(d, ms: float) -> int:
 
 def camera_step(d, t_s: float, ms: float) -> int:
     return _shift_camera(d, ms, t_s)
+
+
+def imu_saturate(d, t0_s: float, t1_s: float, accel_m_s2: float | None = 156.9, seed: int = 0) -> int:
+    """The accelerometer's x axis pinned at accel_m_s2 (default 16 g, a common full scale)
+    for the IMU rows in [t0, t1): what an impact or a hard landing does to a MEMS IMU. With
+    accel_m_s2=None the axis reads junk instead (uniform in +-16 g, a corrupted stream):
+    not recognisable as clipping, so only the estimator's failure checks can catch it."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    p = Path(d) / "mav0" / "imu0" / "data.csv"
+    lines, _ = _rows(p)
+    t_first = _t_first_imu(d)
+    out, n = [], 0
+    for ln in lines:
+        if ln and not ln.startswith("#"):
+            f = ln.split(",")
+            if t0_s <= (int(f[0]) - t_first) * 1e-9 < t1_s:
+                v = accel_m_s2 if accel_m_s2 is not None else rng.uniform(-156.9, 156.9)
+                f[4] = repr(float(v))          # columns: t, wx, wy, wz, ax, ay, az
+                ln = ",".join(f)
+                n += 1
+        out.append(ln)
+    p.write_text("\n".join(out) + "\n")
+    return n
