@@ -95,7 +95,7 @@ init:
   motion_min_parallax_px: 6.0   # [px] rotation-compensated median parallax of the reference pair
   motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
   motion_max_scale_rel_sigma_full: 0.1  # [-] ... or this, once the window spans motion_max_span_s
-  td_search_ms: 250.0     # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro; coarse 10 ms grid beyond 100 ms, then fine; taken at a 3 sigma likelihood ratio only)
+  td_search_ms: 60.0      # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro, taken at a 3 sigma likelihood ratio only). 250 finds a 250 ms late camera from a motion start, but on slow motion (1.2 m/s figure-8) it took spurious -121 / +74 ms for a true -12: raise it only for a camera known to be far off (or use --td-init calib)
   seed_landmarks: true    # motion init: start the window from the initialisation's landmarks (else it triangulates its own)
   give_up_after_s: 10.0   # [s] stop with the reason when not initialised this long after the first frame (0: never)
   bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias

@@ -123,13 +123,15 @@ def test_vibrating_park_mid_run_is_parked_and_raises_no_clock_step(tmp_path):
 
 @pytest.mark.slow
 def test_large_offset_from_a_motion_start_is_found_before_the_window_commits(tmp_path):
-    # a buffered USB camera, 250 ms late, on a platform already moving: with a +-60 ms
-    # search the window started at td 0 and the td it then needed came as six false clock
-    # steps (ATE 36 m); the init's +-250 ms rotation scan finds it first
+    # a buffered USB camera, 250 ms late, on a platform already moving: with the default
+    # +-60 ms search the window starts at td 0 and the td it then needs comes as false clock
+    # steps (measured: ATE 36 m on 24 s); a +-250 ms rotation scan (init.td_search_ms, the
+    # setting for a camera known to be far off) finds it first
     sim = sim_core.simulate(route="figure8", speed=2.0, duration=12.0, still_start_s=0.0,
                             seed=3, effects=["time_offset:td_ms=-250"])
     d = sim.write(tmp_path / "seq")
-    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0,
+                     init={"td_search_ms": 250.0}, **NO_OUT)
     assert s["initialisation"] == "motion"
     assert abs(s["init_details"]["td_found_s"] + 0.250) < 0.03, s["init_details"]
     assert s["clock_steps"] == []

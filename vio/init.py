@@ -851,9 +851,11 @@ def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, min_ratio=9
     # a 10 ms grid first, then the fine grid within +-15 ms of its minimum (and of 0). On a
     # 1.5 s keyframe window of a 2 m/s figure-8 its bowl is broad (the fitted gyro bias
     # absorbs the mean rate offset of a shift): -137 / -200 ms found for a true -150 ms. That
-    # is close enough: the estimator converges from there (measured: a true -250 ms from a
-    # motion start, -237 ms found, td -249.4 ms at the end, ATE 84 mm where the search of
-    # +-60 ms left td to false clock steps and ATE 36 m), so vio run searches +-250 ms.
+    # is close enough for the estimator to converge (a true -250 ms from a 2 m/s motion start:
+    # -237 ms found, td -249.4 ms at the end, ATE 84 mm, where +-60 ms left td to false clock
+    # steps and ATE 36 m). But the wide search takes spurious minima on weak rotation
+    # (1.2 m/s figure-8: -121 / +74 ms for a true -12 ms, both past the 3 sigma ratio: the
+    # best of 50 candidates), so vio run searches +-60 ms (init.td_search_ms) by default.
     centre = 0.0
     if half_range_s > 0.1 + 1e-9:
         coarse = np.arange(-half_range_s, half_range_s + 1e-12, 0.01)
