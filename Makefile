@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(VENV)/bin/vio demo --out demo_out
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q tests
+	$(VENV)/bin/python -m pytest -q -n 2 tests
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run_all.py
