@@ -72,17 +72,28 @@ def test_propagation_with_the_imu_and_its_fallback():
     # level, at rest, constant 1 m/s^2 forward: after 1 s v = 1 m/s, x = 0.5 m
     imu, params = _imu(1.0)
     good = _state(0.2, v=(0, 0, 0))
-    st, how = health.propagate(good, imu, params, 1.2)
-    assert how == "imu"
+    st = health.propagate(good, imu, params, 1.2)
     np.testing.assert_allclose(st.velocity(), [1, 0, 0], atol=1e-6)
     np.testing.assert_allclose(st.pose().translation(), [0.5, 0, 0], atol=1e-6)
     # the new initialisation says 3 m/s there: the IMU is not trusted for position
-    st, how = health.propagate(good, imu, params, 1.2, v1=np.array([3.0, 0, 0]), tol_m_s=1.0)
+    c, how = health.carry(good, st, 1.2, np.array([3.0, 0, 0]), tol_m_s=1.0)
     assert how == "mean velocity"
-    np.testing.assert_allclose(st.pose().translation(), [1.5, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(c.pose().translation(), [1.5, 0, 0], atol=1e-9)
     # ... and within the tolerance it is
-    _, how = health.propagate(good, imu, params, 1.2, v1=np.array([1.5, 0, 0]), tol_m_s=1.0)
+    _, how = health.carry(good, st, 1.2, np.array([1.5, 0, 0]), tol_m_s=1.0)
     assert how == "imu"
+
+
+def test_reanchor_puts_the_new_start_on_the_carried_state():
+    imu, params = _imu(1.0)
+    good = _state(0.2, p=(5, -2, 1), v=(0, 0, 0), yaw_deg=30.0)
+    R_new = Rotation.from_euler("ZYX", [-100, 0, 0], degrees=True).as_matrix()
+    R_a, t_a, how = health.reanchor(good, imu, params, 1.2, R_new, np.zeros(3),
+                                    R_new @ np.array([1.0, 0, 0]), tol_m_s=0.5)
+    st = health.propagate(good, imu, params, 1.2)
+    assert how == "imu"
+    np.testing.assert_allclose(R_a @ R_new, st.pose().rotation().matrix(), atol=1e-9)
+    np.testing.assert_allclose(t_a, st.pose().translation(), atol=1e-9)
 
 
 def test_saturated_runs_are_found_and_only_those():

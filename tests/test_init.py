@@ -438,7 +438,7 @@ def test_td_scan_recovers_a_shift_from_rotations(td_ms):
     R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
     tk = np.round((t_true - td_ms * 1e-3) * 1e9).astype(np.int64)   # what the frames say
     R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
-    d, sig = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.06)
+    d, sig = td_scan(imu, tk, R_rel, np.zeros(3), 0.06)
     assert abs(d * 1e3 - td_ms) < 1.5, (d, sig)
     assert sig < 5e-3
 
@@ -458,7 +458,7 @@ def test_td_scan_refuses_without_rotational_excitation():
     R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
     tk = np.round((t_true + 0.02) * 1e9).astype(np.int64)
     R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
-    d, _ = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.06)
+    d, _ = td_scan(imu, tk, R_rel, np.zeros(3), 0.06)
     assert d == 0.0
 
 
@@ -472,7 +472,7 @@ def test_td_scan_finds_large_offsets(td_ms):
     R_c0_b = _rot_obs(m, t_true, np.deg2rad(0.05))
     R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(t_true) - 1)]
     tk = np.round((t_true - td_ms * 1e-3) * 1e9).astype(np.int64)
-    d, _ = td_scan(imu, tk, R_rel, make_preint_params(G), np.zeros(3), 0.25)
+    d, _ = td_scan(imu, tk, R_rel, np.zeros(3), 0.25)
     assert abs(d * 1e3 - td_ms) < 1.5, d
 
 

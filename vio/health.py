@@ -87,24 +87,27 @@ def failure_reason(now: GoodState, prev: GoodState | None, td_start: float, fc: 
     return None
 
 
-def propagate(good: GoodState, imu, params, t1: float, v1: np.ndarray | None = None,
-              tol_m_s: float = 1.0):
-    """The good state carried to the instant t1 >= good.t_state with the IMU (its bias).
-    v1, when given, is the velocity measured at t1 by the new initialisation (vision-scaled,
-    in the same world frame): when the IMU-propagated velocity misses it by more than
-    tol_m_s, the IMU over the span is not trusted for position (junk accelerometer data are
-    the usual cause of the failure) and the position is carried with the mean of the two
-    velocities instead (trapezoid); the attitude stays the gyro's. Returns
-    (NavState, "imu" | "mean velocity")."""
+def propagate(good: GoodState, imu, params, t1: float) -> gtsam.NavState:
+    """The good state carried with the IMU (its bias) to the instant t1 >= good.t_state."""
     state = gtsam.NavState(good.pose, good.v)
+    if t1 <= good.t_state:
+        return state
+    return imu.preintegrate(params, good.bias, good.t_state, t1).predict(state, good.bias)
+
+
+def carry(good: GoodState, imu_pred: gtsam.NavState, t1: float, v1, tol_m_s: float):
+    """Where the good state is at t1, given its IMU propagation imu_pred and v1, the velocity
+    the new initialisation measured there (vision-scaled, in the good state's frame): the IMU
+    prediction when its velocity is within tol_m_s of v1; else the IMU is not trusted for
+    position (junk accelerometer data are the usual cause of the failure) and the position is
+    carried with the mean of the two velocities (trapezoid), the attitude staying the gyro's.
+    Returns (NavState, "imu" | "mean velocity")."""
     dt = t1 - good.t_state
-    if dt <= 0:
-        return state, "imu"
-    pred = imu.preintegrate(params, good.bias, good.t_state, t1).predict(state, good.bias)
-    if v1 is None or np.linalg.norm(np.asarray(pred.velocity()) - v1) <= tol_m_s:
-        return pred, "imu"
-    p = good.pose.translation() + 0.5 * (good.v + np.asarray(v1, float)) * dt
-    return gtsam.NavState(pred.pose().rotation(), p, np.asarray(v1, float)), "mean velocity"
+    v1 = np.asarray(v1, float)
+    if dt <= 0 or np.linalg.norm(np.asarray(imu_pred.velocity()) - v1) <= tol_m_s:
+        return imu_pred, "imu"
+    p = good.pose.translation() + 0.5 * (good.v + v1) * dt
+    return gtsam.NavState(imu_pred.pose().rotation(), p, v1), "mean velocity"
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -121,3 +124,15 @@ def anchor_transform(R_new: np.ndarray, p_new: np.ndarray, target: gtsam.NavStat
     R_a = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     t_a = np.asarray(target.pose().translation(), float) - R_a @ np.asarray(p_new, float)
     return R_a, t_a
+
+
+def reanchor(good: GoodState, imu, params, t1: float, R_new, p_new, v_new, tol_m_s: float):
+    """The rigid transform (R_a, t_a, how) that puts a new initialisation's start (R_new,
+    p_new, velocity v_new, in its own frame) onto the good state carried to t1 (see carry).
+    The yaw comes from the gyro-propagated attitude, common to both ways of carrying, so the
+    new velocity is compared in the old frame before the position is chosen."""
+    imu_pred = propagate(good, imu, params, t1)
+    R_a, _ = anchor_transform(R_new, p_new, imu_pred)
+    target, how = carry(good, imu_pred, t1, R_a @ np.asarray(v_new, float), tol_m_s)
+    R_a, t_a = anchor_transform(R_new, p_new, target)
+    return R_a, t_a, how

@@ -703,7 +703,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     if td_search_s > 0:
         bg_pre = _gyro_bias(imu, tk, R_c0_b, bg0)
         R_rel = [R_c0_b[i].T @ R_c0_b[i + 1] for i in range(len(tk) - 1)]
-        td_shift, td_sigma = td_scan(imu, tk, R_rel, params, bg_pre, td_search_s)
+        td_shift, td_sigma = td_scan(imu, tk, R_rel, bg_pre, td_search_s)
         if td_shift != 0.0:
             tk = tk + int(round(td_shift * 1e9))
     bg = _gyro_bias(imu, tk, R_c0_b, bg0)
@@ -767,9 +767,7 @@ def _gyro_bias(imu, tk, R_c0_b, bg0, iterations=3):
     R_vis = np.einsum("nji,njk->nik", R_c0_b[:-1], R_c0_b[1:])       # R_bi^T R_bj
 
     def residuals(bg):
-        Rk = _GyroOrientation(imu, int(tk[0]), int(tk[-1]), bg).at(tk)
-        dR = np.einsum("nji,njk->nik", Rk[:-1], Rk[1:])
-        return Rotation.from_matrix(np.einsum("nji,njk->nik", dR, R_vis)).as_rotvec().ravel()
+        return _rotation_residuals(_GyroOrientation(imu, int(tk[0]), int(tk[-1]), bg).at(tk), R_vis)
 
     bg = np.asarray(bg0, float).copy()
     h = 1e-4
@@ -819,7 +817,14 @@ class _GyroOrientation:
         return np.einsum("nij,njk->nik", self.R[j], part)
 
 
-def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, min_ratio=9.0):
+def _rotation_residuals(Rk: np.ndarray, R_vis: np.ndarray) -> np.ndarray:
+    """Log(dR_k^T R_vis_k) for consecutive gyro orientations Rk (n,3,3) (dR_k = R_k^T R_k+1)
+    against the visual relative rotations R_vis (n-1,3,3), stacked (3(n-1),)."""
+    dR = np.einsum("nji,njk->nik", Rk[:-1], Rk[1:])
+    return Rotation.from_matrix(np.einsum("nji,njk->nik", dR, R_vis)).as_rotvec().ravel()
+
+
+def td_scan(imu, tk, R_rel, bg, half_range_s, step_s=0.0025, min_ratio=9.0):
     """Time offset of the frame instants tk (ns) against the IMU from rotations alone.
     R_rel[i] is the visual body rotation from frame i to frame i+1 (R_bi_bi+1). For each
     candidate shift d in [-half_range_s, half_range_s] the gyro is preintegrated over
@@ -840,9 +845,7 @@ def td_scan(imu, tk, R_rel, params, bg, half_range_s, step_s=0.0025, min_ratio=9
         sh = int(round(d * 1e9))
         if tk[0] + sh < orient.t0 or tk[-1] + sh > orient.t1:
             return np.inf
-        Rk = orient.at(np.asarray(tk, np.int64) + sh)             # (n,3,3) R(t_k + d)
-        dR = np.einsum("nji,njk->nik", Rk[:-1], Rk[1:])           # R_k^T R_k+1
-        r = Rotation.from_matrix(np.einsum("nji,njk->nik", dR, R_vis)).as_rotvec().ravel()
+        r = _rotation_residuals(orient.at(np.asarray(tk, np.int64) + sh), R_vis)
         b = np.linalg.lstsq(A, r, rcond=None)[0]
         e = r - A @ b
         return float(e @ e)

@@ -28,7 +28,7 @@ from vio_datasets.errors import VioError
 
 from vio_calib.camrot import fit_rotation
 
-from .init import make_preint_params, motion_init, static_init, td_scan
+from .init import motion_init, static_init, td_scan
 
 log = logging.getLogger(__name__)
 
@@ -273,10 +273,7 @@ class Initialiser:
             if R is None:
                 return 0.0                   # a gap breaks the chain of intervals
             R_rel.append(R_bc @ R.T @ R_bc.T)
-        imc = self.seq.imu_calib
-        params = make_preint_params(self.cfg["imu"]["gravity"], imc.gyroscope_noise_density,
-                                    imc.accelerometer_noise_density)
-        d, sig = td_scan(self.seq.imu, ft, R_rel, params, np.zeros(3), self.td_search_s)
+        d, sig = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), self.td_search_s)
         self._pre_sigma = sig
         return float(d)
 

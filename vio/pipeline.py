@@ -423,14 +423,9 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             R_wb, p_wb, v_w, lms = init.R_wb, init.p_wb, init.v_w, init.landmarks
             if st.anchor is not None:
                 # a re-initialisation: its own yaw and origin, put onto the old trajectory
-                # the yaw from the gyro-propagated attitude first, then the new velocity in
-                # that frame tells whether the accelerometer can carry the position
-                target, _ = health.propagate(st.anchor, imu, est.params, kf.t_state)
-                R_a, _ = health.anchor_transform(R_wb, p_wb, target)
                 tol = float(fc["propagation_tolerance_m_s"]) + 3.0 * float(init.velocity_sigma or 0.0)
-                target, how = health.propagate(st.anchor, imu, est.params, kf.t_state,
-                                               v1=R_a @ v_w, tol_m_s=tol)
-                R_a, t_a = health.anchor_transform(R_wb, p_wb, target)
+                R_a, t_a, how = health.reanchor(st.anchor, imu, est.params, kf.t_state,
+                                                R_wb, p_wb, v_w, tol)
                 R_wb, p_wb, v_w = R_a @ R_wb, R_a @ p_wb + t_a, R_a @ v_w
                 lms = {k: R_a @ np.asarray(P, float) + t_a for k, P in lms.items()}
                 st.reinits[-1].update(kind=init.kind, resumed_at_s=float(kf.t_state),

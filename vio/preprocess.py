@@ -113,8 +113,7 @@ def _saturated(x: np.ndarray, floor: float) -> np.ndarray:
         start = at & ~(same & np.r_[False, at[:-1]])
         run_id = np.cumsum(start)
         ids, counts = np.unique(run_id[at], return_counts=True)
-        for i in ids[counts >= SAT_RUN]:
-            bad |= at & (run_id == i)
+        bad |= at & np.isin(run_id, ids[counts >= SAT_RUN])
     return bad
 
 
