@@ -13,21 +13,27 @@ from vio_datasets.errors import VioError
 DEFAULT_PATH = Path(__file__).with_name("default.yaml")
 
 
-def _merge(base: dict, over: dict, where: str) -> dict:
+def merge(base: dict, over: dict, where: str) -> dict:
+    """Overlay `over` on `base` in place (nested dicts merged); an unknown key is a VioError
+    naming where it came from."""
     for k, v in over.items():
         if k not in base:
             raise VioError(f"{where}: unknown option {k!r} (known: {', '.join(sorted(base))})")
         if isinstance(base[k], dict) and isinstance(v, dict):
-            _merge(base[k], v, f"{where}.{k}")
+            merge(base[k], v, f"{where}.{k}")
         else:
             base[k] = v
     return base
 
 
-def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
+def load_config(path: str | Path | dict | None = None, overrides: dict | None = None) -> dict:
+    """path: a YAML file overlaid on the defaults, or a dict (overlaid the same way: every
+    key checked, missing ones taken from default.yaml)."""
     with open(DEFAULT_PATH) as f:
         cfg = yaml.safe_load(f)
-    if path is not None:
+    if isinstance(path, dict):
+        merge(cfg, copy.deepcopy(path), "config")
+    elif path is not None:
         p = Path(path)
         if not p.is_file():
             raise VioError(f"config file {p} does not exist")
@@ -36,7 +42,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
                 user = yaml.safe_load(f) or {}
         except yaml.YAMLError as exc:
             raise VioError(f"{p}: not valid YAML: {exc}") from None
-        _merge(cfg, user, str(p))
+        merge(cfg, user, str(p))
     if overrides:
-        _merge(cfg, copy.deepcopy(overrides), "override")
+        merge(cfg, copy.deepcopy(overrides), "override")
     return cfg

@@ -43,7 +43,6 @@ vision:
                           # neighbouring frames, excluding the observation's own pixel noise)
   huber_px: 2.0           # [px] robust (Huber) threshold on the whitened residual
   chi2_gate: 9.21         # [-] per-observation chi-square gate (2 dof, 99 %) to reject outliers
-  max_landmarks: 220      # [-] landmarks kept in the window (best-observed first)
   min_parallax_deg: 1.0   # [deg] triangulation needs this much parallax
   min_depth_m: 0.2        # [m] points closer than this (or behind) are rejected
   max_depth_m: 80.0       # [m]
@@ -95,7 +94,9 @@ init:
   motion_min_parallax_px: 6.0   # [px] rotation-compensated median parallax of the reference pair
   motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
   motion_max_scale_rel_sigma_full: 0.1  # [-] ... or this, once the window spans motion_max_span_s
-  td_search_ms: 60.0      # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro, taken at a 3 sigma likelihood ratio only). 250 finds a 250 ms late camera from a motion start, but on slow motion (1.2 m/s figure-8) it took spurious -121 / +74 ms for a true -12: raise it only for a camera known to be far off (or use --td-init calib)
+  td_search_ms: 250.0     # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro, taken at a 3 sigma likelihood ratio only); a buffered USB camera can be 150-250 ms late
+  td_search_near_ms: 60.0 # [ms] ... a minimum beyond +- this is taken only when two consecutive windows find it (spurious dips of the wide scan on weak rotation: -121 / +74 ms for a true -12 on a 1.2 m/s figure-8)
+  td_far_confirm_ms: 20.0 # [ms] ... within this of each other
   seed_landmarks: true    # motion init: start the window from the initialisation's landmarks (else it triangulates its own)
   give_up_after_s: 10.0   # [s] stop with the reason when not initialised this long after the first frame (0: never)
   bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias

@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import re
+
 import numpy as np
 import pytest
 
@@ -38,7 +40,10 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
     assert s["td_sigma_s"] < 1e-3
     assert s["status_counts"]["estimating"] > 0.6 * s["frames"]
-    assert "12" not in s["td_final_words"] and "late" in s["td_final_words"]
+    # the words carry the same number and the right direction (late, for a negative td)
+    m = re.search(r"camera stamps are ([0-9.]+) ms (late|early)", s["td_final_words"])
+    assert m, s["td_final_words"]
+    assert m.group(2) == "late" and abs(float(m.group(1)) + 1e3 * s["td_final_s"]) < 0.006
     t, td, sig, st = _td_csv(tmp_path / "run")
     assert set(st) <= {"estimating", "held"}
     assert len(t) == s["frames"]

@@ -308,15 +308,17 @@ def test_kalibr_camchain_equals_euroc_twin():
     assert "camera stamps are 12.30 ms late" in td_words(k.td_prior_s)
 
 
-def test_kalibr_timeshift_sign_on_data(sim):
-    """Camera stamps 12.3 ms late (stamp = true capture time + 12.3 ms) is what Kalibr
-    reports as timeshift_cam_imu = -0.0123; our td prior applied as t_imu = t_cam + td
-    must bring every stamp back onto the true capture instant (IMU clock)."""
-    _, seq = sim
-    t_true = seq.frames.t_ns
-    t_cam = t_true + 12_300_000
+def test_kalibr_timeshift_sign_on_data():
+    """Kalibr's timeshift_cam_imu (-0.0123 s in the fixture: "t_imu = t_cam + shift") read as
+    our td must undo what the simulator does to a camera whose stamps are 12.3 ms late
+    (its own stamping model, independent of the Kalibr reader): every written camera stamp
+    plus td lands on the simulator's true capture instant in the IMU clock."""
+    from vio_datasets.sim.core import simulate
+    r = simulate(route="slalom", duration=2.0, seed=5, effects=["time_offset:td_ms=-12.3"])
     td = load_calibration(FIXTURES / "camchain-imucam.yaml").td_prior_s
-    assert np.array_equal(t_cam + int(round(td * 1e9)), t_true)
+    t_written = r.seq.frames.t_ns * 1e-9
+    t_capture = t_written + np.array(r.truth["td_true_per_frame_s"])     # simulator's truth
+    np.testing.assert_allclose(t_written + td, t_capture, atol=1e-9)
 
 
 def test_kalibr_write_read_roundtrip_equidistant(tmp_path):
@@ -493,7 +495,7 @@ def _read_rows(path: Path) -> np.ndarray:
 
 @pytest.mark.slow
 def test_folder_and_recordings_run_identically(tmp_path):
-    pipeline = pytest.importorskip("vio.pipeline")
+    from vio import pipeline
     from vio_datasets.sim.core import simulate
     r = simulate(route="slalom", duration=2.5, seed=11, images=True)
     seq = r.seq

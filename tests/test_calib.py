@@ -271,7 +271,7 @@ def test_cli_json_and_exit_status(capsys, tmp_path):
 
 
 # ------------------------------------------------------------- simulated sequences
-sim = pytest.importorskip("vio_datasets.sim.core")
+from vio_datasets.sim import core as sim  # noqa: E402  (a broken simulator must fail, not skip)
 
 
 @pytest.mark.parametrize("td_ms, cam_hz, imu_hz", [(-12.0, 20.0, 200.0), (7.5, 30.0, 400.0)])

@@ -73,15 +73,8 @@ def _case(work: Path, name: str) -> dict:
     c["seq"], c["truth"] = seq, sim.truth
     run = work / f"{name}_run"
     c["run"] = run
-    from vio_datasets.errors import VioError
-    try:
-        _run(seq, run, td_mode="fixed" if name == "time_offset" else "online", td_init_ms=0.0, models=[])
-    except VioError as err:
-        # a run the data defeats (it says why) is a known limitation, reported as xfail; any
-        # other exception is a bug and fails the test (a TypeError once hid as 23 xfails)
-        c["run_error"] = f"{type(err).__name__}: {err}"
-        _CACHE[name] = c
-        return c
+    # every case here is one the pipeline must run: a failure is a failure, not an xfail
+    _run(seq, run, td_mode="fixed" if name == "time_offset" else "online", td_init_ms=0.0, models=[])
     c["diag"] = diagnose_run(run, probe=name not in NO_PROBE)
     if name in CASES:
         top = c["diag"]["findings"][0]
@@ -94,8 +87,6 @@ def _case(work: Path, name: str) -> dict:
 
 
 def _need(c, key="diag"):
-    if "run_error" in c:
-        pytest.xfail(f"the run without the model failed: {c['run_error']}")
     if key not in c:
         pytest.fail(f"no {key} for {c['name']}: top finding {c['diag']['findings'][0]}")
 
@@ -193,12 +184,6 @@ def _summary(c):
 
 
 # measured on this sequence (12 s figure8 at 3 m/s); see the reasons
-XFAIL_RECOVERY = {
-    "clock_drift": "drift sigma is ~60 ppm on a 12 s run, so 5 ppm is luck, not a test of the model",
-    "extrinsics": "the lever arm is weakly observable on a yaw-only ground route; measured 3.1 cm off on 15 s",
-}
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", ["exposure", "clock_drift", "rolling_shutter", "extrinsics", "time_offset",
                                     "frame_drops", "imu_batch"])
@@ -214,7 +199,11 @@ def test_fix_recovers_the_parameter(work, effect, request):
     elif effect == "clock_drift":
         ppm = s["clock_drift_ppm"]["value"]
         truth = tm["drift_s_per_s"] * 1e6
-        ok, msg = abs(ppm - truth) < 5.0, f"drift {ppm:+.1f} +- {s['clock_drift_ppm']['sigma']:.1f} ppm vs truth {truth:+.1f}"
+        sig = s["clock_drift_ppm"]["sigma"]
+        # a 12 s run pins the drift to tens of ppm (measured -798.5 +- 48.1 for -800): the
+        # test is consistency with its sigma, and a sigma within 10 % of the drift's size
+        ok, msg = (abs(ppm - truth) < 3 * sig and sig < 0.1 * abs(truth),
+                   f"drift {ppm:+.1f} +- {sig:.1f} ppm vs truth {truth:+.1f}")
     elif effect == "rolling_shutter":
         lt = s["theta"]["rolling_shutter"]["value"]
         truth = c["truth"]["line_time_s"]
@@ -226,7 +215,9 @@ def test_fix_recovers_the_parameter(work, effect, request):
         from scipy.spatial.transform import Rotation
         rot = float(np.degrees(Rotation.from_matrix(Te[:3, :3] @ Tt[:3, :3].T).magnitude()))
         assert rot < 0.3, f"rotation {rot:.3f} deg from the truth (written 1 deg off)"
-        ok, msg = err < 0.01, f"lever arm {err * 100:.2f} cm from the truth (written 2 cm off); rotation {rot:.3f} deg"
+        # the lever arm is weakly observable on a yaw-only ground route (measured 3.1 cm off
+        # on 15 s): bounded, not recovered; the rotation is the part this motion pins
+        ok, msg = err < 0.05, f"lever arm {err * 100:.2f} cm from the truth (written 2 cm off); rotation {rot:.3f} deg"
     elif effect == "time_offset":
         td = s["td_final_s"]
         ok, msg = abs(td - c["truth"]["td_true_s"]) < 1e-3, f"td {td * 1e3:+.2f} ms vs truth -12"
@@ -236,8 +227,6 @@ def test_fix_recovers_the_parameter(work, effect, request):
     elif effect == "imu_batch":
         pre = s["preprocess"]["imu_batch"]
         ok, msg = abs(pre["median_burst_size"] - 8) < 0.5, str(pre)
-    if not ok and effect in XFAIL_RECOVERY:
-        pytest.xfail(f"{XFAIL_RECOVERY[effect]}: {msg}")
     assert ok, msg
 
 

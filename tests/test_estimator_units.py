@@ -74,3 +74,56 @@ def test_frames_restamped_from_the_sensor_counter():
     rep = preprocess.restamp_frames(seq)
     np.testing.assert_array_equal(seq.frames.t_ns, 10**18 + counter * period)
     assert rep["dropped_frames"] == 3
+
+
+def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
+    # A re-cut moves each keyframe state to its new instant along its own motion (rotation
+    # by w d, position by v d + 1/2 a d^2, velocity by a d). The prior's linearisation point
+    # must move by the same amount so that the prior's dx (and cost) is unchanged: before
+    # the fix the 1/2 a d^2 term was missing (a 50 ms re-cut at 4 m/s^2 left 5 mm of fake
+    # prior residual).
+    from gtsam.symbol_shorthand import B, V
+    from vio.estimator import Counters, Keyframe, StageTimes
+    est = Estimator.__new__(Estimator)
+    est.gravity = np.array([0.0, 0.0, -9.81])
+    est.recut = 0.001
+    est.counters, est.times = Counters(), StageTimes()
+    est.factors = []
+    vals, lin = gtsam.Values(), gtsam.Values()
+    est.window = []
+    rng = np.random.default_rng(3)
+    keys, dims = [], []
+    for i in range(3):
+        kf = Keyframe(i, 0.1 * i, np.array([1.0]), 0.0, np.zeros(0, np.int64), np.zeros((0, 2)),
+                      np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64))
+        est.window.append(kf)
+        P = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), rng.normal(size=3))
+        v = rng.normal(size=3) * 2.0
+        vals.insert(X(i), P); vals.insert(V(i), v); vals.insert(B(i), gtsam.imuBias.ConstantBias())
+        # the prior linearised a little away from the state
+        Pl = P.retract(rng.normal(size=6) * 1e-3)
+        lin.insert(X(i), Pl); lin.insert(V(i), v + rng.normal(size=3) * 1e-3)
+        lin.insert(B(i), gtsam.imuBias.ConstantBias())
+        keys += [X(i), V(i), B(i)]; dims += [6, 3, 6]
+    td = 0.05                                              # td moved by 50 ms
+    vals.insert(T(0), np.array([td])); lin.insert(T(0), np.array([td]))
+    keys.append(T(0)); dims.append(1)
+    est.values = vals
+    n = sum(dims)
+    A = rng.normal(size=(n, n))
+    est.prior = Prior(keys, dims, A @ A.T + np.eye(n), rng.normal(size=n), lin)
+    w_b, a_b = np.array([0.3, -0.2, 0.5]), np.array([1.0, 4.0, 9.0])
+    est._body_rates = lambda kf, bias: (w_b, a_b)
+    dx0 = est._prior_dx(est.values)
+    cost0 = est._prior_cost(est.values)
+    p_before = [est.values.atPose3(X(i)).translation().copy() for i in range(3)]
+    est._maybe_recut()
+    assert est.counters.recuts == 1
+    assert all(abs(kf.s_lin - td) < 1e-15 for kf in est.window)
+    # the states did move (by v d + 1/2 a d^2: several centimetres)...
+    moved = [np.linalg.norm(est.values.atPose3(X(i)).translation() - p_before[i]) for i in range(3)]
+    assert min(moved) > 0.01, moved
+    # ...and the prior's dx did not, to second order: the right-multiplied rotation turns
+    # the tangent space by |w| d = 0.03 rad, so a 1e-3 dx changes by ~3e-5 (the missing
+    # 1/2 a d^2 was millimetres)
+    np.testing.assert_allclose(est._prior_dx(est.values), dx0, atol=2e-4)

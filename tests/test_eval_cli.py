@@ -101,8 +101,8 @@ def test_eval_on_a_simulated_sequence_folder(tmp_path):
     """The real contract: simulator -> sequence folder -> vio_datasets.io -> vio eval, with a
     stand-in run whose poses lag the truth by 12 ms and whose td.csv rows are stamped in the
     IMU clock at each frame."""
-    sim = pytest.importorskip("vio_datasets.sim.core")
-    io = pytest.importorskip("vio_datasets.io")
+    from vio_datasets import io
+    from vio_datasets.sim import core as sim
     from vio_eval.metrics import interpolate_poses, poses_from_groundtruth
     seq_dir = tmp_path / "slalom"
     sim.simulate(route="slalom", speed=2.2, duration=8.0, seed=0, effects=["time_offset:td_ms=-12"]).write(seq_dir)

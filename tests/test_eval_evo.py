@@ -17,7 +17,7 @@ from vio_eval import metrics as M
 from vio_eval.tum import read_tum, write_tum
 from test_eval_synth import camera_stamps, estimate, gt_stamps, slalom
 
-evo_file = pytest.importorskip("evo.tools.file_interface")
+from evo.tools import file_interface as evo_file  # noqa: E402  (evo is a test dependency: missing must fail)
 from evo.core import metrics as evo_metrics, sync as evo_sync  # noqa: E402
 from evo.core.sync_method import SyncMethod  # noqa: E402
 

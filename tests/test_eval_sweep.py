@@ -10,7 +10,7 @@ import vio_eval.cli_eval as CE
 from vio_eval import sweep as S
 from test_eval_synth import fake_load_sequence, fake_run_sequence, fake_simulate
 
-distributed = pytest.importorskip("dask.distributed")
+from dask import distributed  # noqa: E402  (a declared dependency: missing must fail)
 
 CALLS = []
 _lock = threading.Lock()

@@ -60,21 +60,44 @@ def test_reprojection_jacobians_match_numerical():
         np.testing.assert_allclose(lin.J_ext[:, :, k], num, atol=1e-6, rtol=1e-5)
 
 
-def test_td_jacobian_is_image_velocity_with_our_sign():
-    """t_imu = t_cam + td: a feature moving at v seen at a later true instant than the
-    state instant (td > s_lin) must be corrected back along -v, so dr/dtd = +v."""
-    poses, T_bc, P, z, v, coeff, s_lin, theta = _setup(n_theta=1)
-    lin = _eval(poses, T_bc, P, z, v, coeff, s_lin, theta)
-    np.testing.assert_allclose(lin.J_theta[:, :, 0], v)
+def test_td_shift_undoes_a_physically_late_capture():
+    """The sign and size of the td shift from physics, not from the residual's formula: a
+    body moving and turning (pose(t) below), a static point, the camera capturing at the
+    true instant t_cam + td in the IMU clock (t_imu = t_cam + td) while the state sits at
+    t_cam + s_lin. The observation z is the projection at the capture instant, the image
+    velocity the numerical derivative of the projection at the state instant. With theta =
+    the true td the residual vanishes to second order in td - s_lin; with no shift it is
+    the v (td - s_lin) of the motion; with the opposite sign it doubles."""
+    T_bc = gtsam.Pose3(gtsam.Rot3.Expmap(np.array([-1.2, 0.05, -1.5])), np.array([0.05, -0.02, 0.01]))
+    R0 = gtsam.Rot3.Expmap(np.array([0.2, -0.1, 0.4]))
+    p0 = np.array([0.3, -0.2, 1.0])
+    w = np.array([0.8, -1.5, 0.6])          # rad/s, body frame
+    u = np.array([1.4, -0.5, 0.7])          # m/s, world frame
 
+    def body(t):
+        return gtsam.Pose3(R0.compose(gtsam.Rot3.Expmap(w * t)), p0 + u * t)
 
-def test_time_shift_equals_observation_moved_along_velocity():
-    """Physical check of the sign: an observation taken at true time t + d of a feature at
-    z0 + v*t has z = z0 + v*d; with td - s_lin = d the residual must vanish."""
-    poses, T_bc, P, z, v, coeff, s_lin, theta = _setup(n_theta=1)
-    lin0 = _eval(poses, T_bc, P, z, v, coeff, np.zeros(len(poses)), np.zeros(1))
-    z_at_state = z + lin0.r            # exact projection at the state instant
-    d = 0.013
-    z_late = z_at_state + v * d        # what a camera captured d s after the state sees
-    lin = _eval(poses, T_bc, P, z_late, v, coeff, np.zeros(len(poses)), np.array([d]))
-    np.testing.assert_allclose(lin.r, 0, atol=1e-12)
+    rng = np.random.default_rng(4)
+    cam0 = body(0.0).compose(T_bc)
+    P = np.array([cam0.transformFrom(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1),
+                                               rng.uniform(3, 6)])) for _ in range(6)])
+
+    def proj(t):
+        c = np.array([body(t).compose(T_bc).transformTo(x) for x in P])
+        return c[:, :2] / c[:, 2:]
+
+    s_lin, td = 0.004, 0.013                # the state instant and the true capture instant
+    z = proj(td)
+    h = 1e-6
+    v = (proj(s_lin + h) - proj(s_lin - h)) / (2 * h)
+    n = len(P)
+    poses = [body(s_lin)] * n
+    coeff = np.ones((n, 1))
+
+    def r(theta):
+        return _eval(poses, T_bc, P, z, v, coeff, np.full(n, s_lin), np.array([theta])).r
+
+    r_true, r_none, r_wrong = r(td), r(s_lin), r(2 * s_lin - td)
+    np.testing.assert_allclose(np.abs(r_none), np.abs(v * (td - s_lin)), rtol=0.05)
+    assert np.max(np.abs(r_true)) < 0.05 * np.max(np.abs(r_none)), (r_true, r_none)
+    np.testing.assert_allclose(np.abs(r_wrong), 2 * np.abs(r_none), rtol=0.05)

@@ -298,8 +298,7 @@ def test_noise_sigma_estimate():
 
 # ----------------------------------------------------------------------------- simulator
 def _simulate(**kw):
-    core = pytest.importorskip("vio_datasets.sim.core")
-    pytest.importorskip("vio_datasets.sim.images")
+    from vio_datasets.sim import core
     return core.simulate(seed=1, images=True, duration=4.0, still_start_s=0.3, **kw)
 
 
@@ -376,8 +375,8 @@ def test_sim_auto_exposure_needs_the_gain_normalisation(sim_slalom, sim_scores):
 def test_full_run_with_klt_recovers_injected_td_sign(tmp_path):
     """simulate (td = -12 ms: camera stamps 12 ms late) -> write images -> vio run with the KLT
     front end -> td has the right sign and size."""
-    pipeline = pytest.importorskip("vio.pipeline")
-    core = pytest.importorskip("vio_datasets.sim.core")
+    from vio import pipeline
+    from vio_datasets.sim import core
     sim = core.simulate(route="figure8", speed=2.0, duration=8.0, seed=0, images=True,
                         exposure="auto", effects=["time_offset:td_ms=-12"])
     root = sim.write(tmp_path / "seq")

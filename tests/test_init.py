@@ -271,7 +271,7 @@ def test_motion_init_refuses_too_few_features():
 
 # --------------------------------------------------------------------- project simulator
 
-sim_core = pytest.importorskip("vio_datasets.sim.core")
+from vio_datasets.sim import core as sim_core  # noqa: E402  (a broken simulator must fail, not skip)
 
 
 def _sim_obs(seq, n):

@@ -123,17 +123,51 @@ def test_vibrating_park_mid_run_is_parked_and_raises_no_clock_step(tmp_path):
 
 @pytest.mark.slow
 def test_large_offset_from_a_motion_start_is_found_before_the_window_commits(tmp_path):
-    # a buffered USB camera, 250 ms late, on a platform already moving: with the default
-    # +-60 ms search the window starts at td 0 and the td it then needs comes as false clock
-    # steps (measured: ATE 36 m on 24 s); a +-250 ms rotation scan (init.td_search_ms, the
-    # setting for a camera known to be far off) finds it first
+    # a buffered USB camera, 250 ms late, on a platform already moving: with a +-60 ms
+    # search the window starts at td 0 and the td it then needs comes as false clock steps
+    # (measured: ATE 36 m on 24 s); the default +-250 ms rotation scan (init.td_search_ms,
+    # a far minimum confirmed by two consecutive windows) finds it first
     sim = sim_core.simulate(route="figure8", speed=2.0, duration=12.0, still_start_s=0.0,
                             seed=3, effects=["time_offset:td_ms=-250"])
     d = sim.write(tmp_path / "seq")
-    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0,
-                     init={"td_search_ms": 250.0}, **NO_OUT)
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
     assert s["initialisation"] == "motion"
     assert abs(s["init_details"]["td_found_s"] + 0.250) < 0.03, s["init_details"]
     assert s["clock_steps"] == []
     assert abs(s["td_final_s"] + 0.250) < max(1.5e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
     assert _ate_m(sim.seq, tmp_path / "run") < 0.15
+
+
+@pytest.mark.parametrize("wide_ms, expect_ms", [
+    # window after window: a far minimum seen once waits, seen twice in a row is taken
+    ([-121.0, -70.0, 5.0], [None, None, 0.0]),   # spurious dips that move: never taken
+    ([-240.0, -236.0], [None, -236.0]),          # a real 240 ms late camera: second window
+    ([-240.0, 0.0, -236.0], [None, 0.0, None]),  # the chain of sightings must be unbroken
+])
+def test_a_far_td_candidate_is_taken_only_when_the_next_window_confirms_it(
+        monkeypatch, wide_ms, expect_ms):
+    import vio.initializer as I
+    from vio_configs import load_config
+    cfg = load_config(None)
+    ic = cfg["init"]
+    assert ic["td_search_ms"] > ic["td_search_near_ms"]
+    sim = sim_core.simulate(route="figure8", speed=2.0, duration=3.0, still_start_s=0.0, seed=1)
+    seq = sim.seq
+    # rotations from any fit: the scans themselves are scripted here (the near scan finds
+    # nothing; the wide one returns the candidates above, one per window)
+    monkeypatch.setattr(I, "fit_rotation", lambda a, b, f: (np.eye(3), 0, 0))
+    wide = iter(wide_ms)
+
+    def scan(imu, ft, R_rel, bg, half):
+        if half <= ic["td_search_near_ms"] * 1e-3 + 1e-9:
+            return 0.0, float("nan")
+        d = next(wide) * 1e-3
+        return d, 0.005
+    monkeypatch.setattr(I, "td_scan", scan)
+    ids = np.arange(20)
+    obs = [(ids, np.zeros((20, 2)))] * 4
+    ini = I.Initialiser(seq, obs, np.arange(4) * 0.05, int(seq.imu.t_ns[0]), 460.0, cfg, 0.0,
+                        search_td=True)
+    ft = np.arange(4, dtype=np.int64) * 50_000_000
+    got = [ini._td_from_rotations([0, 1, 2, 3], ft) for _ in wide_ms]
+    assert [None if g is None else round(g * 1e3, 3) for g in got] == expect_ms

@@ -381,7 +381,15 @@ def test_write_load_round_trip(tmp_path):
     assert truth_path(out) == tmp_path / "SEQ.truth.json" and truth_path(out).is_file()
     assert not (out / "SEQ.truth.json").exists()
     truth = json.loads(truth_path(out).read_text())
-    assert truth["td_true_s"] is None or isinstance(truth["td_true_s"], float)
+    # frame drops: the driver stamps frames from its own count, so td is not one number
+    # (None): each frame after a drop is stamped earlier by the periods lost (td grows)
+    per_frame = np.array(truth["td_true_per_frame_s"])
+    assert truth["td_true_s"] is None
+    assert per_frame[0] == pytest.approx(-0.012) and per_frame.max() > 0.1
+    steps = np.diff(per_frame)
+    assert np.all((np.abs(steps) < 1e-12) | (steps > 0.04)), "steps are whole frame periods"
+    assert simulate("figure8", duration=5.0, effects=["time_offset:td_ms=-12", "extrinsics"]
+                    ).truth["td_true_s"] == pytest.approx(-0.012)
     assert truth["effects"][0]["name"] == "frame_drops"
     seq = load_sequence(out)
     a = res.seq

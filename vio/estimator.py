@@ -46,6 +46,19 @@ from vio_factors.reprojection import reprojection
 
 THETA_NAMES = ("td", "exposure", "clock_drift", "rolling_shutter")
 
+# The gauge of the first keyframe: position and yaw are unobservable in VIO, so they are fixed
+# (1e-4: tight, not a hard constraint that would make the system singular in a solver that
+# needs a positive-definite Hessian); roll and pitch come from gravity, known to ~0.6 deg at a
+# static start (0.1 m/s^2 accelerometer bias / g) and ~1.1 deg from a motion alignment.
+GAUGE_SIGMA_POS_YAW = 1e-4          # [m], [rad]
+GAUGE_SIGMA_ROLL_PITCH_STATIC = 0.01   # [rad]
+GAUGE_SIGMA_ROLL_PITCH_MOTION = 0.02   # [rad]
+# Levenberg-Marquardt damping kept within [LM_LAMBDA_MIN, LM_LAMBDA_MAX] between frames: the
+# next frame starts from the last damping (few iterations a frame), but never so high that a
+# frame's first step is a crawl, nor so low that the dense solve loses its ridge.
+LM_LAMBDA_MIN = 1e-8
+LM_LAMBDA_MAX = 1e-2
+
 
 @dataclass
 class Keyframe:
@@ -167,7 +180,7 @@ class Estimator:
         if "clock_drift" in theta_models:
             # the drift-rate state carries the change of td: a random walk on top would
             # absorb part of a linear drift and bias the rate low (measured ~10 %)
-            self.rw_var_per_s *= float(cfg["models"].get("clock_drift_rw_factor", 0.01))
+            self.rw_var_per_s *= float(cfg["models"]["clock_drift_rw_factor"])
         self.gate_sigma = tdc["gate_sigma_ms"] * 1e-3
         self.recut = tdc["recut_threshold_ms"] * 1e-3
         self.rate_window_s = float(cfg["imu"]["rate_window_ms"]) * 1e-3
@@ -281,8 +294,8 @@ class Estimator:
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
         self._insert_kf(kf, pose, np.asarray(v_w, float), bias)
         # gauge: position and yaw fixed; roll/pitch from gravity (static) or alignment
-        rp = 0.01 if not moving else 0.02
-        pose_sig = np.array([rp, rp, 1e-4, 1e-4, 1e-4, 1e-4])
+        rp = GAUGE_SIGMA_ROLL_PITCH_MOTION if moving else GAUGE_SIGMA_ROLL_PITCH_STATIC
+        pose_sig = np.r_[rp, rp, [GAUGE_SIGMA_POS_YAW] * 4]
         self._add_factor(gtsam.PriorFactorPose3(X(kf.id), pose, gtsam.noiseModel.Diagonal.Sigmas(pose_sig)), {kf.id}, "init")
         vs = ic["velocity_sigma"] * (10 if moving else 1) if velocity_sigma is None else velocity_sigma
         self._add_factor(gtsam.PriorFactorVector(V(kf.id), np.asarray(v_w, float), gtsam.noiseModel.Isotropic.Sigma(3, vs)), {kf.id}, "init")
@@ -416,7 +429,7 @@ class Estimator:
         marginalisation, here without its visual measurements). At low speed this spreads
         the window over more baseline, which scale and triangulation need."""
         kc = self.cfg["window"]
-        if len(self.window) < 3 or float(kc.get("kf_parallax_px", 0)) <= 0:
+        if len(self.window) < 3 or float(kc["kf_parallax_px"]) <= 0:
             for kf in self.window[:-1]:
                 kf.is_keyframe = True if kf.is_keyframe is None else kf.is_keyframe
             return
@@ -554,7 +567,7 @@ class Estimator:
             kf.chunk[j] = c
         # image velocity from the neighbouring frames, never from the observation itself
         # (only needed when the td Jacobian uses measured velocities)
-        if self.cfg["vision"].get("velocity", "measured") == "measured":
+        if self.cfg["vision"]["velocity"] == "measured":
             self._update_velocities()
 
     def _update_velocities(self):
@@ -660,7 +673,7 @@ class Estimator:
         tcam = np.concatenate([np.full(js.shape[0], kf.t_cam) for _, js, kf in L])
         tids = np.concatenate([kf.track_ids[js] for _, js, kf in L])
         uniq, lm = np.unique(cids, return_inverse=True)
-        if self.cfg["vision"].get("velocity", "measured") == "predicted" and ws.size:
+        if self.cfg["vision"]["velocity"] == "predicted" and ws.size:
             v = self._predicted_velocity(ws, self.ch_P[uniq][lm])
         return dict(w=ws, cid=cids, lm=lm, uniq=uniq, z=z, v=v, coeff=coeff, s_lin=s_lin,
                     row=row, t_cam=tcam, track_id=tids,
@@ -877,7 +890,7 @@ class Estimator:
         lam = self.lam
         values = self.values
         max_it = int(self.cfg["window"]["max_iterations"])
-        max_it_moving = int(self.cfg["window"].get("max_iterations_td_moving", max_it))
+        max_it_moving = int(self.cfg["window"]["max_iterations_td_moving"])
         td_start = float(self.theta()[0])
         last = None
         it = -1
@@ -918,7 +931,7 @@ class Estimator:
                 cost1 = self._vision(ob, new_values, new_P, want_jac=False)[0] + self._factor_cost(new_values) + self._prior_cost(new_values)
                 if cost1 <= cost0:
                     values, P = new_values, new_P
-                    lam = max(lam / 10, 1e-8)
+                    lam = max(lam / 10, LM_LAMBDA_MIN)
                     accepted = True
                     converged = (cost0 - cost1) < 1e-4 * max(cost0, 1.0)
                     break
@@ -926,7 +939,7 @@ class Estimator:
             if not accepted or converged or np.abs(dx).max() < 1e-7:
                 break
         self.values = values
-        self.lam = min(max(lam, 1e-8), 1e-2)
+        self.lam = min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX)
         self.ch_P[ob["uniq"]] = P
         if (status == "estimating" and self.cfg["td"]["detect_steps"]
                 and self._clock_step(ob, values, P, last_nonvis)):
@@ -1173,8 +1186,13 @@ class Estimator:
             self.values.update(X(kf.id), new_pose)
             self.values.update(V(kf.id), vel + acc_w * d)
             if self.prior is not None and X(kf.id) in self.prior.keys:
+                # the prior's linearisation point moves by exactly the state's shift, so that
+                # the prior's dx is unchanged (with the 1/2 a d^2 term: without it a 50 ms
+                # re-cut at 5 m/s^2 leaves a fake 6 mm prior residual)
                 lp = self.prior.lin.atPose3(X(kf.id))
-                self.prior.lin.update(X(kf.id), gtsam.Pose3(lp.rotation().compose(gtsam.Rot3.Expmap(w_b * d)), lp.translation() + vel * d))
+                self.prior.lin.update(X(kf.id), gtsam.Pose3(
+                    lp.rotation().compose(gtsam.Rot3.Expmap(w_b * d)),
+                    lp.translation() + vel * d + 0.5 * acc_w * d * d))
                 self.prior.lin.update(V(kf.id), np.asarray(self.prior.lin.atVector(V(kf.id))) + acc_w * d)
             kf.s_lin = s_new
         # rebuild the IMU factors between window keyframes

@@ -100,6 +100,7 @@ class Initialiser:
         self.last_try = None
         self.refusals: list = []     # (frame, kind, reason)
         self.attempts = Counter()
+        self._far: list = []         # td candidates beyond the near range, newest last (s)
         self._imu_period_ns = None
 
     # ---------------------------------------------------------------- helpers
@@ -212,9 +213,16 @@ class Initialiser:
         self._pre_sigma = float("nan")
         if search > 0:
             pre = self._td_from_rotations(kfs, ft)
+            if pre is None:
+                self._refuse(f, "motion", f"td candidate {1e3 * (self.td_s + self._far[-1]):+.0f} ms "
+                             f"(beyond +-{self.ic['td_search_near_ms']:g} ms of td_init) waits for "
+                             f"the next window to confirm it")
+                return None
             if pre:
                 ft = ft + int(round(pre * 1e9))
                 search = min(search, 0.01)       # refined by motion_init within +-10 ms
+            else:                                # no clear shift: motion_init looks nearby
+                search = min(search, float(ic["td_search_near_ms"]) * 1e-3)
         if ft[0] < self.seq.imu.t_ns[0] or ft[-1] > self.seq.imu.t_ns[-1]:
             self._refuse(f, "motion", "IMU samples do not cover the shifted frames")
             return None
@@ -260,22 +268,51 @@ class Initialiser:
                                                               if res.td_shift_s else
                                                               self._pre_sigma)})
 
-    def _td_from_rotations(self, kfs: list, ft: np.ndarray) -> float:
+    def _td_from_rotations(self, kfs: list, ft: np.ndarray) -> float | None:
         """Shift of the frame instants ft (s) that best aligns the camera rotations between
         consecutive keyframes (homography/essential fits on their common tracks,
-        vio_calib.camrot) with the gyro; 0 without clear evidence (vio.init.td_scan)."""
+        vio_calib.camrot) with the gyro; 0 without clear evidence (vio.init.td_scan).
+
+        Two scans: within +-init.td_search_near_ms, and (when init.td_search_ms is wider) over
+        the whole range. A minimum of the wide scan beyond the near range is taken only when
+        the previous window's wide scan found it too (within init.td_far_confirm_ms); on the
+        first sighting this returns None (wait for the next window). Why: on weak rotation
+        the wide scan's best of ~50 candidates is often a spurious dip that passes the
+        likelihood-ratio test on its own (1.2 m/s figure-8, true -12 ms: -121 ms at ratio 32,
+        after -4 / -3 ms at ratio 0), while a real large offset (a buffered camera) is the
+        minimum window after window."""
+        R_rel = self._rel_rotations(kfs)
+        if R_rel is None:
+            return 0.0                       # a gap breaks the chain of intervals
+        near = min(self.td_search_s, float(self.ic["td_search_near_ms"]) * 1e-3)
+        d, sig = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), near)
+        if self.td_search_s > near + 1e-9:
+            dw, sw = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), self.td_search_s)
+            if abs(dw) > near:
+                prev = self._far[-1] if self._far else None
+                self._far.append(float(dw))
+                del self._far[:-2]
+                if prev is None or abs(dw - prev) > float(self.ic["td_far_confirm_ms"]) * 1e-3:
+                    return None
+                d, sig = dw, sw
+            else:
+                self._far.clear()            # the chain of sightings must be unbroken
+        self._pre_sigma = sig
+        return float(d)
+
+    def _rel_rotations(self, frames: list) -> list | None:
+        """Body rotations R_bi_bi+1 between consecutive frames from the homography/essential
+        fit of their common tracks; None when a pair has no fit."""
         R_bc = self.seq.cam.T_BS[:3, :3]
-        R_rel = []
-        for a, b in zip(kfs[:-1], kfs[1:]):
+        out = []
+        for a, b in zip(frames[:-1], frames[1:]):
             oa, ob = self.obs[a], self.obs[b]
             _, ia, ib = np.intersect1d(oa[0], ob[0], return_indices=True)
             R, _, _ = fit_rotation(oa[1][ia], ob[1][ib], self.focal) if ia.size >= 8 else (None, 0, 0)
             if R is None:
-                return 0.0                   # a gap breaks the chain of intervals
-            R_rel.append(R_bc @ R.T @ R_bc.T)
-        d, sig = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), self.td_search_s)
-        self._pre_sigma = sig
-        return float(d)
+                return None
+            out.append(R_bc @ R.T @ R_bc.T)
+        return out
 
     def _scale_gate(self, span: float) -> float:
         """The scale's relative sigma accepted: init.motion_max_scale_rel_sigma while the

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+from array import array
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vio_configs import load_config
+from vio_configs import load_config, merge as merge_config
 from vio_datasets.errors import VioError
 from vio_datasets.timefmt import td_words
 from vio_datasets.types import Sequence
@@ -27,9 +28,11 @@ from gtsam.symbol_shorthand import B, V, X
 
 from .estimator import Estimator
 from .initializer import Initialiser
+from .observations import FrameObservations
 from . import health, preprocess
 
 RESIDUALS_PART = "residuals.part.f64"   # streamed residual rows, turned into residuals.npz at the end
+COV_PART = "cov.part.f64"               # streamed (t, 6x6 pose covariance) rows, into cov.npz
 MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
                "frame_drops", "extrinsics", "clock_step")
 THETA_MODELS = ("exposure", "clock_drift", "rolling_shutter")
@@ -72,26 +75,12 @@ def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dic
     order, fidx = order[ok], fidx[ok]
     ids = tracks.track_id[order]
     uv = tracks.uv[order]
-    xy_all = cam.undistort(uv)
     bounds = np.searchsorted(fidx, np.arange(ft.shape[0] + 1))
-    H = cam.height
-    out = []
-    prev = {}
-    t_s = (ft - ft[0]) * 1e-9
-    for f in range(ft.shape[0]):
-        a, b = bounds[f], bounds[f + 1]
-        tid = ids[a:b]
-        xy = xy_all[a:b]
-        vel = np.zeros_like(xy)
-        if f > 0 and prev:
-            dt = t_s[f] - t_s[f - 1]
-            pi, pxy = prev["ids"], prev["xy"]
-            common, ia, ib = np.intersect1d(tid, pi, return_indices=True)
-            if dt > 0:
-                vel[ia] = (xy[ia] - pxy[ib]) / dt
-        out.append((tid, xy, vel, uv[a:b, 1] - H / 2.0, uv[a:b]))
-        prev = {"ids": tid, "xy": xy}
-    return out
+    obs = FrameObservations(ids, uv, bounds, (ft - ft[0]) * 1e-9, cam.undistort, cam.height)
+    # the compact copy is all the run needs: the loaded tracks (32 bytes per observation)
+    # are let go, so that resident memory does not grow with the recording's length
+    seq.tracks = None
+    return obs
 
 
 def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg) -> bool:
@@ -131,8 +120,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     models (list of effect names), frontend ('tracks'|'klt'), window, any config section."""
     t_wall0 = time.perf_counter()
     t_cpu0 = time.process_time()
-    cfg = config if isinstance(config, dict) else load_config(config)
-    cfg = json.loads(json.dumps(cfg))
+    cfg = load_config(config)                 # a dict is overlaid on the defaults too
     models = list(overrides.pop("models", None) or cfg["models"]["enabled"] or [])
     for m in models:
         if m not in MODEL_NAMES:
@@ -153,7 +141,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     debug_frames = int(overrides.pop("debug_frames", 0) or 0)
     for k, v in overrides.items():
         if k in cfg and isinstance(cfg[k], dict) and isinstance(v, dict):
-            cfg[k].update(v)
+            merge_config(cfg[k], v, f"override {k}")     # unknown keys refused here too
         elif v is not None:
             raise VioError(f"unknown override {k!r}")
     if progress is None:
@@ -218,7 +206,6 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
                     "extrinsics" in models, td_init_ms * 1e-3, td_mode,
                     t_drift_ref=float(cam_t[0]))
 
-    rows = []
     n = cam_t.shape[0]
     initer = Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_init_ms * 1e-3,
                          search_td=td_mode == "online")
@@ -227,12 +214,13 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     def make_initer(td_s):
         # a re-initialisation keeps td (known by then): no search
         return Initialiser(seq, obs, cam_t, t_ref_ns, cam.focal, cfg, td_s, search_td=False)
-    writer = _StreamWriter(out, t_ref_ns)
+    writer = _StreamWriter(out, t_ref_ns, est.theta_models)
+    rows = writer.log
     est.residual_sink = writer.residuals
     bar = tqdm(total=n, desc="vio run", unit="frame", disable=not progress, leave=False)
     try:
         _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg,
-                    rows, writer, bar, make_initer)
+                    writer, bar, make_initer)
     except BaseException as exc:        # Ctrl-C, SIGTERM, any error: keep what was done
         bar.close()
         reason = ("interrupted" if isinstance(exc, KeyboardInterrupt)
@@ -243,13 +231,14 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             writer.poses(est.finished_poses)
             writer.close()
             st.poses_out_of_order = writer.out_of_order
-            if rows:
-                _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
+            if len(rows):
+                _write_outputs(out, est, rows, t_ref_ns, cfg)
             else:
-                (out / RESIDUALS_PART).unlink(missing_ok=True)
+                for part in (RESIDUALS_PART, COV_PART):
+                    (out / part).unlink(missing_ok=True)
             info = _RunInfo(source, seq, td_mode, models, td_init_ms, td_init_from, calib_report,
                             frontend, pre_report, cfg, t_wall0, t_cpu0, t_io)
-            summary = _build_summary(info, est, initer, st, rows, cam_t)
+            summary = _build_summary(info, est, initer, st, rows, cam_t, t_ref_ns)
             summary.update(complete=False, stopped_because=reason,
                            stopped_at_s=(float(cam_t[min(st.f, n - 1)] - cam_t[0]) if n else 0.0))
             (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -258,17 +247,20 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
         raise
     bar.close()
     if st.init is None:
+        writer.close()
+        for part in (RESIDUALS_PART, COV_PART):
+            (out / part).unlink(missing_ok=True)
         raise VioError(initer.failure_message())
     est.flush()
     writer.poses(est.finished_poses)
     writer.close()
     st.poses_out_of_order = writer.out_of_order
     t_w0 = time.perf_counter()
-    _write_outputs(out, seq, source, est, rows, t_ref_ns, td_mode, models, cfg)
+    _write_outputs(out, est, rows, t_ref_ns, cfg)
     t_io += time.perf_counter() - t_w0
     info = _RunInfo(source, seq, td_mode, models, td_init_ms, td_init_from, calib_report, frontend,
                     pre_report, cfg, t_wall0, t_cpu0, t_io)
-    summary = _build_summary(info, est, initer, st, rows, cam_t)
+    summary = _build_summary(info, est, initer, st, rows, cam_t, t_ref_ns)
     summary["complete"] = True
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if cfg["output"]["mcap"]:
@@ -314,26 +306,64 @@ class _RunInfo:
     t_io: float
 
 
+class _RunLog:
+    """What the run keeps of each frame's StepResult: time, td, sigma and status as compact
+    arrays (25 bytes a frame), and the newest result whole (the summary's final td and
+    theta). Per-frame covariances and theta rows go to disk as the run goes (_StreamWriter)."""
+    STATUSES = ("estimating", "held", "fixed", "step")
+
+    def __init__(self):
+        self.t = array("d")
+        self.td = array("d")
+        self.sigma = array("d")
+        self.status = array("b")
+        self.last = None
+
+    def add(self, r):
+        self.t.append(r.t_state)
+        self.td.append(r.td)
+        self.sigma.append(r.sigma)
+        self.status.append(self.STATUSES.index(r.status) if r.status in self.STATUSES else -1)
+        self.last = r
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def counts(self) -> dict:
+        st = np.frombuffer(self.status, np.int8) if len(self) else np.zeros(0, np.int8)
+        return {name: int(np.sum(st == k)) for k, name in enumerate(self.STATUSES)}
+
+
 class _StreamWriter:
-    """trajectory.tum and td.csv written as the run goes (flushed every FLUSH_EVERY rows), so
-    an interrupted run keeps them. Poses arrive in time order: a keyframe when it leaves the
-    window, then the dropped frames that hang on it."""
+    """trajectory.tum, td.csv (and theta.csv with more than one time parameter) written as the
+    run goes (flushed every FLUSH_EVERY rows), so an interrupted run keeps them; the pose
+    covariances and the final residuals streamed to raw part files that _write_outputs turns
+    into cov.npz and residuals.npz. Poses arrive in time order: a keyframe when it leaves the
+    window, then the dropped frames that hang on it; they are written and let go."""
     FLUSH_EVERY = 20
 
-    def __init__(self, out: Path, t_ref_ns: int):
+    def __init__(self, out: Path, t_ref_ns: int, theta_models=()):
         self.t_ref_ns = int(t_ref_ns)
+        self.log = _RunLog()
         self.traj = open(out / "trajectory.tum", "w")
         self.traj.write("# timestamp tx ty tz qx qy qz qw  (body in world, IMU clock, s)\n")
         self.td = open(out / "td.csv", "w")
         self.td.write("#t [s],td [s],sigma [s],excitation,status\n")
+        self.theta = None
+        if len(theta_models) > 1:
+            self.theta = open(out / "theta.csv", "w")
+            self.theta.write("#t [s]," + ",".join(f"{m},{m}_sigma" for m in theta_models)
+                             + ",status\n")
         self.res = open(out / RESIDUALS_PART, "wb")
-        self.n_poses = 0
+        self.cov = open(out / COV_PART, "wb")
         self.n_rows = 0
         self.t_last = -np.inf
         self.out_of_order = 0
+        self._files = [f for f in (self.traj, self.td, self.theta, self.res, self.cov) if f]
 
     def poses(self, finished: list):
-        for t, P in finished[self.n_poses:]:
+        """Write the poses in `finished` (t_state, Pose3) and empty it."""
+        for t, P in finished:
             if t <= self.t_last:
                 # a pose finalised after td moved far (a re-cut) can fall behind one already
                 # written: TUM needs increasing stamps, so it is left out, and counted
@@ -345,15 +375,21 @@ class _StreamWriter:
             ts = (self.t_ref_ns + t * 1e9) * 1e-9
             self.traj.write(f"{ts:.9f} {tr[0]:.9f} {tr[1]:.9f} {tr[2]:.9f} {q.x():.9f} "
                             f"{q.y():.9f} {q.z():.9f} {q.w():.9f}\n")
-        self.n_poses = len(finished)
+        finished.clear()
 
     def td_row(self, r):
+        self.log.add(r)
         ts = (self.t_ref_ns + r.t_state * 1e9) * 1e-9
         self.td.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
+        if self.theta is not None:
+            vals = ",".join(f"{v:.9e},{s:.9e}" for v, s in zip(r.theta, r.theta_sigma))
+            self.theta.write(f"{ts:.9f},{vals},{r.status}\n")
+        if r.pose_cov is not None:
+            np.r_[r.t_state, np.asarray(r.pose_cov, np.float64).ravel()].tofile(self.cov)
         self.n_rows += 1
         if self.n_rows % self.FLUSH_EVERY == 0:
-            self.traj.flush()
-            self.td.flush()
+            for fh in self._files[:3]:
+                fh.flush()
 
     def residuals(self, rows: np.ndarray):
         """Final residual rows (10 float64 each) streamed to disk: memory stays flat in run
@@ -361,12 +397,12 @@ class _StreamWriter:
         np.ascontiguousarray(rows, dtype=np.float64).tofile(self.res)
 
     def close(self):
-        for fh in (self.traj, self.td, self.res):
+        for fh in self._files:
             if not fh.closed:
                 fh.close()
 
 
-def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg, rows,
+def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms, cfg,
                 writer, bar, make_initer=None):
     """Feed the frames to the initialiser until it succeeds, then to the estimator. After each
     frame the state is checked (vio.health); on a failure the estimator restarts, a fresh
@@ -381,7 +417,6 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
 
     def step_done(res):
         st.frames_used += 1
-        rows.append((t_ref_ns, res))
         writer.td_row(res)
         writer.poses(est.finished_poses)
 
@@ -487,28 +522,29 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
         st.f += 1
 
 
-def _clock_steps(steps: list, rows: list, settle_s: float = 5.0) -> list:
+def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int, settle_s: float = 5.0) -> list:
     """Detected clock steps for summary.json: time (IMU clock, s), size (td settle_s after
     the detection minus td just before it, or at the end of the run if sooner) and its sigma."""
     out = []
-    if not rows:
+    if not len(log):
         return out
-    t = np.array([r.t_state for _, r in rows])
-    t_ref = rows[0][0] * 1e-9
+    t = np.frombuffer(log.t, np.float64)
+    t_ref = t_ref_ns * 1e-9
     for sp in steps:
         i0 = max(int(np.searchsorted(t, sp["t_s"])) - 1, 0)
-        i1 = min(int(np.searchsorted(t, sp["t_s"] + settle_s)), len(rows) - 1)
-        a, b = rows[i0][1], rows[i1][1]
+        i1 = min(int(np.searchsorted(t, sp["t_s"] + settle_s)), len(log) - 1)
+        a, b = log.td[i0], log.td[i1]
         out.append({"t_s": t_ref + sp["t_s"], "onset_t_cam_s": t_ref + sp["onset_t_cam_s"],
-                    "size_s": b.td - a.td,
-                    "sigma_s": float(np.hypot(a.sigma, b.sigma)),
+                    "size_s": b - a,
+                    "sigma_s": float(np.hypot(log.sigma[i0], log.sigma[i1])),
                     "innovation_s": sp["innovation_s"], "window_sigma_s": sp["window_sigma_s"],
-                    "size_words": f"td moved {1e3 * (b.td - a.td):+.2f} ms "
-                                  f"(camera stamps {'later' if b.td < a.td else 'earlier'})"})
+                    "size_words": f"td moved {1e3 * (b - a):+.2f} ms "
+                                  f"(camera stamps {'later' if b < a else 'earlier'})"})
     return out
 
 
-def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> dict:
+def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows: _RunLog, cam_t,
+                   t_ref_ns: int) -> dict:
     seq, cfg, init = info.seq, info.cfg, st.init
     n = cam_t.shape[0]
     wall = time.perf_counter() - info.t_wall0
@@ -524,8 +560,8 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> d
     if init is not None:
         counters["frames_before_init"] = int(init.start_frame - initer.first)
     theta = est.theta()
-    if rows:
-        last = rows[-1][1]
+    if len(rows):
+        last = rows.last
         td, sig, th, th_sig = last.td, last.sigma, last.theta, last.theta_sigma
     else:
         td, sig, th, th_sig = float(theta[0]), None, theta, [None] * len(theta)
@@ -555,9 +591,8 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> d
                               if init is not None else None),
         "init_details": dict(init.details if init is not None else {}, **initer.summary()),
         "frontend": info.frontend,
-        "status_counts": {s: sum(1 for _, r in rows if r.status == s)
-                          for s in ("estimating", "held", "fixed", "step")},
-        "clock_steps": _clock_steps(est.steps, rows),
+        "status_counts": rows.counts(),
+        "clock_steps": _clock_steps(est.steps, rows, t_ref_ns),
         # failures of the estimate (vio.health) and where the run re-initialised (IMU clock,
         # seconds from the first IMU sample, like td.csv's rows minus the stamp reference)
         "reinitialisations": list(st.reinits or []),
@@ -566,7 +601,7 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> d
         "preprocess": info.pre_report,
         "window": cfg["window"]["size"],
     }
-    if "clock_drift" in est.theta_models and rows:
+    if "clock_drift" in est.theta_models and len(rows):
         k = est.theta_models.index("clock_drift")
         summary["clock_drift_ppm"] = {"value": float(th[k] * 1e6), "sigma": float(th_sig[k] * 1e6)}
     if est.ext:
@@ -575,12 +610,16 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows, cam_t) -> d
     return summary
 
 
-def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models, cfg):
-    """The outputs written at the end (trajectory.tum and td.csv are streamed)."""
-    covs = [(tr * 1e-9 + r.t_state, r.pose_cov) for tr, r in rows if r.pose_cov is not None]
-    if covs:
-        np.savez_compressed(out / "cov.npz", t_s=np.array([c[0] for c in covs]),
-                            pose_cov=np.array([c[1] for c in covs]), order="rot_trans", frame="body")
+def _write_outputs(out: Path, est, rows: _RunLog, t_ref_ns, cfg):
+    """The outputs written at the end from the streamed part files (trajectory.tum, td.csv
+    and theta.csv are streamed whole)."""
+    part = out / COV_PART
+    if part.exists() and part.stat().st_size:
+        C = np.fromfile(part, np.float64).reshape(-1, 37)
+        np.savez_compressed(out / "cov.npz", t_s=t_ref_ns * 1e-9 + C[:, 0],
+                            pose_cov=C[:, 1:].reshape(-1, 6, 6), order="rot_trans", frame="body")
+        del C
+    part.unlink(missing_ok=True)
     R = None
     part = out / RESIDUALS_PART
     if part.exists() and part.stat().st_size:
@@ -593,12 +632,4 @@ def _write_outputs(out: Path, seq, source, est, rows, t_ref_ns, td_mode, models,
                             row_minus_half_px=R[:, 2], xy=R[:, 3:5], vel_xy=R[:, 5:7], residual_xy=R[:, 7:9],
                             depth_m=R[:, 9], focal_px=est.focal, pixel_sigma_px=cfg["vision"]["pixel_sigma_px"])
         del R
-    if part.exists():
-        part.unlink()
-    if len(est.theta_models) > 1:
-        with open(out / "theta.csv", "w") as fh:
-            fh.write("#t [s]," + ",".join(f"{m},{m}_sigma" for m in est.theta_models) + ",status\n")
-            for tr, r in rows:
-                ts = (tr + r.t_state * 1e9) * 1e-9
-                vals = ",".join(f"{v:.9e},{s:.9e}" for v, s in zip(r.theta, r.theta_sigma))
-                fh.write(f"{ts:.9f},{vals},{r.status}\n")
+    part.unlink(missing_ok=True)
