@@ -1,11 +1,12 @@
 """Run every benchmark in turn (figures printed, nothing asserted). Long: tens of minutes on
-a 2-core machine. Each script can also be run alone; see its docstring."""
+a 2-core machine (hours with the memory benchmark's 10-minute run). Each script can also be run alone; see its docstring."""
 import subprocess
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-SCRIPTS = ["backend_bench.py", "sweep_slalom.py", "diagnose_bench.py", "frontend_bench.py"]
+SCRIPTS = ["backend_bench.py", "sweep_slalom.py", "diagnose_bench.py", "frontend_bench.py",
+           "init_bench.py", "faults_bench.py", "memory_bench.py", "euroc_v101_gt.py"]
 
 if __name__ == "__main__":
     rc = 0

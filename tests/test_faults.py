@@ -138,6 +138,20 @@ def test_clock_step_is_detected_and_followed(fast_slalom, tmp_path):
     assert (st == "step").sum() == 1
 
 
+@pytest.mark.slow
+def test_bad_matches_raise_no_false_clock_step(tmp_path):
+    # 30 % bad matches (displaced, or id switches that stay on the wrong feature for frames)
+    # once pulled the newest frames' own td 18-51 ms away twice in a row: a false clock step
+    # at 8 s, td 4.8 ms off and ATE 0.32 m on this sequence. The step test now uses each
+    # frame's inliers against that frame's own residual spread.
+    sim = sim_core.simulate(route="slalom", speed=1.4, duration=30.0, still_start_s=0.0,
+                            seed=1, outliers=0.3, effects=["time_offset:td_ms=-12"])
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    assert s["clock_steps"] == [], s["clock_steps"]
+    assert abs(s["td_final_s"] + 0.012) < max(1.5e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+
+
 def test_simulator_clock_step_effect():
     sim = sim_core.simulate(route="slalom", speed=2.0, duration=6.0, seed=13,
                             effects=["time_offset:td_ms=-12", "clock_step:t_s=3,ms=40"])

@@ -941,9 +941,10 @@ class Estimator:
         self.values = values
         self.lam = min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX)
         self.ch_P[ob["uniq"]] = P
-        if (status == "estimating" and self.cfg["td"]["detect_steps"]
-                and self._clock_step(ob, values, P, last_nonvis)):
-            status = "step"
+        if status == "estimating" and self.cfg["td"]["detect_steps"]:
+            ob_in, P_in = self._step_inliers(ob, P)
+            if self._clock_step(ob_in, values, P_in, last_nonvis):
+                status = "step"
         self._reject_outliers(ob, P)
         self.times.linearise_optimise += time.perf_counter() - t0
         # report
@@ -1131,6 +1132,32 @@ class Estimator:
             vv.insert(k, dx[o:o + d])
         return vv
 
+    def _step_inliers(self, ob, P):
+        """The observations the clock-step test uses: in each frame, those within the outlier
+        gate of that frame's own residual spread. A step shifts every observation of the
+        newest frames together (their spread grows, they stay in); a bad match stands out
+        from its frame. Why: with 30 % bad matches (an id switch stays on the wrong feature
+        for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
+        false step; the window-wide gate of _reject_outliers would instead drop the very
+        observations that carry a real step."""
+        Rs, ps = self._pose_arrays(self.values)
+        Tbc = self.T_bc()
+        lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
+                           ob["z"], ob["v"], ob["coeff"], ob["s_lin"], self.theta(), want_jacobians=False)
+        e2 = ((lin.r / self.sigma_n) ** 2).sum(1)
+        gate = np.zeros(e2.shape)
+        for w in np.unique(ob["w"]):
+            m = ob["w"] == w
+            gate[m] = self.cfg["vision"]["chi2_gate"] * max(1.0, float(np.median(e2[m])) / 1.386)
+        keep = e2 <= gate
+        if keep.all():
+            return ob, P
+        sub = {k: ob[k][keep] for k in ("w", "cid", "z", "v", "coeff", "s_lin", "row", "t_cam",
+                                        "track_id")}
+        uniq, lm = np.unique(sub["cid"], return_inverse=True)
+        sub.update(uniq=uniq, lm=lm)
+        return sub, P[np.searchsorted(ob["uniq"], uniq)]
+
     def _reject_outliers(self, ob, P):
         Rs, ps = self._pose_arrays(self.values)
         Tbc = self.T_bc()
@@ -1293,7 +1320,20 @@ class Estimator:
         for key in (X(kf0.id), V(kf0.id), B(kf0.id)):
             self.values.erase(key)
         self.window.pop(0)
+        self._forget_gone_tracks()
         self.times.marginalise += time.perf_counter() - t0
+
+    def _forget_gone_tracks(self):
+        """Drop the point and seed ray of tracks no window frame observes any more (a track id
+        is not reused once its track ends): without this the two dicts grew by ~2.5 MB per
+        minute of a 150-track sequence, for tracks long gone."""
+        if not self.window:
+            return
+        live = set(np.concatenate([kf.track_ids for kf in self.window]).tolist())
+        for d in (self.track_point, self.track_seed):
+            if len(d) > len(live):
+                for t in [t for t in d if t not in live]:
+                    del d[t]
 
     def _record_residuals(self, ob, P, lm_mask):
         """Final residuals of observations leaving the window, for `vio diagnose`."""

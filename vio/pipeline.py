@@ -83,6 +83,20 @@ def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dic
     return obs
 
 
+def _return_freed_heap():
+    """Hand the heap freed after loading back to the operating system. Why by hand: glibc
+    keeps it (the CSV reader's line lists are many small blocks), so a 5-minute sequence
+    stayed 60 MB above a 1-minute one for the whole run (measured: 208 -> 144 MB resident
+    after malloc_trim, 143 -> 126 MB for 1 minute). No-op where there is no glibc."""
+    import gc
+    gc.collect()                    # the loader's garbage sits in reference cycles until then
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg) -> bool:
     """Zero-velocity test over one frame interval (OpenVINS-style): the mean specific force
     must equal gravity seen through the current attitude and bias estimate (a norm test
@@ -184,6 +198,9 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     cam = CameraModel(seq.cam)
     obs = _frame_observations(seq, cam, frontend, cfg, progress, out if write_tracks else None,
                               out / "debug" if debug_frames else None, debug_frames)
+    # the ground truth is for `vio eval`, not the run (~1.6 MB a minute at 200 Hz)
+    seq.gt = None
+    _return_freed_heap()            # (after the builder's locals, the loaded tracks, are gone)
     t_io = time.perf_counter() - t_io0
 
     t_ref_ns = int(seq.imu.t_ns[0])
