@@ -5,7 +5,7 @@ by pytest.
   .venv/bin/python bench/frontend_bench.py                 # plane scene + simulator
   .venv/bin/python bench/frontend_bench.py --duration 60   # the 60 s sequences
 
-Sources: (1) the textured plane of vio.frontend_synth (exact truth for any tracked point) with
+Sources: (1) the textured plane of vio_datasets.sim.plane (exact truth for any tracked point) with
 an auto-exposure-like brightness swing; (2) the project's simulator (vio_datasets.sim) with
 images, slalom 3.4 m/s and figure8, auto-exposure 1-20 ms, when it is installed.
 Timing is the front end only (image rendering/loading excluded), single process.
@@ -40,7 +40,7 @@ def machine() -> str:
 def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
     from vio_factors.camera import CameraModel
     from vio.frontend import KltFrontend
-    from vio.frontend_synth import PlaneScene, default_calib
+    from vio_datasets.sim.plane import PlaneScene, default_calib
 
     cam = CameraModel(default_calib())
     scene = PlaneScene(cam, seed=11)
@@ -86,7 +86,7 @@ def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
 def bench_sim(route: str, speed: float, duration: float, config: dict) -> dict:
     from vio_datasets.sim.core import simulate
     from vio.frontend import KltFrontend
-    from vio.frontend_eval import score_against_simulation
+    from vio_eval.frontend_eval import score_against_simulation
     from vio_factors.camera import CameraModel
 
     t0 = time.perf_counter()

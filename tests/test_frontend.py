@@ -1,6 +1,6 @@
 """Tests of the image front end (vio.frontend) against exact truth.
 
-Two sources of images: (1) vio.frontend_synth, a textured plane seen by a moving camera, where
+Two sources of images: (1) vio_datasets.sim.plane, a textured plane seen by a moving camera, where
 the true position of ANY tracked point follows from where its track started (so KLT drift and
 velocity errors are measured exactly, with both camera models); (2) the project's simulator
 (vio_datasets.sim, images=True), where each tracked id is associated with the nearest true
@@ -16,7 +16,7 @@ from vio_datasets.types import CameraFrames, ImuCalib, ImuData, Sequence
 from vio_factors.camera import CameraModel
 from vio.frontend import (DEFAULTS, FrameTracks, KltFrontend, frontend_config, track_sequence,
                           velocities_from_tracks, write_tracks_csv)
-from vio.frontend_synth import PlaneScene, default_calib
+from vio_datasets.sim.plane import PlaneScene, default_calib
 
 RATE_HZ = 20.0
 
@@ -303,7 +303,7 @@ def _simulate(**kw):
 
 
 def _run_on_sim(sim, config=None):
-    from vio.frontend_eval import score_against_simulation
+    from vio_eval.frontend_eval import score_against_simulation
     fe = KltFrontend(CameraModel(sim.seq.cam), config or {})
     frames = [fe.process(int(sim.seq.frames.t_ns[k]), sim.images[k]) for k in range(len(sim.seq.frames))]
     return fe, score_against_simulation(frames, sim)

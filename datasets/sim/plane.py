@@ -5,7 +5,8 @@ Because the scene is a plane, each frame is a homography of one texture, pushed 
 camera's real distortion (vio_factors.camera.CameraModel) with cv2.remap; the true position of
 a tracked point in every frame follows from the first frame's position by the same maps, so
 KLT drift and velocity errors are measured exactly. This is not the project's simulator
-(vio_datasets.sim): no IMU, no timing effects, no 3D structure; do not use it for estimation.
+(vio_datasets.sim.core, next to it): no IMU, no timing effects, no 3D structure; do not use it for
+estimation.
 """
 from __future__ import annotations
 
