@@ -58,3 +58,22 @@ def test_frame_observations_match_the_full_precision_reference():
     n = len(seq.tracks.t_ns)
     stored = obs._ids.nbytes + obs._uv.nbytes
     assert stored <= 12 * n, stored / n
+
+
+def test_residuals_npz_streamed_from_the_part_file_equals_savez(tmp_path):
+    # vio.pipeline writes residuals.npz block by block from the raw part file; it must read
+    # back (np.load) exactly as np.savez_compressed of the whole arrays would
+    from vio.pipeline import RESIDUAL_COLUMNS, _residuals_npz_from_part
+    rng = np.random.default_rng(0)
+    R = rng.normal(size=(1000, 10))
+    R[:, 1] = rng.integers(0, 10**9, 1000)
+    part = tmp_path / "r.part"
+    R.tofile(part)
+    _residuals_npz_from_part(part, tmp_path / "a.npz", 1.7e9, {"focal_px": 458.0}, block_rows=77)
+    np.savez_compressed(tmp_path / "b.npz", focal_px=458.0,
+                        **{k: f(R, 1.7e9) for k, (_, _, f) in RESIDUAL_COLUMNS.items()})
+    a, b = np.load(tmp_path / "a.npz"), np.load(tmp_path / "b.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for k in b.files:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+import zipfile
 from array import array
 import time
 from dataclasses import dataclass
@@ -637,16 +638,48 @@ def _write_outputs(out: Path, est, rows: _RunLog, t_ref_ns, cfg):
                             pose_cov=C[:, 1:].reshape(-1, 6, 6), order="rot_trans", frame="body")
         del C
     part.unlink(missing_ok=True)
-    R = None
     part = out / RESIDUALS_PART
+    scalars = {"focal_px": est.focal, "pixel_sigma_px": cfg["vision"]["pixel_sigma_px"]}
     if part.exists() and part.stat().st_size:
-        # streamed during the run: read back through a memory map, one column at a time
-        R = np.memmap(part, dtype=np.float64, mode="r").reshape(-1, 10)
+        _residuals_npz_from_part(part, out / "residuals.npz", t_ref_ns * 1e-9, scalars)
     elif est.residual_log:
         R = np.concatenate(est.residual_log)
-    if R is not None:
-        np.savez_compressed(out / "residuals.npz", t_cam_s=(t_ref_ns * 1e-9 + R[:, 0]), track_id=R[:, 1].astype(np.int64),
-                            row_minus_half_px=R[:, 2], xy=R[:, 3:5], vel_xy=R[:, 5:7], residual_xy=R[:, 7:9],
-                            depth_m=R[:, 9], focal_px=est.focal, pixel_sigma_px=cfg["vision"]["pixel_sigma_px"])
-        del R
+        np.savez_compressed(out / "residuals.npz", **{k: f(R, t_ref_ns * 1e-9)
+                                                      for k, (_, _, f) in RESIDUAL_COLUMNS.items()},
+                            **scalars)
     part.unlink(missing_ok=True)
+
+
+# residuals.npz: name -> (dtype, shape after the row count, from the (n, 10) rows and t_ref_s)
+RESIDUAL_COLUMNS = {
+    "t_cam_s": (np.float64, (), lambda R, t0: t0 + R[:, 0]),
+    "track_id": (np.int64, (), lambda R, t0: R[:, 1].astype(np.int64)),
+    "row_minus_half_px": (np.float64, (), lambda R, t0: R[:, 2]),
+    "xy": (np.float64, (2,), lambda R, t0: R[:, 3:5]),
+    "vel_xy": (np.float64, (2,), lambda R, t0: R[:, 5:7]),
+    "residual_xy": (np.float64, (2,), lambda R, t0: R[:, 7:9]),
+    "depth_m": (np.float64, (), lambda R, t0: R[:, 9]),
+}
+
+
+def _residuals_npz_from_part(part: Path, dest: Path, t_ref_s: float, scalars: dict,
+                             block_rows: int = 1 << 16):
+    """residuals.npz (what np.savez_compressed writes, read by np.load) from the streamed part
+    file, one array at a time and a block of rows at a time. Why by hand: savez_compressed
+    needs every array whole in memory, and a memory map of the part file counts as resident
+    while it is read: a 5-minute run peaked 190 MB above its running size writing it."""
+    n = part.stat().st_size // (10 * 8)
+    with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+        for name, (dtype, tail, f) in RESIDUAL_COLUMNS.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as fh, open(part, "rb") as src:
+                np.lib.format.write_array_header_1_0(
+                    fh, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+                         "fortran_order": False, "shape": (int(n),) + tail})
+                while True:
+                    blk = np.fromfile(src, np.float64, count=block_rows * 10)
+                    if blk.size == 0:
+                        break
+                    fh.write(np.ascontiguousarray(f(blk.reshape(-1, 10), t_ref_s), dtype).tobytes())
+        for name, v in scalars.items():
+            with zf.open(name + ".npy", "w") as fh:
+                np.lib.format.write_array(fh, np.asarray(v))
