@@ -4,7 +4,8 @@ Simulates slalom sequences of 1, 5 and 10 minutes (camera stamps 12 ms late: td 
 runs `vio run SEQ --td online --td-init-ms 0` on each in a subprocess and samples that
 process's resident memory (VmRSS, /proc) every 0.5 s. Prints per length: the resident memory
 once the sequence is loaded, the median and the largest while the frames run, the peak
-(VmHWM, which includes writing the outputs), CPU seconds and data seconds per CPU-second.
+(VmHWM: the largest, which is while tracks.csv is parsed: the reader holds the text and its
+lines at once), CPU seconds and data seconds per CPU-second.
 Nothing asserted; OMP_NUM_THREADS=1.
 
     python bench/memory_bench.py [--minutes 1,5,10] [--route slalom:3.4] [--out DIR]
@@ -70,7 +71,7 @@ def main():
     rows = []
     for m in [float(x) for x in a.minutes.split(",")]:
         seq = out / f"{route}_{m:g}min"
-        if not (seq / "sequence.csv").exists():
+        if not seq.with_name(seq.name + ".truth.json").exists():   # written last by simulate
             subprocess.run(VIO + ["simulate", "--route", route, "--speed", speed,
                                   "--duration", str(60 * m), "--effect", "time_offset:td_ms=-12",
                                   "--out", str(seq), "--force"], check=True,

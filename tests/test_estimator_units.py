@@ -127,3 +127,31 @@ def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
     # the tangent space by |w| d = 0.03 rad, so a 1e-3 dx changes by ~3e-5 (the missing
     # 1/2 a d^2 was millimetres)
     np.testing.assert_allclose(est._prior_dx(est.values), dx0, atol=2e-4)
+
+
+def test_chunk_table_compaction_keeps_every_referenced_chunk_and_resets_reused_slots():
+    from vio.estimator import Keyframe
+    est = Estimator.__new__(Estimator)
+    est._ch_cap, est.n_chunks = 0, 0
+    est.ch_P = np.zeros((0, 3)); est.ch_state = np.zeros(0, np.int8)
+    est.ch_first = np.zeros(0, np.int64); est.ch_track = np.zeros(0, np.int64)
+    est.ch_has_init = np.zeros(0, bool)
+    for c in range(5000):                       # 5000 chunks, all consumed ...
+        est._new_chunk(c, 0, np.full(3, float(c)))
+    est.ch_state[:5000] = 0
+    keep = [10, 4000, 4999]                     # ... but three still referenced
+    est.ch_state[4999] = 2
+    kf = Keyframe(1, 0.0, np.ones(1), 0.0, np.array([7, 8, 9]), np.zeros((3, 2)), np.zeros((3, 2)),
+                  np.zeros(3), np.array([10, -1, 4000]))
+    est.window = [kf]
+    est.track_chunk = {9: 4999}
+    est._compact_chunks()
+    assert est.n_chunks == 3
+    np.testing.assert_array_equal(kf.chunk, [0, -1, 1])          # order kept
+    assert est.track_chunk == {9: 2}
+    np.testing.assert_array_equal(est.ch_P[:3, 0], keep)          # their data moved with them
+    np.testing.assert_array_equal(est.ch_track[:3], keep)
+    assert est.ch_state[2] == 2
+    # a new chunk in a reused slot starts clean (no stale point from the dead chunk there)
+    c = est._new_chunk(77, 1)
+    assert c == 3 and not est.ch_has_init[c] and not est.ch_P[c].any() and est.ch_state[c] == 1

@@ -245,9 +245,9 @@ class Estimator:
         self.ch_state[c] = 1
         self.ch_first[c] = first
         self.ch_track[c] = track
-        if P is not None:
-            self.ch_P[c] = P
-            self.ch_has_init[c] = True
+        # (a slot can be a reused one after _compact_chunks: everything is set here)
+        self.ch_P[c] = 0.0 if P is None else P
+        self.ch_has_init[c] = P is not None
         return c
 
     # ------------------------------------------------------------------ keys / layout
@@ -1330,10 +1330,35 @@ class Estimator:
         if not self.window:
             return
         live = set(np.concatenate([kf.track_ids for kf in self.window]).tolist())
-        for d in (self.track_point, self.track_seed):
+        for d in (self.track_point, self.track_seed, self.track_chunk):
             if len(d) > len(live):
                 for t in [t for t in d if t not in live]:
                     del d[t]
+        self._compact_chunks()
+
+    def _compact_chunks(self):
+        """Renumber the chunks still referenced (by a window frame's observation, a track's
+        current chunk, or not yet consumed) to 0..n-1 once the dead ones are most of the
+        table: the per-chunk arrays otherwise grew by ~13,000 chunks a minute for good."""
+        n = self.n_chunks
+        if n < 4096:
+            return
+        refs = [kf.chunk[kf.chunk >= 0] for kf in self.window]
+        refs.append(np.fromiter(self.track_chunk.values(), np.int64, len(self.track_chunk)))
+        refs.append(np.nonzero(self.ch_state[:n] != 0)[0])
+        live = np.unique(np.concatenate(refs))
+        if 4 * live.size > n:
+            return
+        remap = np.full(n, -1, np.int64)
+        remap[live] = np.arange(live.size)
+        for name in ("ch_P", "ch_state", "ch_first", "ch_track", "ch_has_init"):
+            a = getattr(self, name)
+            a[:live.size] = a[live]
+        for kf in self.window:
+            m = kf.chunk >= 0
+            kf.chunk[m] = remap[kf.chunk[m]]
+        self.track_chunk = {t: int(remap[c]) for t, c in self.track_chunk.items()}
+        self.n_chunks = int(live.size)
 
     def _record_residuals(self, ob, P, lm_mask):
         """Final residuals of observations leaving the window, for `vio diagnose`."""
