@@ -155,3 +155,30 @@ def test_chunk_table_compaction_keeps_every_referenced_chunk_and_resets_reused_s
     # a new chunk in a reused slot starts clean (no stale point from the dead chunk there)
     c = est._new_chunk(77, 1)
     assert c == 3 and not est.ch_has_init[c] and not est.ch_P[c].any() and est.ch_state[c] == 1
+
+
+def test_landmark_schur_complement_and_back_substitution_equal_the_dense_solve():
+    # the window's Gauss-Newton step eliminates the landmarks (3x3 blocks) by a Schur
+    # complement and back-substitutes them; at zero damping it must be the dense solution of
+    # the full system [[Hxx, B], [B', blockdiag(Hll)]] [dx; dP] = [gx; gl]
+    rng = np.random.default_rng(7)
+    L, D = 40, 33
+    # each residual row sees some pose dims and ONE landmark (as a reprojection does), so
+    # the landmark-landmark blocks of J'J are zero off the diagonal
+    J = np.zeros((400, D + 3 * L))
+    for r in range(400):
+        J[r, :D] = rng.normal(size=D) * (rng.random(D) < 0.2)
+        lm = rng.integers(L)
+        J[r, D + 3 * lm: D + 3 * lm + 3] = rng.normal(size=3)
+    Hfull = J.T @ J + np.eye(D + 3 * L) * 0.5
+    gfull = rng.normal(size=D + 3 * L)
+    Hxx = Hfull[:D, :D]
+    Bm = np.stack([Hfull[:D, D + 3 * l: D + 3 * l + 3] for l in range(L)])           # (L,D,3)
+    Hll = np.stack([Hfull[D + 3 * l: D + 3 * l + 3, D + 3 * l: D + 3 * l + 3] for l in range(L)])
+    vis = {"Hxx": Hxx, "gx": gfull[:D], "Bm": Bm, "Hll": Hll, "gl": gfull[D:].reshape(L, 3)}
+    est = Estimator.__new__(Estimator)
+    Hr, gr, _ = est._schur_vision(vis)
+    dx, dP = est._solve(Hr, gr, vis, np.ones(D, bool), 0.0, np.arange(D), D)
+    ref = np.linalg.solve(Hfull, gfull)
+    np.testing.assert_allclose(dx, ref[:D], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(dP.ravel(), ref[D:], rtol=1e-6, atol=1e-8)
