@@ -223,6 +223,7 @@ def _read_table(path: Path, cols: list, *, repair: bool, counters: dict, widths=
     text = _read_text(path)
     rows, line_no = _data_rows(text)
     ends_newline = text.endswith("\n") or text == ""
+    del text        # the rows hold the lines now: do not keep the whole text too while parsing
     if not rows:
         if allow_empty:
             return _Table(path, label, _empty_columns(cols), np.zeros(0, np.int64))
