@@ -36,12 +36,17 @@ def _ate_m(seq, run_dir, skip_s=0.0):
     return float(np.sqrt(np.mean(np.sum(E ** 2, 1))))
 
 
+def _figure8_from_motion(tmp_path, td_ms, duration):
+    """A 2 m/s figure-8 that is moving at its first frame, camera td_ms off, run from td 0."""
+    sim = sim_core.simulate(route="figure8", speed=2.0, duration=duration, still_start_s=0.0,
+                            seed=3, effects=[f"time_offset:td_ms={td_ms:g}"])
+    d = sim.write(tmp_path / "seq")
+    return sim, run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+
+
 @pytest.mark.slow
 def test_motion_start_figure8(tmp_path):
-    sim = sim_core.simulate(route="figure8", speed=2.0, duration=14.0, still_start_s=0.0,
-                            seed=3, effects=["time_offset:td_ms=-12"])
-    d = sim.write(tmp_path / "seq")
-    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    sim, s = _figure8_from_motion(tmp_path, -12, 14.0)
     assert s["initialisation"] == "motion"
     assert s["init_decided_at_s"] <= 3.6, s["init_details"]
     assert s["init_details"]["scale_rel_sigma"] <= 0.1
@@ -127,10 +132,7 @@ def test_large_offset_from_a_motion_start_is_found_before_the_window_commits(tmp
     # search the window starts at td 0 and the td it then needs comes as false clock steps
     # (measured: ATE 36 m on 24 s); the default +-250 ms rotation scan (init.td_search_ms,
     # a far minimum confirmed by two consecutive windows) finds it first
-    sim = sim_core.simulate(route="figure8", speed=2.0, duration=12.0, still_start_s=0.0,
-                            seed=3, effects=["time_offset:td_ms=-250"])
-    d = sim.write(tmp_path / "seq")
-    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    sim, s = _figure8_from_motion(tmp_path, -250, 12.0)
     assert s["initialisation"] == "motion"
     assert abs(s["init_details"]["td_found_s"] + 0.250) < 0.03, s["init_details"]
     assert s["clock_steps"] == []

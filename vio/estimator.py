@@ -941,11 +941,12 @@ class Estimator:
         self.values = values
         self.lam = min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX)
         self.ch_P[ob["uniq"]] = P
+        e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
         if status == "estimating" and self.cfg["td"]["detect_steps"]:
-            ob_in, P_in = self._step_inliers(ob, P)
+            ob_in, P_in = self._step_inliers(ob, P, e2)
             if self._clock_step(ob_in, values, P_in, last_nonvis):
                 status = "step"
-        self._reject_outliers(ob, P)
+        self._reject_outliers(ob, e2, depth)
         self.times.linearise_optimise += time.perf_counter() - t0
         # report
         th = self.theta()
@@ -1132,7 +1133,16 @@ class Estimator:
             vv.insert(k, dx[o:o + d])
         return vv
 
-    def _step_inliers(self, ob, P):
+    def _whitened_errors(self, ob, P):
+        """Per observation: the whitened squared reprojection error (2 dof) at the current
+        state, and the depth."""
+        Rs, ps = self._pose_arrays(self.values)
+        Tbc = self.T_bc()
+        lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
+                           ob["z"], ob["v"], ob["coeff"], ob["s_lin"], self.theta(), want_jacobians=False)
+        return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
+
+    def _step_inliers(self, ob, P, e2):
         """The observations the clock-step test uses: in each frame, those within the outlier
         gate of that frame's own residual spread. A step shifts every observation of the
         newest frames together (their spread grows, they stay in); a bad match stands out
@@ -1140,11 +1150,6 @@ class Estimator:
         for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
         false step; the window-wide gate of _reject_outliers would instead drop the very
         observations that carry a real step."""
-        Rs, ps = self._pose_arrays(self.values)
-        Tbc = self.T_bc()
-        lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
-                           ob["z"], ob["v"], ob["coeff"], ob["s_lin"], self.theta(), want_jacobians=False)
-        e2 = ((lin.r / self.sigma_n) ** 2).sum(1)
         gate = np.zeros(e2.shape)
         for w in np.unique(ob["w"]):
             m = ob["w"] == w
@@ -1158,19 +1163,14 @@ class Estimator:
         sub.update(uniq=uniq, lm=lm)
         return sub, P[np.searchsorted(ob["uniq"], uniq)]
 
-    def _reject_outliers(self, ob, P):
-        Rs, ps = self._pose_arrays(self.values)
-        Tbc = self.T_bc()
-        lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
-                           ob["z"], ob["v"], ob["coeff"], ob["s_lin"], self.theta(), want_jacobians=False)
-        e2 = ((lin.r / self.sigma_n) ** 2).sum(1)
+    def _reject_outliers(self, ob, e2, depth):
         # The gate scales with the window's robust residual spread (median of a 2-dof
         # chi-square is 1.386): a systematic model error, e.g. a wrong fixed td at speed,
         # inflates every residual, and a fixed gate would then reject most of the good
         # observations and let the IMU drift away - an outlier gate is for outliers.
         scale = max(1.0, float(np.median(e2)) / 1.386) if e2.size else 1.0
         self.residual_scale = scale
-        bad = (e2 > self.cfg["vision"]["chi2_gate"] * scale) | (lin.depth < self.cfg["vision"]["min_depth_m"])
+        bad = (e2 > self.cfg["vision"]["chi2_gate"] * scale) | (depth < self.cfg["vision"]["min_depth_m"])
         if not bad.any():
             return
         self.counters.obs_rejected_chi2 += int(bad.sum())

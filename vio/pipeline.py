@@ -406,8 +406,9 @@ class _StreamWriter:
             np.r_[r.t_state, np.asarray(r.pose_cov, np.float64).ravel()].tofile(self.cov)
         self.n_rows += 1
         if self.n_rows % self.FLUSH_EVERY == 0:
-            for fh in self._files[:3]:
-                fh.flush()
+            for fh in (self.traj, self.td, self.theta):
+                if fh is not None:
+                    fh.flush()
 
     def residuals(self, rows: np.ndarray):
         """Final residual rows (10 float64 each) streamed to disk: memory stays flat in run
