@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vio_datasets.errors import VioError
+from vio_datasets.timefmt import td_words
 
 from vio_calib.camrot import fit_rotation
 
@@ -214,8 +215,8 @@ class Initialiser:
         if search > 0:
             pre = self._td_from_rotations(kfs, ft)
             if pre is None:
-                self._refuse(f, "motion", f"td candidate {1e3 * (self.td_s + self._far[-1]):+.0f} ms "
-                             f"(beyond +-{self.ic['td_search_near_ms']:g} ms of td_init) waits for "
+                self._refuse(f, "motion", f"{td_words(self.td_s + self._far[-1])}, a candidate "
+                             f"beyond +-{self.ic['td_search_near_ms']:g} ms of td_init, waits for "
                              f"the next window to confirm it")
                 return None
             if pre:
