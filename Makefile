@@ -6,7 +6,7 @@ PY ?= python3.11
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean venv
+.PHONY: demo test bench clean venv browser
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH (or: make PY=python3 ...)"; exit 1; }
@@ -20,7 +20,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/vio demo --out demo_out
 
-test: $(STAMP)
+# headless Chromium for the report's browser test (tests/test_report.py); installed from the
+# system's apt when missing and possible, otherwise that test skips (fails with VIO_REQUIRE_BROWSER=1)
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	  { command -v apt-get >/dev/null 2>&1 && apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
+	  echo "chromium not installed (needs apt-get as root): the report's browser test will skip"
+
+test: $(STAMP) browser
 	$(VENV)/bin/python -m pytest -q -n 2 tests
 
 bench: $(STAMP)

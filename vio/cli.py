@@ -16,6 +16,7 @@ COMMANDS = {
     "compare": ("vio_eval.compare", "run a sequence with td fixed and online and compare"),
     "sweep": ("vio_eval.sweep", "many runs over a grid, aggregated (fleet regression)"),
     "diagnose": ("vio_eval.diagnose", "rank the timing effects a run's model is missing"),
+    "report": ("vio_eval.report", "one self-contained page of a run: RUN/report.html (findings, fixes, figures)"),
     "calib-td": ("vio_calib.cli", "offline td by gyro/camera rotation-rate cross-correlation"),
     "convert": ("vio_datasets.convert", "convert a ROS1/ROS2 bag or MCAP into a sequence folder"),
     "demo": ("vio.demo", "simulate -> run -> eval -> diagnose on a built-in default"),
