@@ -16,18 +16,24 @@ model (null when the run already has it):
   time_offset      (td fixed runs) td online against the fixed value, and the run's
                    error-vs-speed slope
 
-Why a probe run: measured on simulated sequences, the run's own outputs do not carry these
+Why probe runs: measured on simulated sequences, the run's own outputs do not carry these
 effects. The td random walk (0.05 ms/sqrt(s)) is too stiff for td.csv to follow an exposure-
 or drift-driven td (k came out -0.05 for a true +0.5; -170 ppm for a true -500 ppm), and the
 per-frame poses and landmarks absorb >98 % of a rolling shutter or td error from the
 reprojection residuals (a 30 us line time left 0.4 us in residuals.npz). So the diagnosis
-re-runs the estimator once on the same sequence with td online and every continuous model
-switched on together (RUN/diagnosis/probe/, reused while newer than the run), and scores each
-parameter by how far it is from its no-model value in its own sigma, AND by how much it moves
-td (see vio_eval.diagnose_checks for the calibration). The run's own numbers (td against
-exposure and time, residuals against image row, the residual pattern over the image,
-error against speed) are reported beside it as the checkable evidence. ``--no-probe`` keeps
-to the run's own files (input-side checks and, for td-fixed runs, error against speed).
+re-runs the estimator on the same sequence, sequentially and conditionally: once with td
+online and the user's own models (RUN/diagnosis/probe_td/, unless the run is that already),
+and once per continuous effect the run does not model, with that one parameter added
+(RUN/diagnosis/probe_<effect>/; each reused while newer than the run). One at a time, because
+switching every model on at once spreads the information over all of them (td's sigma 1 ms
+where td alone gets 0.1 ms on a 1.2 m/s figure-8). Each parameter is scored by how far it is
+from its no-model value in its own sigma AND by how much it moves td (vio_eval.diagnose_checks),
+and gets a verdict with honest power: present (size +- sigma), absent (with the smallest size
+this data would have detected) or not testable here (and what motion or duration would make
+it testable). The run's own numbers (td against exposure and time, residuals against image
+row, the residual pattern over the image, error against speed) are reported beside them as
+the checkable evidence. ``--no-probe`` keeps to the run's own files (input-side checks and,
+for td-fixed runs, error against speed).
 
 Sign convention: t_imu = t_cam + td (camera stamps 12 ms late => td = -12 ms).
 This module reads files, calls the checks and writes results; it does not change the run.
@@ -50,7 +56,7 @@ EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutt
 PROBE_MODELS = ("exposure", "clock_drift", "rolling_shutter", "extrinsics")
 INPUT_MODELS = ("imu_batch", "frame_drops")
 DIAG_DIR = "diagnosis"
-PROBE_SUBDIR = "probe"
+PROBE_PREFIX = "probe_"
 CLEAN_THRESHOLD = 0.5
 
 
@@ -123,28 +129,37 @@ def _error_vs_speed(run_dir: Path, seq) -> tuple[dict | None, tuple | None]:
 
 
 # ------------------------------------------------------------------ the probe run
-def probe_models(run_models: list, seq, burst: dict, drops: dict) -> list:
-    """The run's models, every continuous model (exposure only when exposure.csv varies)
-    and the input-side models whose input check fires (a probe on burst-stamped IMU or
-    counter-shifted frames would otherwise fail for the wrong reason)."""
-    m = list(run_models)
+def probe_plan(run_models: list, td_mode: str, seq, burst: dict, drops: dict) -> dict:
+    """The probe runs of a sequential, conditional diagnosis: {key: models}, each with td online.
+
+    'td' is the user's model with td online (the run's models plus the input-side models whose
+    input check fires: a probe on burst-stamped IMU or counter-shifted frames would otherwise
+    fail for the wrong reason); it tests time_offset and clock_step for a td-fixed run and is
+    left out when the run itself is that model. Each continuous effect the run does not model
+    gets its own probe: the 'td' models plus that one effect (exposure only when exposure.csv
+    varies), so each parameter is tested against the model the user has now, not against all
+    the others at once (which spreads the information over all of them)."""
+    base = list(run_models)
+    if burst.get("confidence", 0) > CLEAN_THRESHOLD and "imu_batch" not in base:
+        base.append("imu_batch")
+    if drops.get("confidence", 0) > CLEAN_THRESHOLD and drops.get("has_counter") and "frame_drops" not in base:
+        base.append("frame_drops")
+    plan = {}
+    if not (td_mode == "online" and base == list(run_models)):
+        plan["td"] = base
     has_exp = seq.frames.exposure_ns is not None and np.ptp(seq.frames.exposure_ns) > 1e5
     for name in PROBE_MODELS:
-        if name == "exposure" and not has_exp:
+        if name in run_models or (name == "exposure" and not has_exp):
             continue
-        if name not in m:
-            m.append(name)
-    if burst.get("confidence", 0) > CLEAN_THRESHOLD and "imu_batch" not in m:
-        m.append("imu_batch")
-    if drops.get("confidence", 0) > CLEAN_THRESHOLD and drops.get("has_counter") and "frame_drops" not in m:
-        m.append("frame_drops")
-    return m
+        plan[name] = base + [name]
+    return plan
 
 
-def run_probe(sequence: str, run_dir: Path, models: list, td_init_ms: float, reuse: bool, progress: bool) -> dict:
-    """Run (or reuse) RUN/diagnosis/probe; returns {'summary', 'theta', 'td', 'dir'} or {'error'}."""
+def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: float, reuse: bool,
+              progress: bool) -> dict:
+    """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir'} or {'error'}."""
     from vio_eval.tdreport import read_td_csv
-    pdir = run_dir / DIAG_DIR / PROBE_SUBDIR
+    pdir = run_dir / DIAG_DIR / f"{PROBE_PREFIX}{key}"
     ps = pdir / "summary.json"
     rs = run_dir / "summary.json"
     summ = None
@@ -158,16 +173,45 @@ def run_probe(sequence: str, run_dir: Path, models: list, td_init_ms: float, reu
             summ = run_sequence(sequence, pdir, td_mode="online", td_init_ms=td_init_ms, models=models,
                                 progress=progress, output={"mcap": False, "progress": progress})
         except VioError as err:
-            return {"error": f"the probe run failed: {err}", "models": models}
+            return {"error": f"the probe run with td online and {', '.join(models) or 'no other model'} failed: {err}",
+                    "models": models, "dir": str(pdir)}
     return {"summary": summ, "theta": read_theta_csv(pdir / "theta.csv"), "td": read_td_csv(pdir / "td.csv"),
             "dir": str(pdir), "models": models}
 
 
 # ------------------------------------------------------------------ the diagnosis
+def baseline_of(run_dir: Path) -> Path | None:
+    """The run a fix command started from: `vio diagnose` names the fix run RUN_<effect>, so
+    RUN_<effect> (next to RUN, which has a summary.json) was made from RUN."""
+    for name in EFFECTS:
+        if run_dir.name.endswith(f"_{name}"):
+            parent = run_dir.with_name(run_dir.name[: -len(name) - 1])
+            if (parent / "summary.json").is_file():
+                return parent
+    return None
+
+
+def _structure(run_dir: Path, seq, baseline) -> dict | None:
+    """Where the remaining error is (vio_eval.error_structure), against the sequence's ground
+    truth; with the run before the fix, whether the fix helped less than half."""
+    if seq.gt is None or not (run_dir / "trajectory.tum").is_file():
+        return None
+    from vio_eval import metrics as M
+    from vio_eval.error_structure import run_error_structure
+    try:
+        st = run_error_structure(run_dir, M.poses_from_groundtruth(seq.gt), baseline)
+    except VioError as err:
+        return {"error": str(err), "findings": [f"the error structure could not be measured: {err}"]}
+    return {k: st[k] for k in ("baseline_run_dir", "ate_before_m", "ate_after_m", "ratio",
+                               "fix_helped_less_than_half", "findings")} | {
+        "interpretation": st["structure"]["interpretation"], "scale_error_pct": st["structure"]["scale_error_pct"]}
+
+
 def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: bool = True, plots: bool = True,
-                 progress: bool = False) -> dict:
-    """Diagnose RUN (see the module docstring); writes RUN/diagnosis.json and the figures,
-    returns the diagnosis dict."""
+                 progress: bool = False, baseline=None) -> dict:
+    """Diagnose RUN (see the module docstring); writes RUN/diagnosis.json, the figures and
+    RUN/report.html, returns the diagnosis dict. ``baseline``: the run before the fix that
+    made RUN (default: found from RUN's name, see baseline_of), for the error structure."""
     from vio.pipeline import load_source
     from vio_eval.tdreport import exposure_rows, read_td_csv
 
@@ -216,92 +260,118 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
     steps = C.td_steps(td_series.t_s, td_series.td_s, td_series.status, period_s) if td_series is not None else None
     drops = C.frame_drop_check(frames_t, seq.frames.counter, steps)
 
-    # ---- the probe (or the run itself when it already has every probe model)
-    pm = probe_models(models, seq, burst, drops)
-    self_probe = td_mode == "online" and set(pm) <= set(models)
-    pr = None
-    if self_probe:
-        pr = {"summary": summary, "theta": read_theta_csv(run_dir / "theta.csv"), "td": td_series,
-              "dir": str(run_dir), "models": models, "self": True}
-    elif probe:
-        pr = run_probe(seq_path, run_dir, pm, float(summary.get("td_init_s") or 0.0) * 1e3, reuse_probe, progress)
-    psum = pr.get("summary") if pr and "summary" in pr else None
+    # ---- the probe runs: td online with the user's model, then one effect added at a time
+    plan = probe_plan(models, td_mode, seq, burst, drops)
+    own = {"summary": summary, "theta": read_theta_csv(run_dir / "theta.csv"), "td": td_series,
+           "dir": str(run_dir), "models": models, "self": True}
+    probes = {} if "td" in plan else {"td": own}
+    if probe:
+        td_init_ms = float(summary.get("td_init_s") or 0.0) * 1e3
+        for key, pmodels in plan.items():
+            probes[key] = run_probe(seq_path, run_dir, key, pmodels, td_init_ms, reuse_probe, progress)
 
-    def src(name):   # the run's own estimate when it has the model, else the probe's
-        return summary if name in models else psum
+    def probe_of(name):   # the run with td online that estimates this effect's parameter
+        if name in models:
+            return own if td_mode == "online" else probes.get("td")
+        return probes.get(name)
 
-    # ---- parameter checks
+    def src(name):
+        return (probe_of(name) or {}).get("summary")
+
+    # ---- parameter checks, each against the user's model with td online plus that effect
     k, ks = _theta(src("exposure"), "exposure")
     exp_s = exposure_ns * 1e-9 if exposure_ns is not None else None
     checks = {}
-    checks["exposure"] = C.exposure_check(k, ks, exp_s, own_fit)
+    checks["exposure"] = C.exposure_check(k, ks, exp_s, own_fit, span_s)
     rate, rs_ = _theta(src("clock_drift"), "clock_drift")
     checks["clock_drift"] = C.drift_check(rate, rs_, span_s, own_fit)
     lt, lts = _theta(src("rolling_shutter"), "rolling_shutter")
-    checks["rolling_shutter"] = C.rolling_shutter_check(lt, lts, H, row_fit)
-    ext_src = src("extrinsics") or {}
-    ext = ext_src.get("extrinsics") or {}
-    checks["extrinsics"] = C.extrinsics_check(ext.get("T_BS_written"), ext.get("T_BS_estimated"), evs, grid)
+    checks["rolling_shutter"] = C.rolling_shutter_check(lt, lts, H, row_fit, span_s)
+    ext = (src("extrinsics") or {}).get("extrinsics") or {}
+    checks["extrinsics"] = C.extrinsics_check(ext.get("T_BS_written"), ext.get("T_BS_estimated"), evs, grid,
+                                              ext.get("sigma_rot_trans"), span_s)
     checks["imu_batch"] = burst
     checks["frame_drops"] = drops
+    tdsum = (probes.get("td") or {}).get("summary")
     if td_mode == "fixed":
         td_fixed = float(summary.get("td_final_s") or 0.0)
         td_p = tds_p = None
-        if psum is not None:
-            td0, tds_p = _theta(psum, "td")
-            kk = _theta(psum, "exposure")[0] or 0.0
-            rr = _theta(psum, "clock_drift")[0] or 0.0
-            e_mean = float(np.mean(exp_s)) if exp_s is not None and "exposure" in pr["models"] else 0.0
+        if tdsum is not None:
+            td0, tds_p = _theta(tdsum, "td")
+            kk = _theta(tdsum, "exposure")[0] or 0.0
+            rr = _theta(tdsum, "clock_drift")[0] or 0.0
+            e_mean = float(np.mean(exp_s)) if exp_s is not None and kk else 0.0
             td_p = td0 + kk * e_mean + rr * 0.5 * span_s   # the probe's td averaged over the run
-        checks["time_offset"] = C.time_offset_check(td_fixed, td_p, tds_p, evs)
+        checks["time_offset"] = C.time_offset_check(td_fixed, td_p, tds_p, evs, span_s)
     else:
         tdv = summary.get("td_final_s")
         checks["time_offset"] = {"effect": "time_offset", "testable": True, "confidence": 0.0,
                                  "evidence": f"td was estimated online: {td_words(tdv, summary.get('td_sigma_s'))}"}
-
-    checks["clock_step"] = C.clock_step_check(summary.get("clock_steps"), (psum or {}).get("clock_steps"),
+    checks["clock_step"] = C.clock_step_check(summary.get("clock_steps"), (tdsum or {}).get("clock_steps"),
                                               td_mode)
 
-    # ---- findings
+    # ---- findings: every effect with its verdict (present / absent / not testable here)
     findings = []
     for name in EFFECTS:
         c = checks[name]
         modelled = (name in models) or (name in ("time_offset", "clock_step") and td_mode == "online")
-        if not c.get("testable", False):
-            continue
         if name == "time_offset" and td_mode == "online":
             continue
-        f = {"effect": name, "confidence": round(float(c["confidence"]), 4), "evidence": c["evidence"],
-             "fix": None if modelled else fix_command(seq_path, run_dir, models, name),
+        f = {"effect": name, "status": _status(c), "confidence": round(float(c["confidence"]), 4),
+             "evidence": c["evidence"], "fix": None if modelled else fix_command(seq_path, run_dir, models, name),
              "modelled": modelled, "plot": None}
+        for key in ("detectable", "needs"):
+            if c.get(key):
+                f[key] = c[key]
+        pr = probe_of(name) if name in PROBE_MODELS else None
+        if pr and pr.get("error"):
+            f["probe_error"] = pr["error"]
         findings.append(f)
-    findings.sort(key=lambda f: -f["confidence"])
+    # Rank: present first, and among them the counted input-side effects (every probe is wrong
+    # without their model), then the largest z: z^2 is the likelihood-ratio statistic of adding
+    # that one parameter, so the top finding is the forward-selection step (a strong unmodelled
+    # effect leaks into every single-parameter probe, e.g. a 30 us line time gave exposure k
+    # 16 sigma and drift 7 sigma, the line time itself 52 sigma); then absent, not testable.
+    order = {"present": 0, "absent": 1, "not testable": 2}
+
+    def rank(f):
+        z = checks[f["effect"]].get("z")
+        z = z if isinstance(z, float) and math.isfinite(z) else 0.0
+        return (order[f["status"]], f["effect"] not in INPUT_MODELS, -z if f["status"] == "present" else 0.0,
+                -f["confidence"])
+    findings.sort(key=rank)
     clean = not any(f["confidence"] > CLEAN_THRESHOLD and not f["modelled"] for f in findings)
 
     if plots:
-        _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, pr)
+        _draw(ddir, [f for f in findings if f["status"] != "not testable" or f["effect"] in PROBE_MODELS],
+              checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, probe_of)
 
     diag = {
         "findings": findings, "clean": clean, "run": str(run_dir.resolve()), "sequence": str(Path(seq_path).resolve()),
         "models": models, "td_mode": td_mode,
         "td_final_s": summary.get("td_final_s"), "td_words": td_words(summary.get("td_final_s"), summary.get("td_sigma_s")),
-        "probe": None if pr is None else {k: v for k, v in pr.items() if k in ("dir", "models", "error", "self")},
+        "probes": {key: {k: v for k, v in pr.items() if k in ("dir", "models", "error", "self")}
+                   for key, pr in probes.items()},
         "checks": _clean_json(checks), "error_vs_speed": _clean_json({k: v for k, v in (evs or {}).items()
                                                                        if k in ("slope_s", "intercept_m", "r2")}) or None,
         "confidence_threshold": CLEAN_THRESHOLD,
+        "structure": _structure(run_dir, seq, Path(baseline).resolve() if baseline else baseline_of(run_dir)),
     }
     (run_dir / "diagnosis.json").write_text(json.dumps(_clean_json(diag), indent=2) + "\n")
     _append_mcap(run_dir, diag)
+    if plots:   # RUN/report.html: the findings, fixes and every figure in one page
+        from vio_eval.report import write_report
+        diag["report"] = str(write_report(run_dir, _clean_json(diag)))
     return diag
 
 
-def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, pr):
+def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, probe_of):
     from vio_eval import diagnose_plots as P
-    psum = (pr or {}).get("summary")
-    track = (pr or {}).get("theta")
     for f in findings:
         name = f["effect"]
         c = checks[name]
+        pr = probe_of(name if name in PROBE_MODELS else "td") or {}
+        psum, track = pr.get("summary"), pr.get("theta")
         path = ddir / f"{name}.png"
         try:
             if name == "exposure":
@@ -341,6 +411,16 @@ def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, gr
         except (KeyError, TypeError, ValueError) as err:   # a figure must never sink the diagnosis
             f["plot"] = None
             f["plot_error"] = f"{type(err).__name__}: {err}"
+
+
+def _status(c: dict) -> str:
+    """The verdict of a check: parameter checks carry their own (vio_eval.diagnose_checks.verdict);
+    counted input-side checks are present above the threshold, absent below it."""
+    if c.get("status"):
+        return c["status"]
+    if not c.get("testable", False):
+        return "not testable"
+    return "present" if c.get("confidence", 0.0) > CLEAN_THRESHOLD else "absent"
 
 
 def _clean_json(o):
@@ -383,21 +463,28 @@ def format_report(d: dict) -> str:
              f"  sequence   {d['sequence']}",
              f"  model      td {d['td_mode']}, models: {', '.join(d['models']) or 'none'}",
              f"  td         {d['td_words']}"]
-    pr = d.get("probe") or {}
-    if pr.get("error"):
-        lines.append(f"  probe      {pr['error']}")
-    elif pr.get("dir") and not pr.get("self"):
-        lines.append(f"  probe      {pr['dir']} (td online, models: {', '.join(pr['models'])})")
+    for key, pr in (d.get("probes") or {}).items():
+        if pr.get("self"):
+            continue
+        what = "td online" + (f" + {', '.join(pr['models'])}" if pr.get("models") else "")
+        lines.append(f"  probe      {key:<16} {pr['error'] if pr.get('error') else what + ': ' + pr['dir']}")
     lines.append("")
-    lines.append(f"  {'rank':<5}{'effect':<17}{'confidence':>10}")
+    lines.append(f"  {'rank':<5}{'effect':<17}{'status':<14}{'confidence':>10}")
     for i, f in enumerate(d["findings"], 1):
         tag = "  (modelled in this run)" if f["modelled"] else ""
-        lines.append(f"  {i:<5}{f['effect']:<17}{f['confidence']:>10.2f}{tag}")
+        lines.append(f"  {i:<5}{f['effect']:<17}{f['status']:<14}{f['confidence']:>10.2f}{tag}")
         lines.append(f"       evidence: {f['evidence']}")
-        if f.get("plot"):
-            lines.append(f"       plot:     {f['plot']}")
+        for key in ("detectable", "needs", "probe_error", "plot"):
+            if f.get(key):
+                label = {"probe_error": "probe", "detectable": "power"}.get(key, key)
+                lines.append(f"       {label + ':':<10}{f[key]}")
         if f["fix"] and f["confidence"] > CLEAN_THRESHOLD:
             lines.append(f"       fix:      {f['fix']}")
+    st = d.get("structure")
+    if st and st.get("findings"):
+        lines.append("")
+        lines.append("  where the remaining error is (against the ground truth):")
+        lines.extend(f"    {x}" for x in st["findings"])
     lines.append("")
     missing = [f for f in d["findings"] if f["confidence"] > CLEAN_THRESHOLD and not f["modelled"]]
     if not missing:
@@ -410,23 +497,48 @@ def format_report(d: dict) -> str:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("run", help="run directory written by `vio run` (summary.json, td.csv, residuals.npz, trajectory.tum)")
+    p.add_argument("run", metavar="RUN|SEQ",
+                   help="run directory written by `vio run` (summary.json, td.csv, residuals.npz, trajectory.tum), "
+                        "or a sequence (folder, .bag, ROS2 bag folder, .mcap): then only the input-side checks run, "
+                        "no run needed (vio_eval.diagnose_seq)")
     p.add_argument("--sequence", default=None, help="the run's input (default: the sequence named in RUN/summary.json)")
     p.add_argument("--no-probe", action="store_true",
-                   help="do not run the probe (td online + exposure, clock_drift, rolling_shutter, extrinsics); "
-                        "only input-side checks and error against speed are then scored")
-    p.add_argument("--rerun-probe", action="store_true", help="run the probe again even if RUN/diagnosis/probe is current")
+                   help="do not run the probes (td online with the run's models, then one of exposure, clock_drift, "
+                        "rolling_shutter, extrinsics added at a time); only input-side checks and error against "
+                        "speed are then scored")
+    p.add_argument("--rerun-probe", action="store_true",
+                   help="run the probes again even if RUN/diagnosis/probe_* are current")
     p.add_argument("--no-plots", action="store_true", help="write diagnosis.json only")
+    p.add_argument("--baseline", default=None, metavar="RUN0",
+                   help="the run before the fix that made RUN (default: RUN0 when RUN is named RUN0_<effect>, "
+                        "as fix commands name it): says whether the fix halved the error and what is left")
     p.add_argument("--json", action="store_true", help="print diagnosis.json instead of the report")
     p.add_argument("--progress", action="store_true", help="progress bar for the probe run")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="SEQ only: folder for diagnosis.json and excitation.png (default: SEQ.diagnosis beside the "
+                        "sequence, not inside it: a sequence folder may be read-only); a run's diagnosis always goes "
+                        "into RUN")
+    try:
+        from vio_datasets.rosbag import add_recording_arguments
+        add_recording_arguments(p)
+    except ImportError:
+        pass
 
 
 def main(args) -> int:
+    from vio_eval import diagnose_seq
+    if not (Path(args.run) / "summary.json").is_file():
+        if diagnose_seq.is_sequence(args.run):
+            return diagnose_seq.main_sequence(args)
+        raise VioError(f"{args.run}: neither a run directory (no summary.json) nor a sequence (no mav0/ folder, "
+                       f"not a ROS bag or MCAP file)")
+    if args.out:
+        raise VioError(f"--out is for a sequence; the diagnosis of run {args.run} is written into it")
     d = diagnose_run(args.run, sequence=args.sequence, probe=not args.no_probe, reuse_probe=not args.rerun_probe,
-                     plots=not args.no_plots, progress=args.progress)
+                     plots=not args.no_plots, progress=args.progress, baseline=args.baseline)
     if args.json:
         print(json.dumps(d, indent=2))
     else:
         print(format_report(d))
-        print(f"wrote {Path(args.run) / 'diagnosis.json'}")
+        print(f"wrote {Path(args.run) / 'diagnosis.json'}" + (f" and {d['report']}" if d.get("report") else ""))
     return 0

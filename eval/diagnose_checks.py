@@ -53,6 +53,50 @@ def parameter_confidence(value: float, sigma: float, size: float, relevance: flo
     return logistic(z, Z0, Z_WIDTH) * logistic(abs(size) / relevance, 1.0, SIZE_WIDTH), float(z)
 
 
+# A test whose smallest detectable size is above this multiple of the relevant size cannot tell
+# an effect that matters from none: its verdict is "not testable here", never "absent".
+NOT_TESTABLE_RATIO = 2.0
+
+
+def detectable_value(sigma: float, size_per_value: float, relevance: float) -> float:
+    """The smallest |parameter| this data would call present (confidence > 0.5) if the estimate
+    landed on it: the 50 %-power size of the test, with this test's own sigma and the confidence
+    rule above (both the z factor and the size factor count). Bisection on the monotone rule."""
+    if sigma is None or not np.isfinite(sigma) or sigma <= 0 or size_per_value <= 0:
+        return float("inf")
+    lo, hi = 0.0, max(Z0 * sigma, relevance / size_per_value)
+    while parameter_confidence(hi, sigma, hi * size_per_value, relevance)[0] <= 0.5:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if parameter_confidence(mid, sigma, mid * size_per_value, relevance)[0] > 0.5:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def verdict(check: dict, sigma: float | None, size_per_value: float, relevance: float, fmt, needs) -> dict:
+    """Adds the honest-power verdict to a parameter check: status 'present' (confidence > 0.5),
+    'absent' (and the smallest size this data would have detected, which is at most
+    NOT_TESTABLE_RATIO x the relevant size) or 'not testable' (that size is larger; ``needs``
+    (ratio) says what motion, exposure range or duration would make it testable, ratio being
+    detectable / (NOT_TESTABLE_RATIO x relevance)). ``fmt`` formats a size (the unit of relevance)."""
+    v_min = detectable_value(sigma, size_per_value, relevance)
+    size_min = v_min * size_per_value
+    out = dict(check, detectable_value=v_min, detectable_size=size_min)
+    if check.get("confidence", 0.0) > 0.5:
+        out["status"] = "present"
+    elif size_min <= NOT_TESTABLE_RATIO * relevance:
+        out["status"] = "absent"
+        out["detectable"] = f"this data would have detected {fmt(size_min)} or more"
+    else:
+        out["status"] = "not testable"
+        out["detectable"] = (f"this data could only detect {fmt(size_min)} or more (relevant: {fmt(relevance)})")
+        out["needs"] = needs(size_min / (NOT_TESTABLE_RATIO * relevance))
+    return out
+
+
 def _fmt_ms(s: float) -> str:
     return f"{s * 1e3:+.2f} ms"
 
@@ -176,7 +220,19 @@ def frame_drop_check(frame_t_ns: np.ndarray, counter: np.ndarray | None, steps: 
 
 
 # ------------------------------------------------------------------ parameters of the probe
-def exposure_check(k: float | None, k_sigma: float | None, exposure_s: np.ndarray | None, own: dict | None) -> dict:
+def more_data(span_s: float, what: str = ""):
+    """What would make a td-like test testable: its sigma falls as 1 / (image motion x sqrt(duration)),
+    so a detectable size r times too large needs r^2 times the duration or r times the motion."""
+    return lambda r: (f"about {r * r * span_s:.0f} s of this motion ({r * r:.1f}x this run){what}, or {r:.1f}x "
+                      f"faster rotation / image motion")
+
+
+def _ms(x: float) -> str:
+    return f"{x * 1e3:.2f} ms"
+
+
+def exposure_check(k: float | None, k_sigma: float | None, exposure_s: np.ndarray | None, own: dict | None,
+                   span_s: float = 0.0) -> dict:
     out = {"effect": "exposure"}
     if exposure_s is None:
         return {**out, "testable": False, "confidence": 0.0, "evidence": "the sequence has no cam0/exposure.csv"}
@@ -196,8 +252,10 @@ def exposure_check(k: float | None, k_sigma: float | None, exposure_s: np.ndarra
     if own and own.get("k") is not None:
         ev += (f"; the run's own td against exposure: slope {own['k']:+.3f}, rho {own['rho_exposure']:+.2f} over "
                f"{own['n']} estimating frames")
-    return {**out, "testable": True, "confidence": conf, "z": z, "k": k, "k_sigma": k_sigma,
-            "td_swing_s": swing, "exposure_p5_s": lo, "exposure_p95_s": hi, "evidence": ev}
+    return verdict({**out, "testable": True, "confidence": conf, "z": z, "k": k, "k_sigma": k_sigma,
+                    "td_swing_s": swing, "exposure_p5_s": lo, "exposure_p95_s": hi, "evidence": ev},
+                   k_sigma, hi - lo, RELEVANCE["exposure_swing_s"], lambda x: f"{_ms(x)} of td swing",
+                   more_data(span_s, " with exposures varying as here"))
 
 
 def drift_check(rate: float | None, rate_sigma: float | None, span_s: float, own: dict | None) -> dict:
@@ -211,11 +269,16 @@ def drift_check(rate: float | None, rate_sigma: float | None, span_s: float, own
     if own and own.get("drift_s_per_s") is not None:
         ev += (f"; the run's own td against time: {own['drift_s_per_s'] * 1e6:+.1f} ppm (rho {own['rho_time']:+.2f}) over "
                f"{own['n']} estimating frames")
-    return {**out, "testable": True, "confidence": conf, "z": z, "drift_ppm": rate * 1e6,
-            "drift_sigma_ppm": rate_sigma * 1e6, "td_change_s": rate * span_s, "span_s": span_s, "evidence": ev}
+    return verdict({**out, "testable": True, "confidence": conf, "z": z, "drift_ppm": rate * 1e6,
+                    "drift_sigma_ppm": rate_sigma * 1e6, "td_change_s": rate * span_s, "span_s": span_s,
+                    "evidence": ev},
+                   rate_sigma, span_s, RELEVANCE["drift_change_s"],
+                   lambda x: f"{x / max(span_s, 1e-9) * 1e6:.0f} ppm ({_ms(x)} of td change over the run)",
+                   more_data(span_s))
 
 
-def rolling_shutter_check(line_s: float | None, line_sigma: float | None, height_px: int, own: dict | None) -> dict:
+def rolling_shutter_check(line_s: float | None, line_sigma: float | None, height_px: int, own: dict | None,
+                          span_s: float = 0.0) -> dict:
     out = {"effect": "rolling_shutter"}
     if line_s is None:
         return {**out, "testable": False, "confidence": 0.0, "evidence": "no probe estimate of the line time"}
@@ -226,8 +289,10 @@ def rolling_shutter_check(line_s: float | None, line_sigma: float | None, height
     if own and own.get("line_time_s") is not None:
         ev += (f"; this run's residuals along the image velocity against (row - H/2) x speed: slope "
                f"{own['line_time_s'] * 1e6:+.2f} us over {own['n']} observations (the poses absorb most of it)")
-    return {**out, "testable": True, "confidence": conf, "z": z, "line_time_s": line_s,
-            "line_time_sigma_s": line_sigma, "readout_s": readout, "evidence": ev}
+    return verdict({**out, "testable": True, "confidence": conf, "z": z, "line_time_s": line_s,
+                    "line_time_sigma_s": line_sigma, "readout_s": readout, "evidence": ev},
+                   line_sigma, float(height_px), RELEVANCE["readout_s"],
+                   lambda x: f"a line time of {x / height_px * 1e6:.1f} us ({_ms(x)} readout)", more_data(span_s))
 
 
 def residual_row_fit(residual_xy, vel_xy, row_minus_half_px, focal_px: float, min_speed: float = 0.05) -> dict:
@@ -285,11 +350,13 @@ def residual_grid(xy, residual_xy, focal_px: float, cu_cv_px, size_px, n: int = 
 
 
 def extrinsics_check(T_written: np.ndarray | None, T_estimated: np.ndarray | None, evs: dict | None,
-                     grid: dict | None) -> dict:
+                     grid: dict | None, sigma_rot_trans=None, span_s: float = 0.0) -> dict:
     """The probe's estimated camera-IMU extrinsic against sensor.yaml: rotation correction
     (well observable) and lever-arm correction (weakly observable on planar motion, hence the
-    high relevance threshold), with the run's error-vs-speed intercept and residual pattern as
-    supporting numbers (not scored: an unmodelled td or exposure raises them too)."""
+    high relevance threshold), each scored like a parameter with the probe's marginal sigma
+    (the RMS of its three axes), with the run's error-vs-speed intercept and residual pattern
+    as supporting numbers (not scored: an unmodelled td or exposure raises them too). The
+    verdict's power is that of the rotation; without a sigma only the size is scored."""
     from scipy.spatial.transform import Rotation
     out = {"effect": "extrinsics"}
     if T_written is None or T_estimated is None:
@@ -299,11 +366,22 @@ def extrinsics_check(T_written: np.ndarray | None, T_estimated: np.ndarray | Non
     rot_deg = float(np.degrees(Rotation.from_matrix(Te[:3, :3] @ Tw[:3, :3].T).magnitude()))
     dlever = Te[:3, 3] - Tw[:3, 3]
     lever_m = float(np.linalg.norm(dlever))
-    c_rot = logistic(rot_deg / RELEVANCE["rotation_deg"], 1.0, SIZE_WIDTH)
-    c_lev = logistic(lever_m / RELEVANCE["lever_m"], 1.0, SIZE_WIDTH)
+    if sigma_rot_trans is not None:
+        sg = np.asarray(sigma_rot_trans, float)
+        s_rot = float(np.degrees(np.sqrt(np.mean(sg[:3] ** 2))))
+        s_lev = float(np.sqrt(np.mean(sg[3:] ** 2)))
+        c_rot, z_rot = parameter_confidence(rot_deg, s_rot, rot_deg, RELEVANCE["rotation_deg"])
+        c_lev, z_lev = parameter_confidence(lever_m, s_lev, lever_m, RELEVANCE["lever_m"])
+        zs = f" ({z_rot:.1f} and {z_lev:.1f} sigma: +-{s_rot:.2f} deg, +-{s_lev * 100:.1f} cm)"
+    else:
+        s_rot = s_lev = None
+        z_rot = z_lev = float("nan")
+        c_rot = logistic(rot_deg / RELEVANCE["rotation_deg"], 1.0, SIZE_WIDTH)
+        c_lev = logistic(lever_m / RELEVANCE["lever_m"], 1.0, SIZE_WIDTH)
+        zs = " (no sigma from the probe: size alone scored)"
     conf = max(c_rot, c_lev)
     ev = (f"estimating the camera-IMU extrinsic moves the rotation by {rot_deg:.2f} deg and the lever arm by "
-          f"{lever_m * 100:.1f} cm ({', '.join(f'{x * 100:+.1f}' for x in dlever)} cm) from cam0/sensor.yaml "
+          f"{lever_m * 100:.1f} cm ({', '.join(f'{x * 100:+.1f}' for x in dlever)} cm) from cam0/sensor.yaml{zs} "
           f"(relevant above {RELEVANCE['rotation_deg']:g} deg or {RELEVANCE['lever_m'] * 100:g} cm)")
     if evs and evs.get("intercept_m") is not None:
         ev += (f"; this run's error against speed has an intercept of {evs['intercept_m'] * 1e3:.1f} mm "
@@ -311,12 +389,17 @@ def extrinsics_check(T_written: np.ndarray | None, T_estimated: np.ndarray | Non
     if grid and grid.get("dof"):
         ev += (f"; the mean residual over a {grid['n']}x{grid['n']} image grid has chi2 {grid['chi2']:.0f} for "
                f"{grid['dof']} degrees of freedom")
-    return {**out, "testable": True, "confidence": float(conf), "rotation_deg": rot_deg, "lever_m": lever_m,
-            "lever_correction_m": dlever.tolist(), "evidence": ev}
+    z = max(z_rot, z_lev) if s_rot is not None else float("nan")
+    res = {**out, "testable": True, "confidence": float(conf), "z": z, "rotation_deg": rot_deg, "lever_m": lever_m,
+           "rotation_sigma_deg": s_rot, "lever_sigma_m": s_lev, "lever_correction_m": dlever.tolist(), "evidence": ev}
+    if s_rot is None:
+        return res
+    return verdict(res, s_rot, 1.0, RELEVANCE["rotation_deg"], lambda x: f"a rotation error of {x:.2f} deg",
+                   more_data(span_s))
 
 
 def time_offset_check(td_fixed_s: float, td_probe_s: float | None, td_probe_sigma_s: float | None,
-                      evs: dict | None) -> dict:
+                      evs: dict | None, span_s: float = 0.0) -> dict:
     """A run with td fixed: the probe (td online) against the fixed value; the run's
     error-vs-speed slope as supporting evidence (a pose lag grows with speed)."""
     out = {"effect": "time_offset", "td_fixed_s": td_fixed_s}
@@ -335,8 +418,10 @@ def time_offset_check(td_fixed_s: float, td_probe_s: float | None, td_probe_sigm
     if evs and evs.get("slope_s") is not None:
         ev += (f"; this run's error against speed: slope {evs['slope_s'] * 1e3:+.2f} ms, intercept "
                f"{evs['intercept_m'] * 1e3:.1f} mm (r2 {evs['r2']:.2f})")
-    return {**out, "testable": True, "confidence": conf, "z": z, "td_online_s": td_probe_s,
-            "td_online_sigma_s": td_probe_sigma_s, "td_difference_s": d, "evidence": ev}
+    return verdict({**out, "testable": True, "confidence": conf, "z": z, "td_online_s": td_probe_s,
+                    "td_online_sigma_s": td_probe_sigma_s, "td_difference_s": d, "evidence": ev},
+                   td_probe_sigma_s, 1.0, RELEVANCE["time_offset_s"], lambda x: f"a td error of {_ms(x)}",
+                   more_data(span_s))
 
 
 def clock_step_check(run_steps, probe_steps, td_mode: str) -> dict:
@@ -357,6 +442,6 @@ def clock_step_check(run_steps, probe_steps, td_mode: str) -> dict:
     parts = [f"{1e3 * st['size_s']:+.1f} ms at t = {st['t_s']:.2f} s (camera stamps "
              f"{abs(1e3 * st['size_s']):.1f} ms {'later' if st['size_s'] < 0 else 'earlier'})"
              for st in steps]
-    return {"effect": "clock_step", "testable": True, "confidence": conf, "steps": steps,
+    return {"effect": "clock_step", "testable": True, "confidence": conf, "steps": steps, "z": float(max(z)),
             "evidence": f"td jumped {len(steps)} time(s): " + "; ".join(parts)
                         + " (a clock correction or a driver restart, not drift; td online follows it)"}

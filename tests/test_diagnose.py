@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from vio_datasets.sim import simulate
+from vio_eval.diagnose import EFFECTS, PROBE_MODELS
 
 SIM = dict(route="figure8", speed=3.0, duration=12.0, seed=3, still_start_s=1.0)
 CASES = {
@@ -125,10 +126,17 @@ def test_clean_sequence_has_no_finding_above_half(work):
     assert all(f["confidence"] <= 0.5 for f in d["findings"]), [(f["effect"], f["confidence"]) for f in d["findings"]]
     on_disk = json.loads((c["run"] / "diagnosis.json").read_text())
     assert [f["effect"] for f in on_disk["findings"]] == [f["effect"] for f in d["findings"]]
-    conf = [f["confidence"] for f in on_disk["findings"]]
-    assert conf == sorted(conf, reverse=True)
+    order = {"present": 0, "absent": 1, "not testable": 2}
+    keys = [(order[f["status"]], -f["confidence"]) for f in on_disk["findings"]]
+    assert keys == sorted(keys)
+    # every effect gets a verdict; nothing is present on the clean control
+    assert {f["effect"] for f in on_disk["findings"]} == set(EFFECTS) - {"time_offset"}
+    assert all(f["status"] != "present" for f in on_disk["findings"])
     for f in on_disk["findings"]:
-        assert f["plot"] and Path(f["plot"]).is_file() and Path(f["plot"]).parent == c["run"] / "diagnosis"
+        if f["status"] != "not testable":
+            assert f["plot"] and Path(f["plot"]).is_file() and Path(f["plot"]).parent == c["run"] / "diagnosis"
+        if f["status"] == "absent" and f["effect"] in PROBE_MODELS:
+            assert f["detectable"].startswith("this data would have detected"), f
 
 
 @pytest.mark.slow
@@ -136,13 +144,13 @@ def test_cli_prints_the_ranked_report_and_reuses_the_probe(work, capsys):
     from vio.cli import main
     c = _case(work, "clean")
     _need(c)
-    probe_summary = c["run"] / "diagnosis" / "probe" / "summary.json"
+    probe_summary = c["run"] / "diagnosis" / "probe_clock_drift" / "summary.json"
     before = probe_summary.stat().st_mtime
     assert main(["diagnose", str(c["run"]), "--no-plots"]) == 0
     out = capsys.readouterr().out
     assert "clean: no missing effect above confidence 0.5" in out
     assert "td = " in out and ("late" in out or "early" in out or "agree" in out)
-    assert out.index("extrinsics") > 0 and "rank" in out
+    assert out.index("extrinsics") > 0 and "rank" in out and "status" in out
     assert probe_summary.stat().st_mtime == before          # current probe reused, not re-run
 
 
@@ -157,6 +165,7 @@ def test_hidden_effect_is_the_top_finding(work, effect):
     ranking = [(f["effect"], round(f["confidence"], 3)) for f in d["findings"]]
     assert top["effect"] == effect, ranking
     assert top["confidence"] > 0.5, ranking
+    assert top["status"] == "present"
     assert d["clean"] is False
     seq = str(Path(c["seq"]).resolve())
     assert top["fix"].startswith(f"vio run {seq} --out {Path(c['run']).resolve()}_{effect} --td online"), top["fix"]
@@ -266,3 +275,38 @@ def test_fix_command_keeps_the_runs_models(tmp_path):
     assert cmd == (f"vio run '/data/seq one' --out {tmp_path.resolve()}/run_clock_drift --td online "
                    f"--model exposure --model clock_drift")
     assert fix_command("/s", tmp_path / "r", [], "time_offset").endswith("--td online")
+
+
+def test_detectable_size_is_where_the_confidence_rule_crosses_one_half():
+    from vio_eval import diagnose_checks as C
+    rel = 1e-3
+    # a precise test: the size factor decides, the smallest detectable size is the relevance itself
+    v = C.detectable_value(1e-6, 1.0, rel)
+    assert abs(v - rel) < 0.02 * rel
+    # a noisy test: z must pass Z0 (x sigma), well above the relevance
+    sig = 1e-3
+    v = C.detectable_value(sig, 1.0, rel)
+    assert v > C.Z0 * sig
+    assert abs(C.parameter_confidence(v, sig, v, rel)[0] - 0.5) < 1e-6
+    # size per unit of the parameter scales the detectable parameter, not the size
+    v2 = C.detectable_value(1e-6 / 60.0, 60.0, rel)
+    assert abs(v2 * 60.0 - rel) < 0.02 * rel
+
+
+def test_verdict_says_present_absent_or_not_testable_with_what_would_make_it_testable():
+    from vio_eval import diagnose_checks as C
+    rel = C.RELEVANCE["drift_change_s"]
+    span = 60.0
+    # 80 ppm over 60 s is 4.8 ms of td change; sigma 5 ppm -> z 16: present
+    present = C.drift_check(80e-6, 5e-6, span, None)
+    assert present["status"] == "present" and present["confidence"] > 0.5
+    # 2 ppm +- 3 ppm: 0.7 sigma; 4 x 3 ppm x 60 s = 0.7 ms < 2 ms: absent, and it says down to what size
+    absent = C.drift_check(2e-6, 3e-6, span, None)
+    assert absent["status"] == "absent"
+    assert absent["detectable_size"] <= C.NOT_TESTABLE_RATIO * rel
+    assert "would have detected" in absent["detectable"] and "ppm" in absent["detectable"]
+    # sigma 40 ppm: only > ~10 ms changes could be seen over 60 s: not testable, needs ~r^2 the duration
+    weak = C.drift_check(30e-6, 40e-6, span, None)
+    assert weak["status"] == "not testable"
+    r = weak["detectable_size"] / (C.NOT_TESTABLE_RATIO * rel)
+    assert f"{r * r * span:.0f} s of this motion" in weak["needs"]

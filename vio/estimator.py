@@ -211,6 +211,7 @@ class Estimator:
         self.times = StageTimes()
         self.held = td_mode != "online"
         self.last_good_td = td_init_s
+        self.ext_sigma = None     # marginal sigma of the extrinsic ([rot rad, trans m]) when estimated
         self._theta_prior_added = False
         self.finished_poses: list = []   # (t_state, Pose3) of keyframes that left the window
         # dropped (non-key) frames: kept relative to the keyframe before them and written when
@@ -958,6 +959,11 @@ class Estimator:
         fi = np.nonzero(free)[0]
         pos = {int(k): i for i, k in enumerate(fi)}
         want = [pos[i] for i in pose_idx] + ([pos[i] for i in cov_idx] if status in ("estimating", "step") else [])
+        n_th = len(want) - 6
+        # the camera-IMU extrinsic's marginal sigma (GTSAM tangent [rot rad, trans m]) when it is a state
+        ext_idx = [th0 + self.n_theta + j for j in range(6)] if self.ext else []
+        if ext_idx and all(i in pos for i in ext_idx):
+            want += [pos[i] for i in ext_idx]
         try:
             Hfree = H[np.ix_(fi, fi)] + 1e-12 * np.eye(fi.size)
             E = np.zeros((fi.size, len(want)))
@@ -967,8 +973,10 @@ class Estimator:
             pose_cov = Hinv[:6, :6]
         except (np.linalg.LinAlgError, ValueError):
             Hinv, pose_cov = None, np.full((6, 6), np.nan)
+        if Hinv is not None and len(want) > 6 + n_th:
+            self.ext_sigma = np.sqrt(np.clip(np.diag(Hinv[6 + n_th:, 6 + n_th:]), 0, None))
         if status in ("estimating", "step") and Hinv is not None:
-            Sig = Hinv[6:, 6:]
+            Sig = Hinv[6:6 + n_th, 6:6 + n_th]
             self.last_good_td = float(th[0])
         else:
             Sig = self._prior_theta_cov()

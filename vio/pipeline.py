@@ -625,7 +625,9 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows: _RunLog, ca
         summary["clock_drift_ppm"] = {"value": float(th[k] * 1e6), "sigma": float(th_sig[k] * 1e6)}
     if est.ext:
         summary["extrinsics"] = {"T_BS_estimated": est.T_bc().matrix().tolist(),
-                                 "T_BS_written": np.asarray(seq.cam.T_BS).tolist()}
+                                 "T_BS_written": np.asarray(seq.cam.T_BS).tolist(),
+                                 # marginal sigma of the correction, GTSAM tangent order [rot (rad), trans (m)]
+                                 "sigma_rot_trans": None if est.ext_sigma is None else est.ext_sigma.tolist()}
     return summary
 
 

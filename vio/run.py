@@ -7,6 +7,10 @@ Examples:
   vio run SEQ --out RUN --td fixed --td-init-ms -12
   vio run SEQ --out RUN --td-init calib         # initialise from `vio calib-td`
   vio run SEQ --out RUN --model exposure        # add the exposure-coupled stamp model
+
+When the run fails (cannot initialise, diverged, ...), the error also says what the input-side
+checks of `vio diagnose SEQ` find (IMU burst stamping, frame-counter drops, a still or moving
+start, effects this motion cannot test) and the `vio run ... --model NAME` to try.
 """
 from __future__ import annotations
 
@@ -23,6 +27,34 @@ def theta_lines(summary: dict, prefix: str = "  ") -> list[str]:
     """The estimated effect parameters of a run summary, one line each (td excluded)."""
     return [f"{prefix}{name}: {th['value']:.6g} ± {th['sigma']:.2g}"
             for name, th in summary.get("theta", {}).items() if name != "td"]
+
+
+RECORDING_OPTIONS = ("calib", "imu_calib", "imu_topic", "image_topic")
+# the options of a failed run that the suggested command repeats (flag, attribute)
+REPEATED_OPTIONS = (("--config", "config"), ("--td", "td"), ("--td-init-ms", "td_init_ms"),
+                    ("--td-init", "td_init"), ("--frontend", "frontend"), ("--window", "window"),
+                    ("--calib", "calib"), ("--imu-calib", "imu_calib"), ("--imu-topic", "imu_topic"),
+                    ("--image-topic", "image_topic"))
+
+
+def with_input_hint(err: VioError, args, cfg: dict, recording: dict) -> VioError:
+    """The run's error (cannot initialise, diverged, ...) followed by what the input-side
+    checks of `vio diagnose SEQ` (vio_eval.diagnose_seq) find: the effects present in the
+    input with the `vio run ... --model NAME` to try, the start (still or in motion) and the
+    effects this motion cannot test. The original error, unchanged, if the diagnosis fails."""
+    try:
+        from vio_eval.diagnose_seq import diagnose_sequence, failure_hint
+        extra = []
+        for flag, attr in REPEATED_OPTIONS:
+            v = getattr(args, attr, None)
+            if v is not None:
+                extra += [flag, v]
+        d = diagnose_sequence(args.source, config=cfg, run_dir=args.out, models=args.model or [],
+                              extra_args=extra, recording=recording)
+        first, *rest = failure_hint(d, args.source).split("\n")
+    except Exception:       # the hint must never hide the run's own error
+        return err
+    return VioError("; ".join([str(err).rstrip("."), first]) + "".join(f"\n  {r}" for r in rest))
 
 
 def add_arguments(p):
@@ -64,11 +96,14 @@ def main(args) -> int:
             td_init = float(td_init)
         except ValueError:
             raise VioError(f"--td-init-ms must be a number of milliseconds or 'calib', not {td_init!r}") from None
-    recording = {k: getattr(args, k, None) for k in ("calib", "imu_calib", "imu_topic", "image_topic")}
-    summary = run_sequence(args.source, args.out, config=cfg, progress=not args.no_progress,
-                           td_mode=args.td, td_init_ms=td_init, models=args.model or None,
-                           frontend=args.frontend, recording=recording,
-                           write_tracks=args.write_tracks, debug_frames=args.debug_frames)
+    recording = {k: getattr(args, k, None) for k in RECORDING_OPTIONS}
+    try:
+        summary = run_sequence(args.source, args.out, config=cfg, progress=not args.no_progress,
+                               td_mode=args.td, td_init_ms=td_init, models=args.model or None,
+                               frontend=args.frontend, recording=recording,
+                               write_tracks=args.write_tracks, debug_frames=args.debug_frames)
+    except VioError as err:
+        raise with_input_hint(err, args, cfg, recording) from err
     print(f"run written to {args.out}")
     print(f"  td mode {summary['td_mode']}, models {summary['models'] or 'none'}")
     print(f"  final {td_words(summary['td_final_s'], summary['td_sigma_s'])}")
