@@ -1,13 +1,18 @@
-"""`vio eval RUN [--gt SEQ]`: evaluate a run directory against ground truth and write
+"""`vio eval RUN [--gt GT]`: evaluate a run directory against ground truth and write
 RUN/eval.json (ate_rmse_m, ate_alignment, rpe, error_vs_speed {slope_s, intercept_m, r2}, plus
 ATE under every alignment, association counts and the td report) and PNG figures next to it:
 trajectory.png (top view), error_over_time.png, error_vs_speed.png, td_over_time.png and,
 when the sequence has cam0/exposure.csv, td_vs_exposure.png.
 
---gt is a sequence folder (EuRoC layout with state_groundtruth_estimate0) or a TUM file; it
-defaults to the "sequence" recorded in RUN/summary.json. The estimate is associated with the
-ground truth by interpolating the ground truth at the estimate's own stamps (IMU clock);
-stamps outside the ground-truth span are not used and are counted, never extrapolated.
+--gt defaults to the "sequence" recorded in RUN/summary.json. It is one of: a sequence folder
+(its ground truth plus the frame stamps and exposure times the td report uses); a folder that
+holds only EuRoC ground truth (mav0/state_groundtruth_estimate0/data.csv, given as that mav0's
+parent, mav0, or state_groundtruth_estimate0 itself; no imu0/cam0 or sensor.yaml needed); or a
+ground-truth file of any name, told apart by its content: EuRoC data.csv (comma-separated, ns
+stamps, q_w first, as `evo_ape euroc` reads) or TUM (seconds, q_w last, as `evo_ape tum`).
+The estimate is associated with the ground truth by interpolating the ground truth at the
+estimate's own stamps (IMU clock); stamps outside the ground-truth span are not used and are
+counted, never extrapolated.
 This module only reads files, calls the metrics core and writes results; no maths here.
 """
 from __future__ import annotations
@@ -19,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import VioError
+from vio_datasets.errors import SequenceError, VioError
 from vio_eval import metrics as M
 from vio_eval.tdreport import td_report
 from vio_eval.tum import read_tum
@@ -36,25 +41,64 @@ class Reference:
     exposure_ns: np.ndarray | None = None
 
 
-def _load_sequence(path: Path):
+def _io():
     try:
-        from vio_datasets.io import load_sequence
+        from vio_datasets import io
     except ImportError:
-        raise VioError(f"reading the sequence folder {path} needs vio_datasets.io, which is not "
-                       f"available in this build; pass --gt with a TUM ground-truth file instead") from None
-    return load_sequence(path)
+        raise VioError("reading a sequence folder or EuRoC ground truth needs vio_datasets.io, which is not "
+                       "available in this build; pass --gt with a TUM ground-truth file instead") from None
+    return io
+
+
+def _load_sequence(path: Path):
+    return _io().load_sequence(path)
+
+
+def _is_euroc_csv(path: Path) -> bool:
+    """EuRoC ground truth (commas, integer ns stamps, q_w first) rather than TUM (seconds, q_w
+    last): said by an EuRoC header when there is one, else by the first data row."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            s = line.strip()
+            if "p_RS_R" in s or "q_RS_w" in s:
+                return True
+            if s and s[0] in "0123456789+-.":
+                return "," in s and s.split(",")[0].strip().isdigit()
+    return False
+
+
+def _read_gt_file(path: Path) -> M.Poses:
+    try:
+        if _is_euroc_csv(path):
+            return M.poses_from_groundtruth(_io().load_groundtruth_csv(path))
+        return read_tum(path)
+    except UnicodeDecodeError:
+        raise SequenceError(path, None, "is not text (binary or corrupt file?); expected EuRoC or TUM ground truth") from None
+
+
+def _gt_only_file(folder: Path) -> Path | None:
+    """The ground-truth file of a folder that is not a sequence (no imu0/ or cam0/) but holds
+    EuRoC ground truth: a mav0 folder, its parent, or state_groundtruth_estimate0 itself."""
+    if any((d / s).is_dir() for d in (folder, folder / "mav0") for s in ("imu0", "cam0")):
+        return None
+    gt_csv = Path("state_groundtruth_estimate0", "data.csv")
+    return next((p for p in (folder / "mav0" / gt_csv, folder / gt_csv, folder / "data.csv") if p.is_file()), None)
 
 
 def load_reference(gt: str | Path) -> Reference:
-    """A TUM file, or a sequence folder (ground truth + frame stamps and exposure times)."""
+    """A ground-truth file (EuRoC csv or TUM), a folder of EuRoC ground truth only, or a sequence
+    folder (ground truth + frame stamps and exposure times)."""
     gt = Path(gt)
     if gt.is_file() and gt.suffix.lower() in RECORDING_SUFFIXES:
         raise VioError(f"{gt} is a recording, which carries no EuRoC ground truth; pass --gt with a sequence "
-                       f"folder (e.g. from `vio convert`) or a TUM file")
+                       f"folder (e.g. from `vio convert`), a EuRoC ground-truth data.csv or a TUM file")
     if gt.is_file():
-        return Reference(read_tum(gt), str(gt))
+        return Reference(_read_gt_file(gt), str(gt))
     if not gt.is_dir():
-        raise VioError(f"{gt}: ground truth not found (neither a sequence folder nor a TUM file)")
+        raise VioError(f"{gt}: ground truth not found (neither a folder nor a EuRoC/TUM ground-truth file)")
+    only = _gt_only_file(gt)
+    if only is not None:
+        return Reference(_read_gt_file(only), str(gt))
     seq = _load_sequence(gt)
     if seq.gt is None or len(seq.gt) == 0:
         raise VioError(f"{gt}: the sequence has no ground truth (mav0/state_groundtruth_estimate0/data.csv)")
@@ -191,8 +235,9 @@ def _floats(s: str | None):
 
 def add_arguments(p) -> None:
     p.add_argument("run", help="run directory written by `vio run` (trajectory.tum, td.csv, summary.json)")
-    p.add_argument("--gt", default=None, help="sequence folder with ground truth, or a TUM file "
-                   "(default: the sequence named in RUN/summary.json)")
+    p.add_argument("--gt", default=None, help="ground truth: a sequence folder, a folder with only "
+                   "mav0/state_groundtruth_estimate0/data.csv, or a file (EuRoC data.csv or TUM, told apart by "
+                   "content) (default: the sequence named in RUN/summary.json)")
     p.add_argument("--align", default="se3", choices=M.ALIGNMENTS,
                    help="alignment reported as ate_rmse_m (all are computed and stored); default se3")
     p.add_argument("--rpe-lengths", default=None, metavar="M,M,...",
