@@ -327,19 +327,7 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
         if pr and pr.get("error"):
             f["probe_error"] = pr["error"]
         findings.append(f)
-    # Rank: present first, and among them the counted input-side effects (every probe is wrong
-    # without their model), then the largest z: z^2 is the likelihood-ratio statistic of adding
-    # that one parameter, so the top finding is the forward-selection step (a strong unmodelled
-    # effect leaks into every single-parameter probe, e.g. a 30 us line time gave exposure k
-    # 16 sigma and drift 7 sigma, the line time itself 52 sigma); then absent, not testable.
-    order = {"present": 0, "absent": 1, "not testable": 2}
-
-    def rank(f):
-        z = checks[f["effect"]].get("z")
-        z = z if isinstance(z, float) and math.isfinite(z) else 0.0
-        return (order[f["status"]], f["effect"] not in INPUT_MODELS, -z if f["status"] == "present" else 0.0,
-                -f["confidence"])
-    findings.sort(key=rank)
+    rank_findings(findings, checks)
     clean = not any(f["confidence"] > CLEAN_THRESHOLD and not f["modelled"] for f in findings)
 
     if plots:
@@ -411,6 +399,25 @@ def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, gr
         except (KeyError, TypeError, ValueError) as err:   # a figure must never sink the diagnosis
             f["plot"] = None
             f["plot_error"] = f"{type(err).__name__}: {err}"
+
+
+VERDICT_ORDER = {"present": 0, "absent": 1, "not testable": 2}
+
+
+def rank_findings(findings: list, checks: dict) -> list:
+    """Sort in place: present first, and among them the counted input-side effects (every probe
+    is wrong without their model), then the largest z: z^2 is the likelihood-ratio statistic of
+    adding that one parameter, so the top finding is the forward-selection step. (A strong
+    unmodelled effect leaks into every single-parameter probe: a 30 us line time gave exposure k
+    16 sigma and drift 7 sigma, the line time itself 52 sigma; all three confidences were ~1.)
+    Then absent, then not testable, each input-side first and by confidence."""
+    def key(f):
+        z = checks[f["effect"]].get("z")
+        z = z if isinstance(z, float) and math.isfinite(z) else 0.0
+        return (VERDICT_ORDER[f["status"]], f["effect"] not in INPUT_MODELS,
+                -z if f["status"] == "present" else 0.0, -f["confidence"])
+    findings.sort(key=key)
+    return findings
 
 
 def _status(c: dict) -> str:

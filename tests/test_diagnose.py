@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from vio_datasets.sim import simulate
-from vio_eval.diagnose import EFFECTS, PROBE_MODELS
+from vio_eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
 
 SIM = dict(route="figure8", speed=3.0, duration=12.0, seed=3, still_start_s=1.0)
 CASES = {
@@ -126,9 +126,13 @@ def test_clean_sequence_has_no_finding_above_half(work):
     assert all(f["confidence"] <= 0.5 for f in d["findings"]), [(f["effect"], f["confidence"]) for f in d["findings"]]
     on_disk = json.loads((c["run"] / "diagnosis.json").read_text())
     assert [f["effect"] for f in on_disk["findings"]] == [f["effect"] for f in d["findings"]]
-    order = {"present": 0, "absent": 1, "not testable": 2}
-    keys = [(order[f["status"]], -f["confidence"]) for f in on_disk["findings"]]
+    order = VERDICT_ORDER
+    # present, absent, not testable; within a verdict the counted input-side effects first
+    keys = [(order[f["status"]], f["effect"] not in INPUT_MODELS) for f in on_disk["findings"]]
     assert keys == sorted(keys)
+    for k in set(keys):
+        conf = [f["confidence"] for f, kk in zip(on_disk["findings"], keys) if kk == k]
+        assert conf == sorted(conf, reverse=True), (k, conf)
     # every effect gets a verdict; nothing is present on the clean control
     assert {f["effect"] for f in on_disk["findings"]} == set(EFFECTS) - {"time_offset"}
     assert all(f["status"] != "present" for f in on_disk["findings"])
@@ -310,3 +314,20 @@ def test_verdict_says_present_absent_or_not_testable_with_what_would_make_it_tes
     assert weak["status"] == "not testable"
     r = weak["detectable_size"] / (C.NOT_TESTABLE_RATIO * rel)
     assert f"{r * r * span:.0f} s of this motion" in weak["needs"]
+
+
+def test_present_effects_are_ranked_input_side_first_then_by_likelihood_ratio():
+    """Measured on a 12 s figure-8 with a 30 us line time: every single-parameter probe absorbs
+    part of it (confidence ~1 for exposure, drift and line time); the line time's z is largest."""
+    from vio_eval.diagnose import rank_findings
+    checks = {"exposure": {"z": 16.2}, "clock_drift": {"z": 7.0}, "rolling_shutter": {"z": 51.8},
+              "extrinsics": {"z": float("nan")}, "imu_batch": {}, "frame_drops": {}}
+    f = [{"effect": "exposure", "status": "present", "confidence": 1.0},
+         {"effect": "clock_drift", "status": "present", "confidence": 0.99},
+         {"effect": "extrinsics", "status": "absent", "confidence": 0.2},
+         {"effect": "frame_drops", "status": "absent", "confidence": 0.0},
+         {"effect": "rolling_shutter", "status": "present", "confidence": 1.0}]
+    assert [x["effect"] for x in rank_findings(list(f), checks)] == \
+        ["rolling_shutter", "exposure", "clock_drift", "frame_drops", "extrinsics"]
+    f.append({"effect": "imu_batch", "status": "present", "confidence": 0.9})
+    assert rank_findings(list(f), checks)[0]["effect"] == "imu_batch"
