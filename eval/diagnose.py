@@ -50,6 +50,7 @@ import numpy as np
 from vio_datasets.errors import VioError
 from vio_datasets.timefmt import td_words
 from vio_eval import diagnose_checks as C
+from vio_eval.report import read_json as _json
 
 EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics",
            "clock_step")
@@ -61,15 +62,6 @@ CLEAN_THRESHOLD = 0.5
 
 
 # ------------------------------------------------------------------ small readers
-def _json(p: Path) -> dict | None:
-    if not p.is_file():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError as err:
-        raise VioError(f"{p}: not valid JSON ({err})") from None
-
-
 def read_theta_csv(path: Path) -> dict | None:
     """RUN/theta.csv ('#t [s],name,name_sigma,...,status') -> {t_s, name, name_sigma, ..., status}."""
     if not path.is_file():

@@ -68,7 +68,8 @@ def _e(x) -> str:
     return escape(str(x), quote=True)
 
 
-def _json(p: Path) -> dict | None:
+def read_json(p: Path) -> dict | None:
+    """A run's JSON file (summary, eval, diagnosis): None when absent, one sentence when broken."""
     if not p.is_file():
         return None
     try:
@@ -314,19 +315,19 @@ def write_report(run_dir: Path, diag: dict | None = None) -> Path:
     """Write RUN/report.html from RUN/summary.json, RUN/eval.json (if any) and the diagnosis
     (diag, else RUN/diagnosis.json if any); returns its path."""
     run_dir = Path(run_dir).resolve()
-    summary = _json(run_dir / "summary.json")
+    summary = read_json(run_dir / "summary.json")
     if summary is None:
         raise VioError(f"{run_dir}: no summary.json (is this a run directory written by `vio run`?)")
     notes = []
     if not summary.get("complete", True):
         notes.append("The run did not finish (summary.json says complete: false): its numbers cover part of the sequence.")
-    ev = _json(run_dir / "eval.json")
+    ev = read_json(run_dir / "eval.json")
     if ev is None:
         notes.append(f"No eval.json: `vio eval {run_dir}` adds ATE, RPE, error against speed and their figures.")
     elif _stale(run_dir / "trajectory.tum", run_dir / "eval.json"):
         notes.append(f"eval.json is older than trajectory.tum: run `vio eval {run_dir}` again.")
     if diag is None:
-        diag = _json(run_dir / "diagnosis.json")
+        diag = read_json(run_dir / "diagnosis.json")
         if diag is None:
             notes.append(f"No diagnosis.json: `vio diagnose {run_dir}` ranks the timing effects this run's model misses.")
         elif _stale(run_dir / "summary.json", run_dir / "diagnosis.json"):
