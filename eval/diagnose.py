@@ -323,7 +323,7 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
     clean = not any(f["confidence"] > CLEAN_THRESHOLD and not f["modelled"] for f in findings)
 
     if plots:
-        _draw(ddir, [f for f in findings if f["status"] != "not testable" or f["effect"] in PROBE_MODELS],
+        _draw(ddir, [f for f in findings if f["status"] != "not testable" or checks[f["effect"]].get("z") is not None],
               checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, probe_of)
 
     diag = {

@@ -237,10 +237,12 @@ def _finding_row(rank: int, f: dict, threshold: float, fig: Figure | None) -> st
     evidence = _e(f.get("evidence", "")) + "".join(f'<div class="extra"><b>{_e(k)}:</b> {_e(v)}</div>' for k, v in extra)
     if fig is not None:
         evidence += f'<div class="extra"><a href="#{fig.id}">figure: {_e(fig.label)}</a></div>'
-    if f.get("fix"):
+    if f.get("fix") and missing:
         fix = f'<pre class="cmd"><code>{_e(f["fix"])}</code></pre>'
-    else:
-        fix = "modelled in this run" if f.get("modelled") else "-"
+    elif f.get("modelled"):
+        fix = "modelled in this run"
+    else:   # absent or not testable: a fix command would only mislead
+        fix = {"absent": "not needed", "not testable": "cannot be tested here"}.get(f.get("status"), "-")
     return (f'<tr class="{"missing" if missing else "finding"}"><td>{rank}</td><td>{_e(f.get("effect", "?"))}</td>'
             f'<td>{_status(f)}</td><td>{_f(conf)}</td><td>{evidence}</td><td class="fix">{fix}</td></tr>')
 

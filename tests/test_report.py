@@ -123,8 +123,10 @@ def test_report_has_every_finding_fix_and_figure_and_nothing_external(report_run
 
     for f in diag["findings"]:
         assert f["effect"] in text and html.escape(f["evidence"]) in page and f["evidence"] in text
-        if f["fix"]:
+        if f["fix"] and f.get("status") == "present":
             assert html.escape(f["fix"]) in page and f["fix"] in p.code   # a copyable <code> block of its own
+        elif f["fix"]:   # a fix for an effect the data cannot test would mislead: not offered
+            assert f["fix"] not in p.code and "cannot be tested here" in text
     for key in ("size", "sigma", "detectable", "needs"):
         assert diag["findings"][0 if key != "needs" else 1][key] in text
     for s in diag["structure"]["findings"]:
