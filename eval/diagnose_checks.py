@@ -38,6 +38,7 @@ RELEVANCE = {
 BURST_FRACTION_HALF = 0.05   # fraction of near-equal IMU stamps at which imu_batch is 0.5
 BURST_GAP_RATIO = 0.2        # stamps closer than this x nominal period are one burst (as vio.preprocess)
 DROP_GAP_RATIO = 1.5         # camera stamp gaps above this x period are visible drops
+STAMP_JUMP_PERIODS = 0.25    # a stamp interval off the counter's by more than this x period is a clock jump
 
 
 def logistic(x: float, x0: float, width: float) -> float:
@@ -190,8 +191,15 @@ def frame_drop_check(frame_t_ns: np.ndarray, counter: np.ndarray | None, steps: 
         c = np.asarray(counter, np.int64)
         dc = np.diff(c)
         lost = int(np.sum(np.clip(dc - 1, 0, None)))
-        bad = dc != steps_in_stamps
+        # a drop the stamps do not show: the counter advanced by more periods than the stamp.
+        # The opposite (the stamp jumped further than the counter, or by a fraction of a
+        # period) is a step of the camera clock, not a drop: counted as stamp_jumps for clock_step.
+        bad = dc > steps_in_stamps
         n_bad = int(bad.sum())
+        excess = dt - dc * period
+        jump = (~bad) & (np.abs(excess) > STAMP_JUMP_PERIODS * period)
+        out["stamp_jumps"] = [{"frame": int(i + 1), "t_s": float((t[i + 1] - t[0]) * 1e-9),
+                               "size_s": float(excess[i] * 1e-9)} for i in np.nonzero(jump)[0]]
         shift = int(np.sum((dc - steps_in_stamps)[bad]))
         conf = 0.0 if n_bad == 0 else float(1.0 - 0.3 ** n_bad)
         if n_bad:
@@ -424,18 +432,26 @@ def time_offset_check(td_fixed_s: float, td_probe_s: float | None, td_probe_sigm
                    more_data(span_s))
 
 
-def clock_step_check(run_steps, probe_steps, td_mode: str) -> dict:
+def clock_step_check(run_steps, probe_steps, td_mode: str, stamp_jumps=None) -> dict:
     """clock_step: the camera-IMU offset jumped (a PTP/NTP correction, a driver restart).
     Detected by a td-online run (the run itself, or the probe when the run held td fixed):
-    each step's size over its sigma gives the confidence. Not testable without an online run."""
+    each step's size over its sigma gives the confidence. Jumps of the camera stamps against
+    the frame counter (frame_drop_check's stamp_jumps) are supporting evidence, and the finding
+    itself when no td-online run is there to look."""
     steps = run_steps if td_mode == "online" else probe_steps
+    jumps = list(stamp_jumps or [])
+    jtxt = ("; the camera stamps jump against the frame counter: " + "; ".join(
+        f"{1e3 * j['size_s']:+.1f} ms at t = {j['t_s']:.2f} s (frame {j['frame']})" for j in jumps[:5])) if jumps else ""
+    if steps is None and jumps:
+        return {"effect": "clock_step", "testable": True, "confidence": float(1.0 - 0.3 ** len(jumps)),
+                "stamp_jumps": jumps, "evidence": "no td-online run to look for steps in" + jtxt}
     if steps is None:
         return {"effect": "clock_step", "testable": False, "confidence": 0.0,
                 "evidence": "no td-online run to look for steps in"}
     if not steps:
         return {"effect": "clock_step", "testable": True, "confidence": 0.0,
                 "evidence": "no clock step detected by the td-online "
-                            + ("run" if td_mode == "online" else "probe")}
+                            + ("run" if td_mode == "online" else "probe") + jtxt}
     z = [abs(st["size_s"]) / max(st.get("sigma_s") or 1e-4, 1e-5) for st in steps]
     conf = float(min(1.0, max(z) / 10.0))
     # t_imu = t_cam + td: td falling means the camera stamps became later
@@ -444,4 +460,4 @@ def clock_step_check(run_steps, probe_steps, td_mode: str) -> dict:
              for st in steps]
     return {"effect": "clock_step", "testable": True, "confidence": conf, "steps": steps, "z": float(max(z)),
             "evidence": f"td jumped {len(steps)} time(s): " + "; ".join(parts)
-                        + " (a clock correction or a driver restart, not drift; td online follows it)"}
+                        + " (a clock correction or a driver restart, not drift; td online follows it)" + jtxt}

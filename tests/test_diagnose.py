@@ -266,6 +266,22 @@ def test_frame_counter_gaps_the_stamps_do_not_show():
     assert ok["mismatches"] == 0 and ok["confidence"] == 0.0
 
 
+def test_a_clock_step_in_the_stamps_is_not_a_frame_drop():
+    """Measured in the loop benchmark: a 40 ms camera clock step (stamp interval 90 ms, counter +1)
+    was read as a frame drop (confidence 0.7) and named frame_drops instead of clock_step."""
+    from vio_eval.diagnose_checks import clock_step_check, frame_drop_check
+    per = 50_000_000
+    counter = np.arange(20)
+    t = counter * per + np.where(counter >= 12, 40_000_000, 0)    # camera stamps 40 ms later from frame 12
+    d = frame_drop_check(t, counter)
+    assert d["mismatches"] == 0 and d["confidence"] == 0.0
+    assert len(d["stamp_jumps"]) == 1 and d["stamp_jumps"][0]["frame"] == 12
+    assert abs(d["stamp_jumps"][0]["size_s"] - 0.040) < 1e-9
+    c = clock_step_check(None, None, "fixed", d["stamp_jumps"])
+    assert c["testable"] and c["confidence"] > 0.5 and "+40.0 ms at t = 0.64 s" in c["evidence"]
+    assert clock_step_check(None, None, "fixed", [])["testable"] is False
+
+
 def test_parameter_confidence_needs_significance_and_size():
     from vio_eval.diagnose_checks import parameter_confidence
     assert parameter_confidence(0.5, 0.02, 9e-3, 1e-3)[0] > 0.99     # 25 sigma, 9 ms of td
