@@ -300,7 +300,8 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
         checks["time_offset"] = {"effect": "time_offset", "testable": True, "confidence": 0.0,
                                  "evidence": f"td was estimated online: {td_words(tdv, summary.get('td_sigma_s'))}"}
     checks["clock_step"] = C.clock_step_check(summary.get("clock_steps"), (tdsum or {}).get("clock_steps"),
-                                              td_mode, drops.get("stamp_jumps"))
+                                              td_mode, drops.get("stamp_jumps"),
+                                              float(frames_t[0]) * 1e-9 if frames_t.size else 0.0)
 
     # ---- findings: every effect with its verdict (present / absent / not testable here)
     findings = []

@@ -432,12 +432,13 @@ def time_offset_check(td_fixed_s: float, td_probe_s: float | None, td_probe_sigm
                    more_data(span_s))
 
 
-def clock_step_check(run_steps, probe_steps, td_mode: str, stamp_jumps=None) -> dict:
+def clock_step_check(run_steps, probe_steps, td_mode: str, stamp_jumps=None, t0_s: float = 0.0) -> dict:
     """clock_step: the camera-IMU offset jumped (a PTP/NTP correction, a driver restart).
     Detected by a td-online run (the run itself, or the probe when the run held td fixed):
     each step's size over its sigma gives the confidence. Jumps of the camera stamps against
     the frame counter (frame_drop_check's stamp_jumps) are supporting evidence, and the finding
-    itself when no td-online run is there to look."""
+    itself when no td-online run is there to look. Step times (IMU clock, s) are said from t0_s
+    (the first frame), like the stamp jumps."""
     steps = run_steps if td_mode == "online" else probe_steps
     jumps = list(stamp_jumps or [])
     jtxt = ("; the camera stamps jump against the frame counter: " + "; ".join(
@@ -455,7 +456,7 @@ def clock_step_check(run_steps, probe_steps, td_mode: str, stamp_jumps=None) -> 
     z = [abs(st["size_s"]) / max(st.get("sigma_s") or 1e-4, 1e-5) for st in steps]
     conf = float(min(1.0, max(z) / 10.0))
     # t_imu = t_cam + td: td falling means the camera stamps became later
-    parts = [f"{1e3 * st['size_s']:+.1f} ms at t = {st['t_s']:.2f} s (camera stamps "
+    parts = [f"{1e3 * st['size_s']:+.1f} ms at t = {st['t_s'] - t0_s:.2f} s (camera stamps "
              f"{abs(1e3 * st['size_s']):.1f} ms {'later' if st['size_s'] < 0 else 'earlier'})"
              for st in steps]
     return {"effect": "clock_step", "testable": True, "confidence": conf, "steps": steps, "z": float(max(z)),

@@ -280,6 +280,10 @@ def test_a_clock_step_in_the_stamps_is_not_a_frame_drop():
     c = clock_step_check(None, None, "fixed", d["stamp_jumps"])
     assert c["testable"] and c["confidence"] > 0.5 and "+40.0 ms at t = 0.64 s" in c["evidence"]
     assert clock_step_check(None, None, "fixed", [])["testable"] is False
+    # a step the td-online probe found, said in seconds from the first frame
+    st = [{"t_s": 1700000015.34, "size_s": -0.0385, "sigma_s": 0.0003}]
+    c = clock_step_check(None, st, "fixed", d["stamp_jumps"], t0_s=1700000000.0)
+    assert c["confidence"] == 1.0 and "-38.5 ms at t = 15.34 s (camera stamps 38.5 ms later)" in c["evidence"]
 
 
 def test_parameter_confidence_needs_significance_and_size():
