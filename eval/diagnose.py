@@ -139,7 +139,7 @@ def probe_plan(run_models: list, td_mode: str, seq, burst: dict, drops: dict) ->
     plan = {}
     if not (td_mode == "online" and base == list(run_models)):
         plan["td"] = base
-    has_exp = seq.frames.exposure_ns is not None and np.ptp(seq.frames.exposure_ns) > 1e5
+    has_exp = seq.frames.exposure_ns is not None and np.ptp(seq.frames.exposure_ns) * 1e-9 > C.EXPOSURE_VARIES_S
     for name in PROBE_MODELS:
         if name in run_models or (name == "exposure" and not has_exp):
             continue

@@ -38,6 +38,7 @@ RELEVANCE = {
 BURST_FRACTION_HALF = 0.05   # fraction of near-equal IMU stamps at which imu_batch is 0.5
 BURST_GAP_RATIO = 0.2        # stamps closer than this x nominal period are one burst (as vio.preprocess)
 DROP_GAP_RATIO = 1.5         # camera stamp gaps above this x period are visible drops
+EXPOSURE_VARIES_S = 1.0e-4  # exposure spread below which td = td0 + k * exposure is not a separate parameter
 STAMP_JUMP_PERIODS = 0.25    # a stamp interval off the counter's by more than this x period is a clock jump
 
 
@@ -113,7 +114,7 @@ def td_fit_time_exposure(t_s: np.ndarray, td_s: np.ndarray, exposure_s: np.ndarr
     if t.size < 5 or np.ptp(t) <= 0:
         return out
     cols = [np.ones_like(t), t - t[0]]
-    has_e = exposure_s is not None and np.ptp(exposure_s) > 1e-4
+    has_e = exposure_s is not None and np.ptp(exposure_s) > EXPOSURE_VARIES_S
     if has_e:
         cols.append(np.asarray(exposure_s, float))
     A = np.column_stack(cols)
@@ -246,7 +247,7 @@ def exposure_check(k: float | None, k_sigma: float | None, exposure_s: np.ndarra
         return {**out, "testable": False, "confidence": 0.0, "evidence": "the sequence has no cam0/exposure.csv"}
     e = np.asarray(exposure_s, float)
     lo, hi = (float(x) for x in np.percentile(e, [5, 95]))
-    if hi - lo < 1e-4:
+    if hi - lo < EXPOSURE_VARIES_S:
         return {**out, "testable": False, "confidence": 0.0,
                 "evidence": f"the exposure barely varies ({lo * 1e3:.2f} to {hi * 1e3:.2f} ms): td = td0 + k * exposure "
                             f"cannot be told from a constant td"}

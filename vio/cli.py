@@ -15,7 +15,7 @@ COMMANDS = {
     "eval": ("vio_eval.cli_eval", "evaluate a run against ground truth (ATE, RPE, error vs speed)"),
     "compare": ("vio_eval.compare", "run a sequence with td fixed and online and compare"),
     "sweep": ("vio_eval.sweep", "many runs over a grid, aggregated (fleet regression)"),
-    "diagnose": ("vio_eval.diagnose", "rank the timing effects a run's model is missing"),
+    "diagnose": ("vio_eval.diagnose", "which effect a run's model is missing (RUN), or what a sequence's inputs show (SEQ)"),
     "report": ("vio_eval.report", "one self-contained page of a run: RUN/report.html (findings, fixes, figures)"),
     "calib-td": ("vio_calib.cli", "offline td by gyro/camera rotation-rate cross-correlation"),
     "convert": ("vio_datasets.convert", "convert a ROS1/ROS2 bag or MCAP into a sequence folder"),
