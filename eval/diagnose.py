@@ -147,6 +147,16 @@ def probe_plan(run_models: list, td_mode: str, seq, burst: dict, drops: dict) ->
     return plan
 
 
+def _probe_with_fix_config(probes: dict, models: list, effect: str) -> str | None:
+    """The probe run that already is the fix command's run (td online, the run's models plus the
+    effect's: the same configuration), so the user can look at it instead of running it."""
+    want = sorted(set(models) | ({effect} if effect in PROBE_MODELS + INPUT_MODELS else set()))
+    pr = probes.get(effect if effect in PROBE_MODELS else "td") or {}   # input-side models are in probe_td
+    if pr.get("error") or pr.get("self") or not pr.get("dir") or sorted(pr.get("models") or []) != want:
+        return None
+    return pr["dir"]
+
+
 def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: float, reuse: bool,
               progress: bool) -> dict:
     """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir'} or {'error'}."""
@@ -319,6 +329,9 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
         pr = probe_of(name) if name in PROBE_MODELS else None
         if pr and pr.get("error"):
             f["probe_error"] = pr["error"]
+        done = None if modelled else _probe_with_fix_config(probes, models, name)
+        if done:
+            f["fix_run"] = done
         findings.append(f)
     rank_findings(findings, checks)
     clean = not any(f["confidence"] > CLEAN_THRESHOLD and not f["modelled"] for f in findings)
@@ -480,6 +493,8 @@ def format_report(d: dict) -> str:
                 lines.append(f"       {label + ':':<10}{f[key]}")
         if f["fix"] and f["confidence"] > CLEAN_THRESHOLD:
             lines.append(f"       fix:      {f['fix']}")
+            if f.get("fix_run"):
+                lines.append(f"                 (already run by the diagnosis: {f['fix_run']})")
     st = d.get("structure")
     if st and st.get("findings"):
         lines.append("")

@@ -81,7 +81,17 @@ def _case(work: Path, name: str) -> dict:
         top = c["diag"]["findings"][0]
         c["ate_before"] = _ate(run)
         if top["effect"] == name and top["fix"]:
-            c["fix_run"] = _run_command(top["fix"])
+            # the diagnosis's probe with the fix's configuration is the fix's run; the command
+            # itself is run through the real parser where no probe has it (and for time_offset,
+            # so one fix is always run as printed)
+            if top.get("fix_run") and name != "time_offset":
+                c["fix_run"] = Path(top["fix_run"])
+                summ = json.loads((c["fix_run"] / "summary.json").read_text())
+                assert summ["td_mode"] == "online" and f"--model {name}" in top["fix"]
+                assert sorted(summ["models"]) == sorted(m for m in shlex.split(top["fix"])[1:]
+                                                        if m in EFFECTS)
+            else:
+                c["fix_run"] = _run_command(top["fix"])
             c["ate_after"] = _ate(c["fix_run"])
     _CACHE[name] = c
     return c
