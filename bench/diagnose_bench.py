@@ -98,24 +98,19 @@ def _params(summary: dict, truth: dict, effects: list) -> list[str]:
     return out
 
 
-def _fix_run(fix: str, diag: dict, effect: str, rerun: bool) -> Path:
-    """The fix command's run: the diagnosis's probe for that effect when it has the same
-    configuration (copied), else run through the real `vio` parser."""
+def _fix_run(finding: dict, rerun: bool) -> Path:
+    """The fix command's run: the diagnosis's probe when it already is that run (the finding's
+    fix_run, vio_eval.diagnose), copied to the command's --out; else run through the real parser."""
     import shutil
     from vio.cli import build_parser
     parser, modules = build_parser()
-    args = parser.parse_args(shlex.split(fix)[1:] + ["--no-mcap", "--no-progress"])
-    key = "td" if effect == "time_offset" else effect
-    pr = (diag.get("probes") or {}).get(key) or {}
-    pdir = Path(pr.get("dir") or "")
-    if not rerun and not pr.get("error") and not pr.get("self") and (pdir / "summary.json").is_file():
-        summ = json.loads((pdir / "summary.json").read_text())
-        if sorted(summ.get("models", [])) == sorted(args.model or []) and summ.get("td_mode") == args.td:
-            shutil.rmtree(args.out, ignore_errors=True)
-            shutil.copytree(pdir, args.out)
-            return Path(args.out)
+    args = parser.parse_args(shlex.split(finding["fix"])[1:] + ["--no-mcap", "--no-progress"])
+    if finding.get("fix_run") and not rerun:
+        shutil.rmtree(args.out, ignore_errors=True)
+        shutil.copytree(finding["fix_run"], args.out)
+        return Path(args.out)
     if modules["run"].main(args) != 0:
-        raise RuntimeError(f"{fix} exited non-zero")
+        raise RuntimeError(f"{finding['fix']} exited non-zero")
     return Path(args.out)
 
 
@@ -151,7 +146,7 @@ def run_case(name, out: Path, seed: int, rerun_fixes: bool = False) -> dict:
             break
         top = missing[0]
         try:
-            cur = _fix_run(top["fix"], d, top["effect"], rerun_fixes)
+            cur = _fix_run(top, rerun_fixes)
         except Exception as err:   # noqa: BLE001
             row["error"] = f"fix run failed: {type(err).__name__}: {err}"
             break

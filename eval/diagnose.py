@@ -50,7 +50,7 @@ import numpy as np
 from vio_datasets.errors import VioError
 from vio_datasets.timefmt import td_words
 from vio_eval import diagnose_checks as C
-from vio_eval.report import read_json as _json
+from vio_eval.report import read_json as _json, write_report
 
 EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics",
            "clock_step")
@@ -354,7 +354,6 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
     (run_dir / "diagnosis.json").write_text(json.dumps(_clean_json(diag), indent=2) + "\n")
     _append_mcap(run_dir, diag)
     if plots:   # RUN/report.html: the findings, fixes and every figure in one page
-        from vio_eval.report import write_report
         diag["report"] = str(write_report(run_dir, _clean_json(diag)))
     return diag
 
