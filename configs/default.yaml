@@ -7,7 +7,7 @@ td:
   init_ms: 0.0            # [ms] initial td (or the fixed value in fixed mode)
   prior_sigma_ms: 30.0    # [ms] sigma of the initial td prior (>= 30 ms so 30 ms offsets are found)
   random_walk_ms_per_sqrt_s: 0.01  # [ms/sqrt(s)] td random walk: lets a slowly drifting offset be tracked (use --model clock_drift for ppm-level drift)
-  gate_sigma_ms: 6.0      # [ms] td is updated only when the window alone pins it to better than this
+  gate_sigma_ms: 12.0     # [ms] td is updated only when the window alone pins it to better than this (a straight drive: > 27 ms; 12 ms lets a 25-track V1_01-like figure-8 estimate 78 % of its frames instead of 16 %)
   recut_threshold_ms: 0.1 # [ms] re-cut the preintegration intervals when td moves more than this
   detect_steps: true      # td online: detect clock steps (also `--model clock_step`)
   step_k: 6.0             # [-] clock step: the newest step_frames frames, given a td of their own, differ by more than this x sigma ...
@@ -43,6 +43,7 @@ vision:
                           # neighbouring frames, excluding the observation's own pixel noise)
   huber_px: 2.0           # [px] robust (Huber) threshold on the whitened residual
   chi2_gate: 9.21         # [-] per-observation chi-square gate (2 dof, 99 %) to reject outliers
+  presolve_gate_factor: 4.0  # [-] before the solve, the newest frame's observations beyond this x chi2_gate (at the IMU-predicted pose, scaled by the frame's own spread) are rejected: gross mismatches must not get one solve to pull td
   min_parallax_deg: 1.0   # [deg] triangulation needs this much parallax
   min_depth_m: 0.2        # [m] points closer than this (or behind) are rejected
   max_depth_m: 80.0       # [m]

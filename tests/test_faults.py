@@ -150,6 +150,16 @@ def test_bad_matches_raise_no_false_clock_step(tmp_path):
     s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
     assert s["clock_steps"] == [], s["clock_steps"]
     assert abs(s["td_final_s"] + 0.012) < max(1.5e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+    # Nor does one frame's bad matches get one solve to pull td: before the newest frame's
+    # gross mismatches (and landmarks that do not fit their own rays) were rejected ahead
+    # of the solve, td jumped 8-25 ms in one frame at a 1-4 ms sigma (3-6 sigma), and back
+    # in the next, again and again.
+    t, td, sig, _, st = np.genfromtxt(tmp_path / "run" / "td.csv", delimiter=",", dtype=str,
+                                   comments="#").T
+    td, sig = td.astype(float), sig.astype(float)
+    est = (st[1:] == "estimating") & (sig[:-1] < 10e-3)
+    z = (np.abs(np.diff(td)) / np.maximum(sig[:-1], 1e-3))[est]
+    assert z.max() < 2.0, z.max()
 
 
 def test_simulator_clock_step_effect():

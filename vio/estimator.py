@@ -106,6 +106,7 @@ class StepResult:
 @dataclass
 class Counters:
     obs_rejected_chi2: int = 0
+    obs_rejected_depth: int = 0     # before the solve: the landmark is at or behind the camera plane
     obs_unused_pending: int = 0
     chunks_rejected_depth: int = 0
     chunks_consumed: int = 0
@@ -173,6 +174,7 @@ class Estimator:
         self.t_drift_ref = t_drift_ref
         vc = cfg["vision"]
         self.sigma_n = vc["pixel_sigma_px"] / focal
+        self.residual_scale = 1.0        # the window's robust residual spread (set by _reject_outliers)
         self.huber = vc["huber_px"] / vc["pixel_sigma_px"]
         self.focal = focal
         tdc = cfg["td"]
@@ -622,6 +624,7 @@ class Estimator:
         Rwc = np.array([p.rotation().matrix() for p in poses])
         pwc = np.array([p.translation() for p in poses])
         cos_min = np.cos(np.deg2rad(vc["min_parallax_deg"]))
+        gross = float(vc["presolve_gate_factor"]) * float(vc["chi2_gate"]) * max(1.0, self.residual_scale)
         for c, lst in obs.items():
             if len(lst) < 2:
                 continue
@@ -645,8 +648,16 @@ class Estimator:
                     continue        # not enough parallax yet
                 A = np.eye(3)[None] - dd[:, :, None] * dd[:, None, :]
                 P = np.linalg.solve(A.sum(0), np.einsum("nij,nj->i", A, cc))
-            zc = np.einsum("nji,nj->n", Rwc[ws], P[None] - pwc[ws])  # depth in each camera
-            if zc.min() < vc["min_depth_m"] or zc.max() > vc["max_depth_m"]:
+            Pc = np.einsum("nji,nj->ni", Rwc[ws], P[None] - pwc[ws])  # in each camera
+            zc = Pc[:, 2]
+            # a point must fit the rays it was made from: a kept estimate after its chunk
+            # lost observations (or a triangulation from a bad match) can sit 0.23 m from
+            # the camera with a 900 px error in another frame - admitted, its 1/depth^2
+            # image velocity gave td a fake 0.5 ms sigma and a 10 ms jump
+            with np.errstate(divide="ignore", invalid="ignore"):
+                e2 = (((Pc[:, :2] / zc[:, None] - xy) / self.sigma_n) ** 2).sum(1)
+            if (zc.min() < vc["min_depth_m"] or zc.max() > vc["max_depth_m"]
+                    or not np.all(e2 <= gross)):
                 if self.ch_has_init[c]:
                     self.ch_has_init[c] = False   # retry from scratch
                 else:
@@ -880,6 +891,33 @@ class Estimator:
         self._triangulate_pending()
         ob = self._build_obs()
         P = self.ch_P[ob["uniq"]].copy()
+        if ob["w"].size:
+            # Observations that cannot be right are rejected before the solve, not only after
+            # it (_reject_outliers), because one solve is enough for them to pull td:
+            # - a landmark at (or behind) the camera plane of a frame that sees it (a
+            #   triangulation from a bad match, a step that went too far): its predicted
+            #   image velocity - the td Jacobian - grows as 1/depth^2; one such observation
+            #   (476,000 px/s at 17 mm behind the camera, measured on a V1_01-like figure-8)
+            #   gave td a 0.1 ms sigma and a 14 ms jump in one frame;
+            # - the newest frame's gross mismatches, at the IMU-predicted pose: with 30 % bad
+            #   matches td jumped 15-25 ms for one frame and back at the next, again and
+            #   again. Only gross ones (vision.presolve_gate_factor x the chi-square gate):
+            #   the full gate at a predicted pose rejected 10 % of a clean slalom's
+            #   observations. The gate scales with the frame's own residual spread, as the
+            #   clock-step test's does (_step_inliers), so a frame whose observations are
+            #   ALL shifted (a clock step, a poor prediction) keeps them. Older frames were
+            #   gated after the last solve, but a landmark re-triangulated since may not fit
+            #   them (see _triangulate_pending).
+            e2, depth = self._whitened_errors(ob, P)
+            near = depth < self.cfg["vision"]["min_depth_m"]
+            gross = e2 > float(self.cfg["vision"]["presolve_gate_factor"]) * self._frame_gates(ob, e2)
+            bad = near | gross
+            if bad.any():
+                self.counters.obs_rejected_depth += int(near.sum())
+                self.counters.obs_rejected_chi2 += int((bad & ~near).sum())
+                self._drop_observations(ob, bad)
+                ob = self._build_obs()
+                P = self.ch_P[ob["uniq"]].copy()
         off, N = self._layout()
         vidx = self._vis_index(off)
         th0 = 15 * len(self.window)
@@ -1150,6 +1188,15 @@ class Estimator:
                            ob["z"], ob["v"], ob["coeff"], ob["s_lin"], self.theta(), want_jacobians=False)
         return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
 
+    def _frame_gates(self, ob, e2):
+        """Per observation, the chi-square gate scaled by its frame's own residual spread
+        (median of a 2-dof chi-square is 1.386)."""
+        gate = np.zeros(e2.shape)
+        for w in np.unique(ob["w"]):
+            m = ob["w"] == w
+            gate[m] = self.cfg["vision"]["chi2_gate"] * max(1.0, float(np.median(e2[m])) / 1.386)
+        return gate
+
     def _step_inliers(self, ob, P, e2):
         """The observations the clock-step test uses: in each frame, those within the outlier
         gate of that frame's own residual spread. A step shifts every observation of the
@@ -1158,11 +1205,7 @@ class Estimator:
         for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
         false step; the window-wide gate of _reject_outliers would instead drop the very
         observations that carry a real step."""
-        gate = np.zeros(e2.shape)
-        for w in np.unique(ob["w"]):
-            m = ob["w"] == w
-            gate[m] = self.cfg["vision"]["chi2_gate"] * max(1.0, float(np.median(e2[m])) / 1.386)
-        keep = e2 <= gate
+        keep = e2 <= self._frame_gates(ob, e2)
         if keep.all():
             return ob, P
         sub = {k: ob[k][keep] for k in ("w", "cid", "z", "v", "coeff", "s_lin", "row", "t_cam",
@@ -1179,15 +1222,18 @@ class Estimator:
         scale = max(1.0, float(np.median(e2)) / 1.386) if e2.size else 1.0
         self.residual_scale = scale
         bad = (e2 > self.cfg["vision"]["chi2_gate"] * scale) | (depth < self.cfg["vision"]["min_depth_m"])
-        if not bad.any():
-            return
-        self.counters.obs_rejected_chi2 += int(bad.sum())
+        if bad.any():
+            self.counters.obs_rejected_chi2 += int(bad.sum())
+            self._drop_observations(ob, bad)
+
+    def _drop_observations(self, ob, bad):
+        """Take the observations `bad` of `ob` out of their chunks for good; chunks left with
+        fewer than 2 observations go back to pending (re-triangulated later)."""
         for n in np.nonzero(bad)[0]:
             w = int(ob["w"][n])
             kf = self.window[w]
             j = np.nonzero(kf.chunk == ob["cid"][n])[0]
             kf.chunk[j] = -1
-        # chunks left with < 2 observations go back to pending
         cnt = np.bincount(ob["lm"][~bad], minlength=len(ob["uniq"]))
         for li in np.nonzero(cnt < 2)[0]:
             c = ob["uniq"][li]
