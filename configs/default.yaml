@@ -96,8 +96,11 @@ init:
   motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
   motion_max_scale_rel_sigma_full: 0.1  # [-] ... or this, once the window spans motion_max_span_s
   td_search_ms: 250.0     # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro, taken at a 3 sigma likelihood ratio only); a buffered USB camera can be 150-250 ms late
-  td_search_near_ms: 60.0 # [ms] ... a minimum beyond +- this is taken only when two consecutive windows find it (spurious dips of the wide scan on weak rotation: -121 / +74 ms for a true -12 on a 1.2 m/s figure-8)
-  td_far_confirm_ms: 20.0 # [ms] ... within this of each other
+  td_search_near_ms: 60.0 # [ms] ... a minimum beyond +- this is taken only from the scan over everything since the first frame ...
+  td_long_span_s: 10.0    # [s] ... (at most this span) ...
+  td_long_spacing_s: 0.4  # [s] ... on frames this far apart (short intervals carry little: the signal is the change of the rate across one) ...
+  td_long_max_sigma_ms: 10.0  # [ms] ... once it pins it to this sigma (one window's wide scan takes spurious dips: -121 / +74 ms for a true -12 on a 1.2 m/s figure-8)
+  td_far_wait_s: 3.0      # [s] while a far minimum is not pinned, the initialisation waits at most this long, then goes on with the near search
   seed_landmarks: true    # motion init: start the window from the initialisation's landmarks (else it triangulates its own)
   give_up_after_s: 10.0   # [s] stop with the reason when not initialised this long after the first frame (0: never)
   bias_gyro_sigma: 0.01   # [rad/s] prior sigma of the initial gyro bias

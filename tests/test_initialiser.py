@@ -131,7 +131,7 @@ def test_large_offset_from_a_motion_start_is_found_before_the_window_commits(tmp
     # a buffered USB camera, 250 ms late, on a platform already moving: with a +-60 ms
     # search the window starts at td 0 and the td it then needs comes as false clock steps
     # (measured: ATE 36 m on 24 s); the default +-250 ms rotation scan (init.td_search_ms,
-    # a far minimum confirmed by two consecutive windows) finds it first
+    # a far minimum pinned by the scan since the first frame) finds it first
     sim, s = _figure8_from_motion(tmp_path, -250, 12.0)
     assert s["initialisation"] == "motion"
     assert abs(s["init_details"]["td_found_s"] + 0.250) < 0.03, s["init_details"]
@@ -140,36 +140,68 @@ def test_large_offset_from_a_motion_start_is_found_before_the_window_commits(tmp
     assert _ate_m(sim.seq, tmp_path / "run") < 0.15
 
 
-@pytest.mark.parametrize("wide_ms, expect_ms", [
-    # window after window: a far minimum seen once waits, seen twice in a row is taken
-    ([-121.0, -70.0, 5.0], [None, None, 0.0]),   # spurious dips that move: never taken
-    ([-240.0, -236.0], [None, -236.0]),          # a real 240 ms late camera: second window
-    ([-240.0, 0.0, -236.0], [None, 0.0, None]),  # the chain of sightings must be unbroken
+@pytest.mark.parametrize("n_frames, wide_ms, long_ms, long_sigma_ms, waited_s, expect_ms", [
+    (12, 0.0, None, None, 0.0, 3.0),         # < 8 frames 0.4 s apart, no far evidence: go on
+    (12, -240.0, None, None, 0.0, None),     # ... but the window's wide scan sees one: wait
+    (60, 0.0, -150.0, 25.0, 0.0, None),      # a far minimum of the long scan, not pinned: wait
+    (60, 0.0, -150.0, 25.0, 3.1, 3.0),       # ... for td_far_wait_s at most, then go on
+    (60, 0.0, -150.0, 5.0, 0.0, -150.0),     # pinned to <= td_long_max_sigma_ms: taken
+    (60, 0.0, -4.0, 2.0, 0.0, 3.0),          # within the near range: the near scan decides
 ])
-def test_a_far_td_candidate_is_taken_only_when_the_next_window_confirms_it(
-        monkeypatch, wide_ms, expect_ms):
+def test_a_far_td_is_taken_from_the_scan_since_the_first_frame_once_it_is_pinned(
+        monkeypatch, n_frames, wide_ms, long_ms, long_sigma_ms, waited_s, expect_ms):
     import vio.initializer as I
     from vio_configs import load_config
     cfg = load_config(None)
     ic = cfg["init"]
-    assert ic["td_search_ms"] > ic["td_search_near_ms"]
-    sim = sim_core.simulate(route="figure8", speed=2.0, duration=3.0, still_start_s=0.0, seed=1)
+    assert ic["td_search_ms"] > ic["td_search_near_ms"] and ic["td_long_spacing_s"] == 0.4
+    assert ic["td_far_wait_s"] == 3.0
+    sim = sim_core.simulate(route="figure8", speed=2.0, duration=4.0, still_start_s=0.0, seed=1)
     seq = sim.seq
-    # rotations from any fit: the scans themselves are scripted here (the near scan finds
-    # nothing; the wide one returns the candidates above, one per window)
+    # rotations from any fit; the scans themselves are scripted: on the window (4 frames)
+    # the near scan finds +3 ms and the wide one the case's wide_ms; the scan since the
+    # first frame returns the case's long answer
     monkeypatch.setattr(I, "fit_rotation", lambda a, b, f: (np.eye(3), 0, 0))
-    wide = iter(wide_ms)
+    seen = []
 
-    def scan(imu, ft, R_rel, bg, half):
-        if half <= ic["td_search_near_ms"] * 1e-3 + 1e-9:
-            return 0.0, float("nan")
-        d = next(wide) * 1e-3
-        return d, 0.005
+    def scan(imu, tk, R_rel, bg, half):
+        wide = half == pytest.approx(ic["td_search_ms"] * 1e-3)
+        if len(tk) == 4:
+            return (wide_ms * 1e-3, 0.005) if wide else (0.003, 0.001)
+        assert wide
+        seen.append(len(tk))
+        return long_ms * 1e-3, long_sigma_ms * 1e-3
     monkeypatch.setattr(I, "td_scan", scan)
     ids = np.arange(20)
-    obs = [(ids, np.zeros((20, 2)))] * 4
-    ini = I.Initialiser(seq, obs, np.arange(4) * 0.05, int(seq.imu.t_ns[0]), 460.0, cfg, 0.0,
-                        search_td=True)
-    ft = np.arange(4, dtype=np.int64) * 50_000_000
-    got = [ini._td_from_rotations([0, 1, 2, 3], ft) for _ in wide_ms]
-    assert [None if g is None else round(g * 1e3, 3) for g in got] == expect_ms
+    cam_t = np.arange(n_frames) * 0.05
+    obs = [(ids, np.zeros((20, 2)))] * n_frames
+    ini = I.Initialiser(seq, obs, cam_t, int(seq.imu.t_ns[0]), 460.0, cfg, 0.0, search_td=True)
+    ini.first = 0
+    f = n_frames - 1
+    if waited_s:
+        ini._far_since = cam_t[f] - waited_s
+    ft = np.array([ini._t_ns(k) for k in (f - 3, f - 2, f - 1, f)], np.int64)
+    got = ini._td_from_rotations([f - 3, f - 2, f - 1, f], ft)
+    assert (None if got is None else round(got * 1e3, 3)) == expect_ms
+    if long_ms is not None:
+        assert seen == [int(cam_t[-1] / 0.4) + 1]      # every 0.4 s since the first frame
+    else:
+        assert seen == []                               # too few frames: not scanned
+    if got is None:
+        assert "waits" in ini._wait
+
+
+@pytest.mark.slow
+def test_slow_motion_start_with_a_150ms_late_camera_starts_at_the_right_td(tmp_path):
+    # a 1.2 m/s figure-8 already moving, camera 150 ms late: one 3 s window's wide rotation
+    # scan is broad there (-221, -188, -141, -259, -209, -132 ms in successive windows), so
+    # the window started at td 0 and the run paid for it (ATE 0.40 m on 30 s, clean 0.047 m);
+    # the scan over everything since the first frame pins it within seconds
+    sim = sim_core.simulate(route="figure8", speed=1.2, duration=14.0, still_start_s=0.0,
+                            seed=0, effects=["time_offset:td_ms=-150"])
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    assert s["initialisation"] == "motion"
+    assert abs(s["init_details"]["td_from_rotations_s"] + 0.150) < 0.010, s["init_details"]
+    assert abs(s["td_final_s"] + 0.150) < max(1.5e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+    assert _ate_m(sim.seq, tmp_path / "run") < 0.10

@@ -101,7 +101,11 @@ class Initialiser:
         self.last_try = None
         self.refusals: list = []     # (frame, kind, reason)
         self.attempts = Counter()
-        self._far: list = []         # td candidates beyond the near range, newest last (s)
+        self._wait = ""              # why the td search waits (a refusal reason)
+        self._far_since = None       # when an unpinned far td candidate was first seen (s)
+        self._pairs: dict = {}       # (frame a, frame b) -> body rotation (or None)
+        self._long_frames: list = [] # frames of the long td scan (one per td_long_spacing_s)
+        self._long_next = 0          # next frame the long scan has not looked at
         self._imu_period_ns = None
 
     # ---------------------------------------------------------------- helpers
@@ -215,9 +219,7 @@ class Initialiser:
         if search > 0:
             pre = self._td_from_rotations(kfs, ft)
             if pre is None:
-                self._refuse(f, "motion", f"{td_words(self.td_s + self._far[-1])}, a candidate "
-                             f"beyond +-{self.ic['td_search_near_ms']:g} ms of td_init, waits for "
-                             f"the next window to confirm it")
+                self._refuse(f, "motion", self._wait)
                 return None
             if pre:
                 ft = ft + int(round(pre * 1e9))
@@ -274,46 +276,105 @@ class Initialiser:
         consecutive keyframes (homography/essential fits on their common tracks,
         vio_calib.camrot) with the gyro; 0 without clear evidence (vio.init.td_scan).
 
-        Two scans: within +-init.td_search_near_ms, and (when init.td_search_ms is wider) over
-        the whole range. A minimum of the wide scan beyond the near range is taken only when
-        the previous window's wide scan found it too (within init.td_far_confirm_ms); on the
-        first sighting this returns None (wait for the next window). Why: on weak rotation
-        the wide scan's best of ~50 candidates is often a spurious dip that passes the
-        likelihood-ratio test on its own (1.2 m/s figure-8, true -12 ms: -121 ms at ratio 32,
-        after -4 / -3 ms at ratio 0), while a real large offset (a buffered camera) is the
-        minimum window after window."""
+        Two scans: within +-init.td_search_near_ms on the window, and (when init.td_search_ms
+        is wider) over the whole range on everything since the first frame (_long_scan). A
+        minimum of the long scan beyond the near range is taken once it pins it to
+        init.td_long_max_sigma_ms. While a far minimum (of the long scan or of the window's
+        own wide scan) is not pinned, this returns None (wait for more rotations) for at most
+        init.td_far_wait_s, then the near scan's answer. Why not
+        the window alone: on weak rotation the wide scan's best of ~50 candidates on one
+        window is often a spurious dip that passes the likelihood-ratio test (1.2 m/s
+        figure-8, true -12 ms: -121 ms at ratio 32), and on slow motion a 3 s window's bowl
+        is broad (true -150 ms: -221, -188, -141, -259, -209, -132 ms in successive windows;
+        the run then started at td 0, ATE 0.40 m); two overlapping windows agreeing is no
+        confirmation (2 m/s: -199.6 ms twice, ATE 0.47 m). The long scan over 4-5 s gives
+        -145 to -151 ms at a 4-5 ms sigma."""
         R_rel = self._rel_rotations(kfs)
         if R_rel is None:
             return 0.0                       # a gap breaks the chain of intervals
         near = min(self.td_search_s, float(self.ic["td_search_near_ms"]) * 1e-3)
         d, sig = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), near)
         if self.td_search_s > near + 1e-9:
-            dw, sw = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), self.td_search_s)
-            if abs(dw) > near:
-                prev = self._far[-1] if self._far else None
-                self._far.append(float(dw))
-                del self._far[:-2]
-                if prev is None or abs(dw - prev) > float(self.ic["td_far_confirm_ms"]) * 1e-3:
+            t_f = float(self.cam_t[kfs[-1]])
+            long = self._long_scan(kfs[-1])
+            if long is not None and abs(long[0]) > near and \
+                    long[1] <= float(self.ic["td_long_max_sigma_ms"]) * 1e-3:
+                self._far_since = None
+                self._pre_sigma = long[1]
+                return float(long[0])
+            # a far minimum not (yet) pinned, in the long scan or the window's own wide scan:
+            # wait for more rotations, but only init.td_far_wait_s (a spurious far dip can
+            # persist on weak rotation: -105..-110 ms for a true -12 on a 1 m/s slalom);
+            # then go on with the near search (the estimator's td prior is wide)
+            dw, _ = td_scan(self.seq.imu, ft, R_rel, np.zeros(3), self.td_search_s)
+            far = dw if abs(dw) > near else (long[0] if long is not None and abs(long[0]) > near else None)
+            if far is not None:
+                if self._far_since is None:
+                    self._far_since = t_f
+                if t_f - self._far_since < float(self.ic["td_far_wait_s"]) - 1e-9:
+                    self._wait = (f"{td_words(self.td_s + far)}, a candidate beyond "
+                                  f"+-{self.ic['td_search_near_ms']:g} ms of td_init, waits "
+                                  f"until the rotations pin it to "
+                                  f"{self.ic['td_long_max_sigma_ms']:g} ms")
                     return None
-                d, sig = dw, sw
             else:
-                self._far.clear()            # the chain of sightings must be unbroken
+                self._far_since = None
         self._pre_sigma = sig
         return float(d)
+
+    def _long_scan(self, f: int) -> tuple[float, float] | None:
+        """The wide td scan (vio.init.td_scan) on every frame since the first, thinned to one
+        per init.td_long_spacing_s, over the last init.td_long_span_s up to frame f: (shift
+        s, sigma s), (0, nan) without clear evidence, None with fewer than 8 such frames
+        (since the first frame or the last break of the chain). Short intervals carry little: the
+        signal of a shift in one interval's rotation is the change of the rate across it
+        (measured on a 1.2 m/s figure-8: 0.1 s spacing found nothing, 0.4 s the offset)."""
+        spacing = float(self.ic["td_long_spacing_s"])
+        while self._long_next <= f:
+            k = self._long_next
+            self._long_next += 1
+            if len(self.obs[k][0]) == 0:
+                continue
+            if not self._long_frames or self.cam_t[k] - self.cam_t[self._long_frames[-1]] >= spacing - 1e-9:
+                self._long_frames.append(k)
+        span = float(self.ic["td_long_span_s"])
+        frames = [k for k in self._long_frames if self.cam_t[f] - self.cam_t[k] <= span + 1e-9]
+        # a pair without a rotation fit (or an IMU gap) cuts the chain: the part after it
+        R_rel, start = [], 0
+        for i, (a, b) in enumerate(zip(frames[:-1], frames[1:])):
+            R = self._pair_rotation(a, b)
+            if R is None or self._imu_gap(self._t_ns(a), self._t_ns(b)):
+                R_rel, start = [], i + 1
+            else:
+                R_rel.append(R)
+        if len(frames) - start < 8:
+            # (5 frames at 2 m/s pinned a true -150 ms to -177 ms "within 10 ms")
+            return None
+        frames = frames[start:]
+        tk = np.array([self._t_ns(k) for k in frames], np.int64)
+        return td_scan(self.seq.imu, tk, R_rel, np.zeros(3), self.td_search_s)
 
     def _rel_rotations(self, frames: list) -> list | None:
         """Body rotations R_bi_bi+1 between consecutive frames from the homography/essential
         fit of their common tracks; None when a pair has no fit."""
-        R_bc = self.seq.cam.T_BS[:3, :3]
         out = []
         for a, b in zip(frames[:-1], frames[1:]):
+            R = self._pair_rotation(a, b)
+            if R is None:
+                return None
+            out.append(R)
+        return out
+
+    def _pair_rotation(self, a: int, b: int):
+        """Body rotation R_ba_bb from the fit of frames a and b's common tracks (cached: the
+        window and the long scan share pairs), None without a fit."""
+        if (a, b) not in self._pairs:
             oa, ob = self.obs[a], self.obs[b]
             _, ia, ib = np.intersect1d(oa[0], ob[0], return_indices=True)
             R, _, _ = fit_rotation(oa[1][ia], ob[1][ib], self.focal) if ia.size >= 8 else (None, 0, 0)
-            if R is None:
-                return None
-            out.append(R_bc @ R.T @ R_bc.T)
-        return out
+            R_bc = self.seq.cam.T_BS[:3, :3]
+            self._pairs[(a, b)] = None if R is None else R_bc @ R.T @ R_bc.T
+        return self._pairs[(a, b)]
 
     def _scale_gate(self, span: float) -> float:
         """The scale's relative sigma accepted: init.motion_max_scale_rel_sigma while the
@@ -330,6 +391,7 @@ class Initialiser:
     def step(self, f: int) -> InitOutcome | None:
         if self.first is None:
             self.first = f
+            self._long_next = f
         give_up = float(self.ic["give_up_after_s"])
         if give_up > 0 and self.cam_t[f] - self.cam_t[self.first] > give_up:
             raise VioError(self.failure_message())
