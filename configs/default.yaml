@@ -43,7 +43,7 @@ vision:
                           # neighbouring frames, excluding the observation's own pixel noise)
   huber_px: 2.0           # [px] robust (Huber) threshold on the whitened residual
   chi2_gate: 9.21         # [-] per-observation chi-square gate (2 dof, 99 %) to reject outliers
-  presolve_gate_factor: 4.0  # [-] before the solve, the newest frame's observations beyond this x chi2_gate (at the IMU-predicted pose, scaled by the frame's own spread) are rejected: gross mismatches must not get one solve to pull td
+  presolve_gate_factor: 4.0  # [-] before the solve, observations beyond this x chi2_gate (the newest frame at its IMU-predicted pose; scaled by each frame's own spread) are rejected, and a triangulated point must fit its rays to this: gross mismatches must not get one solve to pull td
   min_parallax_deg: 1.0   # [deg] triangulation needs this much parallax
   min_depth_m: 0.2        # [m] points closer than this (or behind) are rejected
   max_depth_m: 80.0       # [m]

@@ -899,15 +899,15 @@ class Estimator:
             #   image velocity - the td Jacobian - grows as 1/depth^2; one such observation
             #   (476,000 px/s at 17 mm behind the camera, measured on a V1_01-like figure-8)
             #   gave td a 0.1 ms sigma and a 14 ms jump in one frame;
-            # - the newest frame's gross mismatches, at the IMU-predicted pose: with 30 % bad
-            #   matches td jumped 15-25 ms for one frame and back at the next, again and
-            #   again. Only gross ones (vision.presolve_gate_factor x the chi-square gate):
-            #   the full gate at a predicted pose rejected 10 % of a clean slalom's
-            #   observations. The gate scales with the frame's own residual spread, as the
-            #   clock-step test's does (_step_inliers), so a frame whose observations are
-            #   ALL shifted (a clock step, a poor prediction) keeps them. Older frames were
-            #   gated after the last solve, but a landmark re-triangulated since may not fit
-            #   them (see _triangulate_pending).
+            # - gross mismatches: the newest frame's bad matches at its IMU-predicted pose
+            #   (with 30 % bad matches td jumped 15-25 ms for one frame and back at the next,
+            #   again and again), and older frames' observations of a landmark
+            #   re-triangulated since the last solve. Only gross ones
+            #   (vision.presolve_gate_factor x the chi-square gate): the full gate at a
+            #   predicted pose rejected 10 % of a clean slalom's observations. The gate
+            #   scales with the frame's own residual spread, as the clock-step test's does
+            #   (_step_inliers), so a frame whose observations are ALL shifted (a clock
+            #   step, a poor prediction) keeps them.
             e2, depth = self._whitened_errors(ob, P)
             near = depth < self.cfg["vision"]["min_depth_m"]
             gross = e2 > float(self.cfg["vision"]["presolve_gate_factor"]) * self._frame_gates(ob, e2)
