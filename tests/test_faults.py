@@ -133,6 +133,12 @@ def test_clock_step_is_detected_and_followed(fast_slalom, tmp_path):
     step = s["clock_steps"][0]
     assert -0.5 < step["t_s"] - t_first * 1e-9 - 7.0 < 2.0
     assert abs(step["size_s"] + 0.040) < 5e-3, step
+    # located at the first frame stamped after the step (or the next kept one), not at the
+    # first of the newest frames that saw it, which can be pre-step frames
+    cam = np.array([int(r.split(",")[0]) for r in
+                    (d / "mav0" / "cam0" / "data.csv").read_text().splitlines()[1:] if r])
+    first_shifted = cam[cam >= t_first + 7_040_000_000].min() * 1e-9
+    assert -1e-6 <= step["onset_t_cam_s"] - first_shifted < 0.06, (step, first_shifted)
     assert abs(s["td_final_s"] + 0.052) < 1.5e-3, s["td_final_words"]
     st = np.genfromtxt(tmp_path / "run" / "td.csv", delimiter=",", dtype=str, comments="#")[:, 4]
     assert (st == "step").sum() == 1
@@ -160,6 +166,25 @@ def test_bad_matches_raise_no_false_clock_step(tmp_path):
     est = (st[1:] == "estimating") & (sig[:-1] < 10e-3)
     z = (np.abs(np.diff(td)) / np.maximum(sig[:-1], 1e-3))[est]
     assert z.max() < 2.0, z.max()
+
+
+@pytest.mark.slow
+def test_clock_step_onset_on_slow_motion_is_the_first_shifted_frame(tmp_path):
+    # on a 1.2 m/s figure-8 the newest frames that first show a step straddle it: the onset
+    # was put at the first of them, 2 frames early, and those pre-step frames then carried
+    # the new offset (measured: td settled at -47 ms for a true -52 ms, sigma 0.6 ms)
+    sim = sim_core.simulate(route="figure8", speed=1.2, duration=24.0, seed=0,
+                            effects=["time_offset:td_ms=-12"])
+    d = sim.write(tmp_path / "seq")
+    faults.camera_step(d, 12.0, 40.0)
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    assert len(s["clock_steps"]) == 1, s["clock_steps"]
+    step = s["clock_steps"][0]
+    t_first = int((d / "mav0" / "imu0" / "data.csv").read_text().splitlines()[1].split(",")[0])
+    cam = np.array([int(r.split(",")[0]) for r in
+                    (d / "mav0" / "cam0" / "data.csv").read_text().splitlines()[1:] if r])
+    first_shifted = cam[cam >= t_first + 12_040_000_000].min() * 1e-9
+    assert -1e-6 <= step["onset_t_cam_s"] - first_shifted < 0.06, (step, first_shifted)
 
 
 def test_simulator_clock_step_effect():

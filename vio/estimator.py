@@ -1105,7 +1105,18 @@ class Estimator:
         self._step_hist.append((float(np.sign(delta)), self.window[-k].t_cam, delta, sig))
         if len(self._step_hist) < int(tc["step_count"]):
             return False
-        onset = self._step_hist[0][1]
+        # where the step is: the newest frames at the first sighting straddle it (the
+        # step may be only in the newest of them: onset 2 frames early put 40 ms on two
+        # pre-step frames, and td then settled at -47 ms for a true -52, sigma 0.6 ms, on
+        # a 1.2 m/s figure-8). The change point is the split whose own td explains the
+        # most (largest (delta/sigma)^2, the likelihood-ratio statistic) among the frames
+        # of the sightings.
+        n_split = min(k + len(self._step_hist) - 1, len(self.window) - 3)
+        best, onset = -1.0, self._step_hist[0][1]
+        for kk in range(1, n_split + 1):
+            d_k, s_k = self._split_td(ob, values, P, kk, nonvis)
+            if np.isfinite(s_k) and np.sign(d_k) == np.sign(delta) and (d_k / s_k) ** 2 > best:
+                best, onset = (d_k / s_k) ** 2, self.window[-kk].t_cam
         self._step_hist = []
         self._step_cooldown = 2 * self.W
         self.steps.append({"t_s": float(self.window[-1].t_state), "onset_t_cam_s": float(onset),
