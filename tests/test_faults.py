@@ -17,6 +17,19 @@ from vio_datasets.sim import faults
 NO_OUT = {"output": {"mcap": False, "progress": False}}
 
 
+def test_summary_is_strict_json(tmp_path):
+    # a motion initialisation whose near td search finds no shift has no sigma for it: that
+    # was written as NaN, which jq, JavaScript and most JSON parsers refuse
+    from vio.pipeline import _write_summary
+    _write_summary(tmp_path, {"a": float("nan"), "b": [1.0, float("inf"), {"c": np.float64("nan")}],
+                              "d": 2.5, "e": "text"})
+
+    def refuse(c):
+        raise ValueError(c)
+    got = json.loads((tmp_path / "summary.json").read_text(), parse_constant=refuse)
+    assert got == {"a": None, "b": [1.0, None, {"c": None}], "d": 2.5, "e": "text"}
+
+
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory):
     sim = sim_core.simulate(route="slalom", speed=2.0, duration=6.0, seed=11)

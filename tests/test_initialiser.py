@@ -48,6 +48,15 @@ def _figure8_from_motion(tmp_path, td_ms, duration):
 def test_motion_start_figure8(tmp_path):
     sim, s = _figure8_from_motion(tmp_path, -12, 14.0)
     assert s["initialisation"] == "motion"
+    # strict JSON: a sigma the search could not give is null, not NaN (jq and JavaScript
+    # refuse NaN)
+    import json
+
+    def refuse(c):
+        raise ValueError(f"summary.json has {c}")
+    strict = json.loads((tmp_path / "run" / "summary.json").read_text(), parse_constant=refuse)
+    assert strict["init_details"]["td_found_sigma_s"] is None or \
+        np.isfinite(strict["init_details"]["td_found_sigma_s"])
     assert s["init_decided_at_s"] <= 3.6, s["init_details"]
     assert s["init_details"]["scale_rel_sigma"] <= 0.1
     ate = _ate_m(sim.seq, tmp_path / "run")

@@ -130,6 +130,22 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     return bool(np.median(disp) < sc["image_max_px"])
 
 
+def _json_safe(x):
+    """NaN and infinities as null: summary.json must be strict JSON (jq, JavaScript and
+    most parsers other than Python's refuse NaN)."""
+    if isinstance(x, float):
+        return x if np.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def _write_summary(out: Path, summary: dict):
+    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2, allow_nan=False))
+
+
 def run_sequence(source, out_dir, config=None, progress: bool | None = None, **overrides) -> dict:
     """Run VIO on `source` and write the run directory. overrides: td_mode, td_init_ms,
     models (list of effect names), frontend ('tracks'|'klt'), window, any config section."""
@@ -259,7 +275,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
             summary = _build_summary(info, est, initer, st, rows, cam_t, t_ref_ns)
             summary.update(complete=False, stopped_because=reason,
                            stopped_at_s=(float(cam_t[min(st.f, n - 1)] - cam_t[0]) if n else 0.0))
-            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+            _write_summary(out, summary)
         except Exception:               # the original error matters more than this one
             pass
         raise
@@ -280,7 +296,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
                     pre_report, cfg, t_wall0, t_cpu0, t_io)
     summary = _build_summary(info, est, initer, st, rows, cam_t, t_ref_ns)
     summary["complete"] = True
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _write_summary(out, summary)
     if cfg["output"]["mcap"]:
         try:
             from .mcap_out import write_run_mcap
