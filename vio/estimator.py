@@ -1106,11 +1106,11 @@ class Estimator:
         if len(self._step_hist) < int(tc["step_count"]):
             return False
         # where the step is: the newest frames at the first sighting straddle it (the
-        # step may be only in the newest of them: onset 2 frames early put 40 ms on two
-        # pre-step frames, and td then settled at -47 ms for a true -52, sigma 0.6 ms, on
-        # a 1.2 m/s figure-8). The change point is the split whose own td explains the
-        # most (largest (delta/sigma)^2, the likelihood-ratio statistic) among the frames
-        # of the sightings.
+        # step may be only in the newest of them: on a 1.2 m/s figure-8 the onset was put
+        # 0.14 s, 2 frames, early, and those pre-step frames took the new offset). The
+        # change point is the split whose own td explains the most (largest
+        # (delta/sigma)^2, the likelihood-ratio statistic) among the frames of the
+        # sightings.
         n_split = min(k + len(self._step_hist) - 1, len(self.window) - 3)
         best, onset = -1.0, self._step_hist[0][1]
         for kk in range(1, n_split + 1):
