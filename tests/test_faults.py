@@ -184,8 +184,8 @@ def test_bad_matches_raise_no_false_clock_step(tmp_path):
 @pytest.mark.slow
 def test_clock_step_onset_on_slow_motion_is_the_first_shifted_frame(tmp_path):
     # on a 1.2 m/s figure-8 the newest frames that first show a step straddle it: the onset
-    # was put at the first of them, 2 frames early, and those pre-step frames then carried
-    # the new offset (measured: td settled at -47 ms for a true -52 ms, sigma 0.6 ms)
+    # was put at the first of them, 0.14 s (2 frames) early, and those pre-step frames then
+    # carried the new offset
     sim = sim_core.simulate(route="figure8", speed=1.2, duration=24.0, seed=0,
                             effects=["time_offset:td_ms=-12"])
     d = sim.write(tmp_path / "seq")
