@@ -25,27 +25,33 @@ def read_tum(path: str | Path) -> Poses:
     if not path.is_file():
         raise VioError(f"{path}: no such trajectory file")
     rows, lines = [], []
-    with open(path, "r", encoding="utf-8", errors="strict", newline=None) as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            s = raw.strip()
-            if not s or s.startswith("#"):
-                continue
-            fields = [f for f in _SPLIT.split(s) if f]
-            if len(fields) != 8:
-                raise SequenceError(path, lineno, f"expected 8 fields 'timestamp tx ty tz qx qy qz qw', found {len(fields)}")
-            try:
-                vals = [float(f) for f in fields]
-            except ValueError:
-                raise SequenceError(path, lineno, f"not a number in {s!r}") from None
-            if not all(np.isfinite(vals)):
-                raise SequenceError(path, lineno, "non-finite value (nan or inf)")
-            n = np.linalg.norm(vals[4:8])
-            if abs(n - 1.0) > QUAT_NORM_TOL:
-                raise SequenceError(path, lineno, f"quaternion norm is {n:.6f}, not 1")
-            if rows and vals[0] <= rows[-1][0]:
-                raise SequenceError(path, lineno, f"timestamp {fields[0]} does not increase (previous {rows[-1][0]:.9f})")
-            rows.append(vals)
-            lines.append(lineno)
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        # a binary file (an evo .zip, a bag) named as a trajectory: say where, no traceback
+        raise SequenceError(path, data.count(b"\n", 0, e.start) + 1,
+                            "is not text (not UTF-8: a binary file?)") from None
+    for lineno, raw in enumerate(text.replace("\r\n", "\n").replace("\r", "\n").split("\n"), start=1):
+        s = raw.strip()
+        if not s or s.startswith("#"):
+            continue
+        fields = [f for f in _SPLIT.split(s) if f]
+        if len(fields) != 8:
+            raise SequenceError(path, lineno, f"expected 8 fields 'timestamp tx ty tz qx qy qz qw', found {len(fields)}")
+        try:
+            vals = [float(f) for f in fields]
+        except ValueError:
+            raise SequenceError(path, lineno, f"not a number in {s!r}") from None
+        if not all(np.isfinite(vals)):
+            raise SequenceError(path, lineno, "non-finite value (nan or inf)")
+        n = np.linalg.norm(vals[4:8])
+        if abs(n - 1.0) > QUAT_NORM_TOL:
+            raise SequenceError(path, lineno, f"quaternion norm is {n:.6f}, not 1")
+        if rows and vals[0] <= rows[-1][0]:
+            raise SequenceError(path, lineno, f"timestamp {fields[0]} does not increase (previous {rows[-1][0]:.9f})")
+        rows.append(vals)
+        lines.append(lineno)
     if not rows:
         raise SequenceError(path, None, "no poses (file is empty or only comments)")
     a = np.array(rows, dtype=float)

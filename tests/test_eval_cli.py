@@ -205,4 +205,4 @@ def test_eval_binary_gt_is_one_sentence(sim_run, tmp_path, capsys):
     gt = tmp_path / "gt.csv"
     gt.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     assert vio_main(["eval", str(sim_run[2]), "--gt", str(gt), "--no-plots"]) == 1
-    assert f"{gt}: is not text" in capsys.readouterr().err
+    assert f"{gt}:1: is not text" in capsys.readouterr().err      # the line of the first bad byte

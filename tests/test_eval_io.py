@@ -41,6 +41,15 @@ def test_tum_strict_about_content(tmp_path, body, line, msg):
     assert e.value.line == line
 
 
+def test_tum_binary_file_is_an_error_naming_the_line(tmp_path):
+    # a bag or a zip named as the ground truth once ended in a UnicodeDecodeError traceback
+    f = tmp_path / "b.tum"
+    f.write_bytes(b"# gt\r\n1 0 0 0 0 0 0 1\r\n\x89PNG\x00\xff\n2 0 0 0 0 0 0 1\n")
+    with pytest.raises(SequenceError, match="is not text") as e:
+        read_tum(f)
+    assert e.value.line == 3
+
+
 def test_tum_empty_is_an_error(tmp_path):
     (tmp_path / "d.tum").write_text("# only a comment\n")
     with pytest.raises(SequenceError, match="no poses"):
