@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from vio_datasets.errors import VioError
+from vio_datasets.jsonout import jsonable
 from vio_datasets.timefmt import td_words
 from vio_eval import diagnose_checks as C
 from vio_eval.report import read_json as _json, write_report
@@ -346,15 +347,15 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
         "td_final_s": summary.get("td_final_s"), "td_words": td_words(summary.get("td_final_s"), summary.get("td_sigma_s")),
         "probes": {key: {k: v for k, v in pr.items() if k in ("dir", "models", "error", "self")}
                    for key, pr in probes.items()},
-        "checks": _clean_json(checks), "error_vs_speed": _clean_json({k: v for k, v in (evs or {}).items()
+        "checks": jsonable(checks), "error_vs_speed": jsonable({k: v for k, v in (evs or {}).items()
                                                                        if k in ("slope_s", "intercept_m", "r2")}) or None,
         "confidence_threshold": CLEAN_THRESHOLD,
         "structure": _structure(run_dir, seq, Path(baseline).resolve() if baseline else baseline_of(run_dir)),
     }
-    (run_dir / "diagnosis.json").write_text(json.dumps(_clean_json(diag), indent=2) + "\n")
+    (run_dir / "diagnosis.json").write_text(json.dumps(jsonable(diag), indent=2) + "\n")
     _append_mcap(run_dir, diag)
     if plots:   # RUN/report.html: the findings, fixes and every figure in one page
-        diag["report"] = str(write_report(run_dir, _clean_json(diag)))
+        diag["report"] = str(write_report(run_dir, jsonable(diag)))
     return diag
 
 
@@ -435,23 +436,6 @@ def _status(c: dict) -> str:
     return "present" if c.get("confidence", 0.0) > CLEAN_THRESHOLD else "absent"
 
 
-def _clean_json(o):
-    if isinstance(o, dict):
-        return {str(k): _clean_json(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean_json(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _clean_json(o.tolist())
-    if isinstance(o, (np.floating, float)):
-        x = float(o)
-        return x if math.isfinite(x) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    return o
-
-
 def _append_mcap(run_dir: Path, diag: dict) -> None:
     """Add /vio/diagnostics to RUN/vio.mcap when the run wrote one (vio.mcap_out)."""
     if not (run_dir / "vio.mcap").is_file():
@@ -464,7 +448,7 @@ def _append_mcap(run_dir: Path, diag: dict) -> None:
     if fn is None:
         return
     try:
-        fn(run_dir, _clean_json(diag))
+        fn(run_dir, jsonable(diag))
     except Exception as err:   # the MCAP copy is a convenience; the JSON is the result
         diag["mcap_error"] = f"{type(err).__name__}: {err}"
 

@@ -39,9 +39,10 @@ import numpy as np
 
 from vio_calib.xcorr import GateThresholds
 from vio_datasets.errors import VioError
+from vio_datasets.jsonout import jsonable
 from vio_datasets.types import ImuData
 from vio_eval import diagnose_checks as C
-from vio_eval.diagnose import CLEAN_THRESHOLD, _clean_json
+from vio_eval.diagnose import CLEAN_THRESHOLD
 
 EFFECTS = ("imu_batch", "frame_drops", "time_offset", "exposure", "clock_drift", "rolling_shutter",
            "extrinsics", "clock_step")
@@ -441,7 +442,7 @@ def diagnose_sequence(seq_path, *, seq=None, config=None, run_dir=None, models=(
                        "drift_min_span_s": DRIFT_MIN_SPAN_S, "exposure_spread_min_s": EXPOSURE_SPREAD_MIN_S,
                        "extrinsics_second_axis_min_rad_s": EXTRINSICS_SECOND_AXIS_MIN_RAD_S},
     }
-    return _clean_json(diag)
+    return jsonable(diag)
 
 
 # ------------------------------------------------------------------ files

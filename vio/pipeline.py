@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from vio_configs import load_config, merge as merge_config
 from vio_datasets.errors import VioError
+from vio_datasets.jsonout import jsonable
 from vio_datasets.timefmt import td_words
 from vio_datasets.types import Sequence
 from vio_factors.camera import CameraModel
@@ -130,20 +131,8 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     return bool(np.median(disp) < sc["image_max_px"])
 
 
-def _json_safe(x):
-    """NaN and infinities as null: summary.json must be strict JSON (jq, JavaScript and
-    most parsers other than Python's refuse NaN)."""
-    if isinstance(x, float):
-        return x if np.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def _write_summary(out: Path, summary: dict):
-    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2, allow_nan=False))
+    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False))
 
 
 def run_sequence(source, out_dir, config=None, progress: bool | None = None, **overrides) -> dict:
