@@ -1,10 +1,11 @@
 """JSON that every reader accepts: the run's and the diagnosis's output files (summary.json,
-diagnosis.json) go through jsonable() before json.dumps. Python's json writes NaN and
+eval.json, diagnosis.json) go through jsonable() before json.dumps. Python's json writes NaN and
 Infinity, which jq, JavaScript and most other parsers refuse; they become null here, and
-numpy scalars and arrays become plain numbers and lists."""
+numpy scalars and arrays become plain numbers and lists, paths strings."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -23,4 +24,6 @@ def jsonable(o):
         return bool(o)
     if isinstance(o, np.integer):
         return int(o)
+    if isinstance(o, Path):
+        return str(o)
     return o

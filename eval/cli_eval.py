@@ -18,13 +18,13 @@ This module only reads files, calls the metrics core and writes results; no math
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vio_datasets.errors import SequenceError, VioError
+from vio_datasets.jsonout import jsonable
 from vio_eval import metrics as M
 from vio_eval.tdreport import td_report
 from vio_eval.tum import read_tum
@@ -128,24 +128,6 @@ def resolve_gt(run_dir: Path, gt, summary: dict) -> Path:
     return p
 
 
-def _clean(o):
-    """JSON-safe: numpy scalars/arrays to Python, NaN/inf to null."""
-    if isinstance(o, dict):
-        return {str(k): _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _clean(o.tolist())
-    if isinstance(o, (np.floating, float)):
-        f = float(o)
-        return f if math.isfinite(f) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, Path):
-        return str(o)
-    return o
-
-
 def evaluate_run(run_dir, gt=None, *, alignment: str = "se3", rpe_lengths_m=None, segment_s: float = 2.0,
                  max_gap_s: float = 0.1, plots: bool = True, reference: Reference | None = None) -> dict:
     """Evaluate RUN (trajectory.tum, td.csv, summary.json) and write RUN/eval.json (+ PNGs).
@@ -178,7 +160,7 @@ def evaluate_run(run_dir, gt=None, *, alignment: str = "se3", rpe_lengths_m=None
         P.plot_error_vs_speed(ev.segments.speed_mps, ev.segments.error_m, ev.error_vs_speed, run_dir / "error_vs_speed.png",
                               title=f"Error vs speed ({segment_s:g} s segments, {alignment.upper()}-aligned)")
         figs += ["trajectory.png", "error_over_time.png", "error_vs_speed.png"] + (td or {}).get("figures", [])
-    out = _clean(out)
+    out = jsonable(out)
     (run_dir / "eval.json").write_text(json.dumps(out, indent=2) + "\n")
     out["_evaluation"] = ev
     return out

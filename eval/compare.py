@@ -14,7 +14,8 @@ import json
 from pathlib import Path
 
 from vio_datasets.errors import VioError
-from vio_eval.cli_eval import _clean, evaluate_run, load_reference
+from vio_datasets.jsonout import jsonable
+from vio_eval.cli_eval import evaluate_run, load_reference
 from vio_eval.tdreport import read_td_csv, td_words
 
 MODES = ("fixed", "online")
@@ -155,7 +156,7 @@ def compare(seq, out_dir, *, td_init_ms: float = 0.0, config=None, gt=None, mode
         P.plot_compare(gt_p, curves, series, out_dir / "compare.png",
                        title=f"{seq.name}: td fixed at {td_init_ms:+.1f} ms vs online", td_true_s=td_true)
         out["figure"] = "compare.png"
-    out = _clean(out)
+    out = jsonable(out)
     (out_dir / "compare.json").write_text(json.dumps(out, indent=2) + "\n")
     return out
 

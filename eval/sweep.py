@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from vio_datasets.errors import VioError
+from vio_datasets.jsonout import jsonable
 from vio_eval.metrics import fit_error_vs_speed
 from vio_eval.tdreport import td_words
 
@@ -136,9 +137,8 @@ def _end_line(path: Path) -> None:
 
 
 def _append(path: Path, row: dict) -> None:
-    from vio_eval.cli_eval import _clean
     with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps(_clean(row)) + "\n")
+        fh.write(json.dumps(jsonable(row)) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
 
@@ -229,8 +229,7 @@ def run_sweep(cells: list[dict], out_dir, *, client=None, scheduler: str | None 
         P.plot_sweep([(g["label"], g["speed_mean_mps"], g["ate_mean_m"], g["fit_ate_mean"]) for g in agg["groups"]],
                      out_dir / "sweep.png")
         agg["figure"] = "sweep.png"
-    from vio_eval.cli_eval import _clean
-    (out_dir / "sweep.json").write_text(json.dumps(_clean(agg), indent=2) + "\n")
+    (out_dir / "sweep.json").write_text(json.dumps(jsonable(agg), indent=2) + "\n")
     return agg
 
 
