@@ -30,6 +30,8 @@ models:                   # extra effect models (names of shared/FORMATS.md); `-
 
 window:
   size: 10                # [keyframes] sliding-window length
+  start_size: 30          # [keyframes] ... after an initialisation from motion, up to this many while the newest state is less than start_span_s after the first (0: off) ...
+  start_span_s: 8.0       # [s] ... the first seconds are written only once the data pins them (a motion start knows scale to ~10 %)
   kf_parallax_px: 20.0    # [px] a frame stays a keyframe if features moved this much since the last (0: every frame); 20 px: the window spans twice the time at the same cost (measured: ATE 0.105 -> 0.069 m on a 1.2 m/s figure-8, 0.131 -> 0.041 m on a 1.0 m/s slalom)
   kf_max_interval_s: 0.5  # [s] ... or this long has passed since the last keyframe
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)
@@ -94,7 +96,7 @@ init:
   motion_min_features: 12 # [count] tracks the reference pair / structure needs (at least; up to 30 when tracks are plentiful)
   motion_min_parallax_px: 6.0   # [px] rotation-compensated median parallax of the reference pair
   motion_max_scale_rel_sigma: 0.1  # [-] refuse when sigma(scale)/scale (posterior of the visual-inertial refinement) exceeds this ...
-  motion_max_scale_rel_sigma_full: 0.1  # [-] ... or this, once the window spans motion_max_span_s
+  motion_max_scale_rel_sigma_full: 0.3  # [-] ... or this, once the window spans motion_max_span_s (3 s of a 1.2 m/s figure-8 pin scale to 10-25 %: the seconds after it, with window.start_size, pin it better before those poses are written)
   td_search_ms: 250.0     # [ms] td online: motion init searches td within +- this of td.init_ms (rotations vs gyro, taken at a 3 sigma likelihood ratio only); a buffered USB camera can be 150-250 ms late
   td_search_near_ms: 60.0 # [ms] ... a minimum beyond +- this is taken only from the scan over everything since the first frame ...
   td_long_span_s: 10.0    # [s] ... (at most this span) ...

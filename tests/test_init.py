@@ -269,6 +269,57 @@ def test_motion_init_refuses_too_few_features():
     assert "too few features" in res.reason
 
 
+def _two_view_scene(t_cm, rot_deg, px_noise, seed=3):
+    """Points 2-5 m in front of camera 0; camera 1 = rotation by rot_deg about a tilted axis
+    and a t_cm translation (X_1 = R X_0 + t). Returns x0, x1 (normalised), R, t."""
+    rng = np.random.default_rng(seed)
+    X0 = np.column_stack([rng.uniform(-2, 2, 150), rng.uniform(-1.5, 1.5, 150),
+                          rng.uniform(2, 5, 150)])
+    R = Rotation.from_rotvec(np.deg2rad(rot_deg) * np.array([0.3, 0.9, 0.3])
+                             / np.linalg.norm([0.3, 0.9, 0.3])).as_matrix()
+    t = np.array([0.8, -0.2, 0.55]) * t_cm / 100.0 / np.linalg.norm([0.8, -0.2, 0.55])
+    X1 = X0 @ R.T + t
+    x0 = X0[:, :2] / X0[:, 2:] + rng.normal(0, px_noise / FOCAL, (150, 2))
+    x1 = X1[:, :2] / X1[:, 2:] + rng.normal(0, px_noise / FOCAL, (150, 2))
+    return x0, x1, R, t
+
+
+def test_two_view_with_gyro_rotation_where_the_essential_matrix_is_degenerate():
+    # a hand-held shake: 12 deg of rotation, 6 cm of translation (6 px of parallax, the
+    # initialiser's least), 0.7 px noise. The essential
+    # matrix (five DOF from the images alone) puts most points behind a camera here; with the
+    # rotation from the gyro (0.5 deg off: the bias not yet estimated) t is linear and found
+    import cv2
+    from vio.init import _two_view_gyro
+    x0, x1, R, t = _two_view_scene(6.0, 12.0, 0.7)
+    thr = 3.0 / FOCAL
+    E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999,
+                                   threshold=thr)
+    n_front = cv2.recoverPose(E[:3], x0, x1, np.eye(3), mask=mask.copy())[0]
+    R0 = Rotation.from_rotvec(np.deg2rad(0.5) * np.array([0.0, 0.6, 0.8])).as_matrix() @ R
+    out = _two_view_gyro(x0, x1, R0, thr, max_rot_rad=np.deg2rad(5.0))
+    assert out is not None
+    R_est, t_est, inl = out
+    ang_t = np.degrees(np.arccos(np.clip(t_est @ t / np.linalg.norm(t), -1, 1)))
+    ang_R = np.degrees(np.linalg.norm(Rotation.from_matrix(R_est.T @ R).as_rotvec()))
+    print("essential matrix: points in front", n_front, "of 150; gyro-aided: t off by",
+          ang_t, "deg, R off by", ang_R, "deg,", inl.sum(), "inliers")
+    assert ang_t < 10.0          # the sign too (an angle near 180 deg fails)
+    assert ang_R < 0.25          # the gyro's 0.5 deg corrected by the images
+    assert inl.sum() >= 140
+    assert n_front < 100         # the degenerate case this solver is for
+
+
+def test_two_view_with_gyro_rotation_finds_a_forward_translation():
+    # ordinary motion (20 cm forward, 3 deg): the same solver agrees with the geometry
+    from vio.init import _two_view_gyro
+    x0, x1, R, t = _two_view_scene(20.0, 3.0, 0.7, seed=4)
+    out = _two_view_gyro(x0, x1, R, 3.0 / FOCAL, max_rot_rad=np.deg2rad(5.0))
+    assert out is not None
+    ang_t = np.degrees(np.arccos(np.clip(out[1] @ t / np.linalg.norm(t), -1, 1)))
+    assert ang_t < 3.0
+
+
 # --------------------------------------------------------------------- project simulator
 
 from vio_datasets.sim import core as sim_core  # noqa: E402  (a broken simulator must fail, not skip)
@@ -500,3 +551,23 @@ def test_gyro_orientation_lookup_matches_the_preintegration():
         Rt = m.R(np.array([a, b]))
         Ro = orient.at(np.array([int(a * 1e9), int(b * 1e9)]))
         assert Rotation.from_matrix((Rt[0].T @ Rt[1]).T @ (Ro[0].T @ Ro[1])).magnitude() < 5e-6
+
+
+def test_motion_init_on_a_hand_held_shake():
+    # the simulator's shake (2-4 rad/s, 2-3 cm, from the first frame), 12 of the first 20
+    # frames: mostly rotation, 6-8 px of rotation-compensated parallax. Before the gyro-aided
+    # reference pair and the 0.5 deg triangulation angle it refused ("5 points triangulated
+    # from the reference pair")
+    sim = sim_core.simulate(route="shake", speed=2.0, duration=2.5, still_start_s=0.0, seed=1)
+    seq = sim.seq
+    ft, obs, focal = _sim_obs(seq, 20)
+    k = np.linspace(0, 19, 12).round().astype(int)
+    res = motion_init(seq.imu, ft[k], [obs[i] for i in k], seq.cam.T_BS, n_frames=12,
+                      focal_px=focal, min_parallax_px=6.0,
+                      gyro_noise_density=seq.imu_calib.gyroscope_noise_density,
+                      accel_noise_density=seq.imu_calib.accelerometer_noise_density)
+    assert res.success, res.reason
+    e = _sim_errors(seq, res)
+    assert abs(e["scale"]) < 0.05        # measured 0.016
+    assert e["grav_deg"] < 1.0
+    assert e["v"] < 0.05

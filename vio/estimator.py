@@ -187,6 +187,7 @@ class Estimator:
         self.recut = tdc["recut_threshold_ms"] * 1e-3
         self.rate_window_s = float(cfg["imu"]["rate_window_ms"]) * 1e-3
         self.W = int(cfg["window"]["size"])
+        self.t_start = None              # first state of this initialisation (window_size)
 
         self.values = gtsam.Values()
         theta0 = np.zeros(self.n_theta)
@@ -293,6 +294,9 @@ class Estimator:
                    bg: np.ndarray, ba: np.ndarray, moving: bool,
                    velocity_sigma: float | None = None):
         ic = self.cfg["init"]
+        # the start window (window_size) after a motion start only: a static start knows
+        # its velocity (zero) and so its scale from the first IMU samples
+        self.t_start = kf.t_state if moving else None
         pose = gtsam.Pose3(gtsam.Rot3(R_wb), np.asarray(p_wb, float))
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
         self._insert_kf(kf, pose, np.asarray(v_w, float), bias)
@@ -1299,8 +1303,23 @@ class Estimator:
         self.times.preintegration += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ marginalisation
+    def window_size(self) -> int:
+        """Keyframes the window keeps now: window.size, or up to window.start_size while the
+        newest state is less than window.start_span_s after the first state of an
+        initialisation from motion. There the estimate knows least: the scale is known to
+        10-25 %, and on gentle motion only seconds later is it known better; a fixed-lag
+        window writes those poses as it marginalises them, so the first seconds are kept
+        until the data has pinned them (measured on a 1.2 m/s figure-8 started in motion:
+        0.5 m of error over the first 4 s with a 10-keyframe window). A static start knows
+        its velocity, zero, and so its scale: no start window."""
+        wc = self.cfg["window"]
+        if (self.t_start is not None and self.window
+                and self.window[-1].t_state - self.t_start < float(wc["start_span_s"])):
+            return max(self.W, int(wc["start_size"]))
+        return self.W
+
     def window_full(self) -> bool:
-        return len(self.window) > self.W
+        return len(self.window) > self.window_size()
 
     def marginalise_oldest(self):
         t0 = time.perf_counter()

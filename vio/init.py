@@ -37,6 +37,7 @@ import cv2
 import gtsam
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 from gtsam.symbol_shorthand import B, L, V, X
 from scipy.spatial.transform import Rotation
 
@@ -324,6 +325,80 @@ def _triangulate_pair(P0, P1, x0, x1):
     return (Xh[:3] / Xh[3]).T
 
 
+def _sampson(R, t, x0h, x1h):
+    """Sampson distances (normalised units) of the pairs (x0h, x1h) under E = [t]x R."""
+    E = _skew(t) @ R
+    Ex0 = x0h @ E.T
+    Etx1 = x1h @ E
+    e = np.sum(x1h * Ex0, 1)
+    return e / np.sqrt(Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
+                       + 1e-300)
+
+
+def _two_view_gyro(x0, x1, R0, thr, max_rot_rad, iterations=200, seed=0):
+    """Relative pose (R, t unit, inlier mask) of two views whose rotation the gyro gives as R0
+    (X_1 = R X_0 + t), for motion that is mostly rotation: a hand-held shake turns 3 rad/s
+    and moves 2 cm, and there the essential matrix is degenerate (every point is an inlier of
+    a wrong E, and its decomposition puts most points behind a camera). OpenCV has no
+    known-rotation solver (cv2.findEssentialMat estimates all five DOF), hence this one.
+    With R known the epipolar constraint is linear in t: t . ((R x0) x x1) = 0, so two points
+    give t (RANSAC on the Sampson distance with gate thr); the rotation is then refined with
+    t (robust least squares on the inliers' Sampson distances), by at most max_rot_rad from
+    R0 (the gyro bias not yet estimated), and the sign of t is the one that puts most points
+    in front of both cameras. None when no t is supported by 8 points."""
+    x0h = np.hstack([x0, np.ones((len(x0), 1))])
+    x1h = np.hstack([x1, np.ones((len(x1), 1))])
+    n = len(x0h)
+    if n < 8:
+        return None
+    a = np.cross(x0h @ R0.T, x1h)                 # t . a_i = 0 for every inlier
+    rng = np.random.default_rng(seed)
+    best, best_n = None, 0
+    for _ in range(iterations):
+        i, j = rng.choice(n, 2, replace=False)
+        t = np.cross(a[i], a[j])
+        nt = np.linalg.norm(t)
+        if nt < 1e-12:
+            continue
+        t /= nt
+        k = int(np.sum(np.abs(_sampson(R0, t, x0h, x1h)) < thr))
+        if k > best_n:
+            best, best_n = t, k
+    if best is None or best_n < 8:
+        return None
+    inl = np.abs(_sampson(R0, best, x0h, x1h)) < thr
+    # refine rotation and translation direction together on the inliers (soft-l1 loss)
+    t0 = np.linalg.svd(a[inl])[2][-1]
+    t0 = t0 if t0 @ best >= 0 else -t0
+
+    def unpack(z):
+        R = Rotation.from_rotvec(z[:3]).as_matrix() @ R0
+        t = t0 + z[3:]
+        return R, t / np.linalg.norm(t)
+
+    def resid(z):
+        R, t = unpack(z)
+        return np.r_[_sampson(R, t, x0h[inl], x1h[inl]) / thr, 10.0 * (t0 @ z[3:])]
+
+    sol = scipy.optimize.least_squares(resid, np.zeros(6), loss="soft_l1", max_nfev=50)
+    if np.linalg.norm(sol.x[:3]) <= max_rot_rad:
+        R, t = unpack(sol.x)
+    else:
+        R, t = R0, t0
+    inl = np.abs(_sampson(R, t, x0h, x1h)) < thr
+    # sign of t by cheirality (depth of each point in both cameras)
+    P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    votes = 0
+    for s in (1.0, -1.0):
+        X_ = _triangulate_pair(P0, np.hstack([R, s * t[:, None]]), x0[inl], x1[inl])
+        front = int(np.sum((X_[:, 2] > 0) & ((X_ @ R.T)[:, 2] + s * t[2] > 0)))
+        if front > votes:
+            votes, sign = front, s
+    if votes < 8:
+        return None
+    return R, sign * t, inl
+
+
 class _SfM:
     """Up-to-scale structure from motion over a handful of frames in normalised coordinates.
     Poses are world(c0)-to-camera: x_c = R_cw X + t_cw."""
@@ -527,7 +602,7 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
                 min_features: int = 30, gyro_noise_density: float = 1.7e-4,
                 accel_noise_density: float = 2.0e-3, max_g_norm_error: float = 1.0,
                 max_scale_rel_sigma: float = 0.1, reproj_thresh_px: float = 3.0,
-                min_tri_angle_deg: float = 1.0, refine: bool = True,
+                min_tri_angle_deg: float = 0.5, refine: bool = True,
                 ba_prior_sigma: float = 0.05, bg_prior_sigma: float = 0.1,
                 td_search_s: float = 0.0) -> MotionInitResult:
     """Visual-inertial initialisation from motion over the first n_frames frames.
@@ -545,7 +620,9 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
     max_g_norm_error  m/s^2; refuse when the free alignment's |g| is further from g_norm.
     max_scale_rel_sigma  refuse when sigma(scale)/scale from the alignment exceeds it.
     reproj_thresh_px  RANSAC / outlier gate, px.
-    min_tri_angle_deg minimum triangulation angle of a new point, deg.
+    min_tri_angle_deg minimum triangulation angle of a new point, deg (0.5: the least parallax
+                 accepted, 6 px at 460 px focal, is 0.75 deg; at 1 deg a hand-held shake left
+                 5-20 points of the reference pair; the bundle adjustment refines them).
     refine       finish with a visual-inertial bundle adjustment (GTSAM ImuFactor +
                  reprojection factors) seeded by the linear alignment.
     ba_prior_sigma, bg_prior_sigma  m/s^2, rad/s: priors of that refinement on the accel
@@ -623,24 +700,34 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     ia, ib = _common(ids0, np.asarray(obs[j][0], np.int64))
     x0 = np.ascontiguousarray(xy0[ia], np.float64)
     xj = np.ascontiguousarray(np.asarray(obs[j][1])[ib], np.float64)
-    E, mask = cv2.findEssentialMat(x0, xj, np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                   threshold=reproj_px / focal_px)
-    if E is None or E.shape[0] < 3:
-        raise _Refuse("essential matrix estimation failed")
-    E = E[:3]
-    n_good, R, t, _ = cv2.recoverPose(E, x0, xj, np.eye(3), mask=mask.copy())
-    if n_good < min_features:
-        raise _Refuse(f"too few features: {n_good} inliers of the essential matrix "
-                      f"(need {min_features})")
-    # sanity: the visual relative rotation must agree with the gyro (bias error allowed)
-    R_vis_b = R_bc @ R.T @ R_bc.T            # R_b0_bj from vision
-    ang = np.rad2deg(np.linalg.norm(_so3_log(R_vis_b.T @ R_b0_bk[j])))
+    thr = reproj_px / focal_px
     # an uncorrected gyro bias (up to GYRO_BIAS_MAX, estimated only later) turns the gyro's
     # rotation by up to GYRO_BIAS_MAX * dt: that much disagreement is allowed, not more
     tol = 5.0 + np.rad2deg(GYRO_BIAS_MAX * (frame_t_ns[j] - frame_t_ns[0]) * 1e-9)
-    if ang > tol:
-        raise _Refuse(f"visual rotation disagrees with the gyro by {ang:.1f} deg "
-                      f"(> {tol:.1f} deg): wrong extrinsic rotation or bad tracks")
+    R_gyro = R_bc.T @ R_b0_bk[j].T @ R_bc    # X_cj = R X_c0 + t, rotation from the gyro
+    refusal = None
+    E, mask = cv2.findEssentialMat(x0, xj, np.eye(3), method=cv2.RANSAC, prob=0.999,
+                                   threshold=thr)
+    if E is None or E.shape[0] < 3:
+        refusal = "essential matrix estimation failed"
+    else:
+        n_good, R, t, _ = cv2.recoverPose(E[:3], x0, xj, np.eye(3), mask=mask.copy())
+        # sanity: the visual relative rotation must agree with the gyro (bias error allowed)
+        ang = np.rad2deg(np.linalg.norm(_so3_log(R.T @ R_gyro)))
+        if n_good < min_features:
+            refusal = (f"too few features: {n_good} inliers of the essential matrix "
+                       f"(need {min_features})")
+        elif ang > tol:
+            refusal = (f"visual rotation disagrees with the gyro by {ang:.1f} deg "
+                       f"(> {tol:.1f} deg): wrong extrinsic rotation or bad tracks")
+    if refusal is not None:
+        # mostly rotation (a hand-held shake): the essential matrix is degenerate there, the
+        # pose with the gyro's rotation is not
+        two = _two_view_gyro(x0, xj, R_gyro, thr, np.deg2rad(tol))
+        if two is None or int(two[2].sum()) < min_features:
+            raise _Refuse(refusal)
+        R, t, _ = two
+        log.info("reference pair from the gyro's rotation (%s)", refusal)
     sfm.R[0], sfm.t[0] = np.eye(3), np.zeros(3)
     sfm.R[j], sfm.t[j] = R, t.ravel() / np.linalg.norm(t)
     sfm.triangulate_new()

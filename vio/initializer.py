@@ -380,9 +380,12 @@ class Initialiser:
         """The scale's relative sigma accepted: init.motion_max_scale_rel_sigma while the
         window still grows (a longer one will do better), the looser
         init.motion_max_scale_rel_sigma_full once it spans init.motion_max_span_s (waiting
-        longer would not help: the motion itself is weak). The estimator keeps the initial
-        scale error for seconds (measured: 20 % low over the first 5 s of a 1.2 m/s
-        figure-8 initialised at 17 %), so the early gate is strict."""
+        longer would not help: the motion itself is weak). A 10-keyframe window wrote the
+        initial scale error into the first seconds of poses (20 % low over the first 5 s of
+        a 1.2 m/s figure-8 initialised at 17 %); the start window (window.start_size, the
+        first window.start_span_s) keeps those states until the data pins the scale, so the
+        full-span gate can be loose (3 s of that figure-8 pin scale to 10-25 %, with an
+        honest sigma: errors of -18..+15 % over 7 seeds at a 9-10 % sigma)."""
         full = span >= float(self.ic["motion_max_span_s"]) - 1e-6
         key = "motion_max_scale_rel_sigma_full" if full else "motion_max_scale_rel_sigma"
         return float(self.ic[key])

@@ -540,8 +540,9 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
         history.append(now)
         while history and history[0].t_state < now.t_state - float(fc["rewind_s"]) - 1.0:
             history.pop(0)
-        if est.window_full():
-            est.marginalise_oldest()
+        for _ in range(2):          # two at most: the start window shrinks by one a frame
+            if est.window_full():
+                est.marginalise_oldest()
         step_done(res)
         st.f += 1
 
