@@ -277,3 +277,23 @@ def test_a_diverged_estimate_is_detected_and_reinitialised(fast_slalom, tmp_path
     ate = evaluate_run(tmp_path / "run")["ate_rmse_m"]
     assert ate < 0.5, ate
     assert abs(s["td_final_s"] + 0.012) < 1.5e-3, s["td_final_words"]
+
+
+def test_a_diverging_estimate_reports_no_clock_step(tmp_path):
+    # a saturated accelerometer (kept) on a 2 m/s figure-8: the diverging estimate shifts its
+    # residuals along the image velocity as a time offset would, and the step test fired
+    # 0.24-0.27 s before the failure check (a false +71 ms step on the 24 s version). A step
+    # found in an estimate that is then thrown away is retracted: not in clock_steps, not a
+    # `step` row of td.csv, listed with the reason in clock_steps_retracted
+    d = tmp_path / "seq"
+    sim_core.simulate(route="figure8", speed=2.0, duration=14.0, seed=0,
+                      effects=["time_offset:td_ms=-12"]).write(d)
+    faults.imu_saturate(d, 7.0, 7.5)
+    s = run_sequence(d, tmp_path / "run", progress=False, imu={"remove_bad_samples": False}, **NO_OUT)
+    assert len(s["reinitialisations"]) >= 1
+    assert s["clock_steps"] == []
+    assert len(s["clock_steps_retracted"]) == 1, s["clock_steps_retracted"]
+    r = s["clock_steps_retracted"][0]
+    assert "failed" in r["why"] and s["reinitialisations"][0]["reason"] in r["why"], r
+    status = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", dtype=str, usecols=4)
+    assert "step" not in set(status)

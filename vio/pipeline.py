@@ -526,6 +526,15 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             good = older[-1] if older else st.last_anchor
             st.reinits.append({"t_s": float(now.t_state), "reason": why,
                                "anchored_at_s": None if good is None else float(good.t_state)})
+            # a clock step found after the anchor was found in the estimate now thrown away:
+            # a diverging estimate (saturated IMU) shifts its residuals along the image
+            # velocity as a time offset would (measured: a false +71 ms step 0.23 s before
+            # the failure check fired), so it is not reported as a step
+            t_bad = float(good.t_state) if good is not None else now.t_state - float(fc["rewind_s"])
+            for sp in est.steps:
+                if "retracted" not in sp and sp["t_s"] >= t_bad:
+                    sp["retracted"] = (f"the estimate failed {now.t_state - sp['t_s']:.2f} s later "
+                                       f"({why}): found in the diverging estimate, not a clock step")
             print(f"vio run: the estimate failed at t = {now.t_state:.2f} s ({why}); "
                   f"re-initialising", file=sys.stderr)
             td_good = good.td if good is not None else est.last_good_td
@@ -556,6 +565,8 @@ def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int, settle_s: float = 5.0
     t = np.frombuffer(log.t, np.float64)
     t_ref = t_ref_ns * 1e-9
     for sp in steps:
+        if "retracted" in sp:
+            continue
         i0 = max(int(np.searchsorted(t, sp["t_s"])) - 1, 0)
         i1 = min(int(np.searchsorted(t, sp["t_s"] + settle_s)), len(log) - 1)
         a, b = log.td[i0], log.td[i1]
@@ -618,6 +629,8 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows: _RunLog, ca
         "frontend": info.frontend,
         "status_counts": rows.counts(),
         "clock_steps": _clock_steps(est.steps, rows, t_ref_ns),
+        "clock_steps_retracted": [{"t_s": t_ref_ns * 1e-9 + sp["t_s"], "why": sp["retracted"]}
+                                  for sp in est.steps if "retracted" in sp],
         # failures of the estimate (vio.health) and where the run re-initialised (IMU clock,
         # seconds from the first IMU sample, like td.csv's rows minus the stamp reference)
         "reinitialisations": list(st.reinits or []),
@@ -657,6 +670,34 @@ def _write_outputs(out: Path, est, rows: _RunLog, t_ref_ns, cfg):
                                                       for k, (_, _, f) in RESIDUAL_COLUMNS.items()},
                             **scalars)
     part.unlink(missing_ok=True)
+    _unmark_retracted_steps(out, est, t_ref_ns)
+
+
+def _unmark_retracted_steps(out: Path, est, t_ref_ns: int):
+    """td.csv (and theta.csv) are streamed, so a clock step retracted later (found in an
+    estimate that then failed, see _frame_loop) is still a `step` row: that row becomes the
+    `estimating` row it was (the step re-opened td, which was being estimated), so the td plot
+    and `vio diagnose` do not mark it. summary.json's clock_steps_retracted says why."""
+    t_bad = [t_ref_ns * 1e-9 + sp["t_s"] for sp in est.steps if "retracted" in sp]
+    if not t_bad:
+        return
+    for name in ("td.csv", "theta.csv"):
+        path = out / name
+        if not path.exists():
+            continue
+        lines = path.read_text().splitlines(keepends=True)
+        rows = [i for i, line in enumerate(lines)
+                if not line.startswith("#") and line.rstrip().endswith(",step")]
+        t_row = np.array([float(lines[i].split(",", 1)[0]) for i in rows])
+        for tb in t_bad:
+            # the row's stamp is t_cam + td after the step, the step's before it: the nearest
+            # step row (steps are 2 windows apart at least)
+            if len(rows) and np.min(np.abs(t_row - tb)) < 0.5:
+                i = rows[int(np.argmin(np.abs(t_row - tb)))]
+                lines[i] = lines[i].rstrip()[:-len("step")] + "estimating\n"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text("".join(lines))
+        tmp.replace(path)
 
 
 # residuals.npz: name -> (dtype, shape after the row count, from the (n, 10) rows and t_ref_s)
