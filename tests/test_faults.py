@@ -198,6 +198,14 @@ def test_clock_step_onset_on_slow_motion_is_the_first_shifted_frame(tmp_path):
                     (d / "mav0" / "cam0" / "data.csv").read_text().splitlines()[1:] if r])
     first_shifted = cam[cam >= t_first + 12_040_000_000].min() * 1e-9
     assert -1e-6 <= step["onset_t_cam_s"] - first_shifted < 0.06, (step, first_shifted)
+    # the pre-step frames keep the offset from before the step entered the window: frozen at
+    # the td the straddling window had already pulled (-11.5 -> -6.5 ms), the new td ended
+    # 3.4 ms short (-48.6 +- 0.43 ms for -52, 8 sigma); now -51.6 +- 0.43
+    assert abs(s["td_final_s"] + 0.052) < min(1e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+    assert abs(step["size_s"] + 0.040) < 1e-3, step
+    t, td = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", usecols=(0, 1), unpack=True)
+    after = (t > step["t_s"] + 2.0) & (t < step["t_s"] + 5.0)
+    assert np.all(np.abs(td[after] + 0.052) < 1.5e-3)
 
 
 def test_simulator_clock_step_effect():

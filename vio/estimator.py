@@ -188,6 +188,9 @@ class Estimator:
         self.rate_window_s = float(cfg["imu"]["rate_window_ms"]) * 1e-3
         self.W = int(cfg["window"]["size"])
         self.t_start = None              # first state of this initialisation (window_size)
+        # (newest frame's t_cam, theta after its solve): a clock step's pre-step frames are
+        # frozen at the offset from before the step's first frames entered (_clock_step)
+        self._theta_hist: list = []
 
         self.values = gtsam.Values()
         theta0 = np.zeros(self.n_theta)
@@ -502,16 +505,18 @@ class Estimator:
         for k in drop_keys:
             pr.lin.erase(k)
 
-    def _freeze_before(self, t_cam_onset: float):
+    def _freeze_before(self, t_cam_onset: float, th: np.ndarray):
         """Frames of the window stamped before a clock step keep the offset they were taken
-        with: their instant (t_cam + shift) is baked into t_cam and they stop depending on
-        the time parameters, so the re-opened td is learnt from the frames after the step
-        only (a single td for a window that straddles the step is wrong for both sides)."""
-        th = self.theta()
+        with, th (the time parameters from before the step): their instant t_cam + coeff.th
+        is baked into t_cam and they stop depending on the time parameters, so the re-opened
+        td is learnt from the frames after the step only (a single td for a window that
+        straddles the step is wrong for both sides). A state cut at another shift is moved to
+        that instant by the next re-cut (s_lin keeps the difference, its coeff is zero)."""
         for kf in self.window:
             if kf.t_cam < t_cam_onset - 1e-9:
-                kf.t_cam = kf.t_state
-                kf.s_lin = 0.0
+                target = float(kf.coeff @ th)
+                kf.t_cam = kf.t_cam + target
+                kf.s_lin = kf.s_lin - target     # t_state unchanged until the re-cut
                 kf.coeff = np.zeros_like(kf.coeff)
         for lst in self._dropped_rel.values():
             for i, (t_cam, coeff, rel) in enumerate(lst):
@@ -1026,6 +1031,9 @@ class Estimator:
         if status == "fixed":
             sig[0] = 0.0
         self.status = status
+        self._theta_hist.append((float(self.window[-1].t_cam), th.copy()))
+        if len(self._theta_hist) > 4 * self.W:
+            del self._theta_hist[0]
         self._maybe_recut()
         n_obs = int(ob["w"].size)
         v_rms = float(np.sqrt(2.0 * cost_v / n_obs)) if n_obs and last is not None else float("nan")
@@ -1126,7 +1134,14 @@ class Estimator:
         self.steps.append({"t_s": float(self.window[-1].t_state), "onset_t_cam_s": float(onset),
                            "innovation_s": float(delta), "window_sigma_s": float(sig)})
         self.counters.clock_steps += 1
-        self._freeze_before(onset)
+        # the offset the pre-step frames were taken with is the one from before any post-step
+        # frame entered: the solves since then pulled the single td of the straddling window
+        # (measured: -11.5 -> -6.5 ms in the 4 frames before a -40 ms step was declared), and
+        # freezing them there put the new td 5 ms short for the rest of the run
+        pre = [th for t, th in self._theta_hist if t < onset - 1e-9]
+        th_pre = pre[-1] if pre else self.theta()
+        self.steps[-1]["td_before_s"] = float(th_pre[0])
+        self._freeze_before(onset, th_pre)
         self._reopen_prior_td((float(tc["step_sigma_ms"]) * 1e-3) ** 2)
         return True
 

@@ -558,7 +558,8 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
 
 def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int, settle_s: float = 5.0) -> list:
     """Detected clock steps for summary.json: time (IMU clock, s), size (td settle_s after
-    the detection minus td just before it, or at the end of the run if sooner) and its sigma."""
+    the detection, or at the end of the run if sooner, minus td before the step's first
+    frames) and its sigma."""
     out = []
     if not len(log):
         return out
@@ -569,7 +570,9 @@ def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int, settle_s: float = 5.0
             continue
         i0 = max(int(np.searchsorted(t, sp["t_s"])) - 1, 0)
         i1 = min(int(np.searchsorted(t, sp["t_s"] + settle_s)), len(log) - 1)
-        a, b = log.td[i0], log.td[i1]
+        # from the td the pre-step frames were frozen at (the frames straddling the step
+        # had pulled the window's td by then: -11.5 -> -6.5 ms before a -40 ms step)
+        a, b = sp.get("td_before_s", log.td[i0]), log.td[i1]
         out.append({"t_s": t_ref + sp["t_s"], "onset_t_cam_s": t_ref + sp["onset_t_cam_s"],
                     "size_s": b - a,
                     "sigma_s": float(np.hypot(log.sigma[i0], log.sigma[i1])),
