@@ -42,6 +42,15 @@ def test_each_check_fires_just_above_its_limit(kw, word):
     assert health.failure_reason(_state(0.05, **below), _state(), 0.0, FC) is None
 
 
+@pytest.mark.parametrize("kw,word", [
+    (dict(v=(np.nan, 0, 0)), "velocity"), (dict(p=(0, np.inf, 0)), "pose"),
+    (dict(ba=(0, 0, np.nan)), "bias"), (dict(td=np.nan), "td")])
+def test_a_nan_estimate_is_a_failure(kw, word):
+    # every limit is a ">" comparison, which a NaN never passes: a NaN state was sane
+    why = health.failure_reason(_state(0.05, **kw), _state(), 0.0, FC)
+    assert why is not None and "not finite" in why and word in why, why
+
+
 def test_vision_check_needs_consecutive_frames():
     n = int(FC["vision_frames"])
     assert health.failure_reason(_state(), None, 0.0, FC, vision_bad_frames=n - 1) is None

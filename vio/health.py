@@ -3,6 +3,8 @@ failureDetection, here with named, configurable limits), and the re-anchoring of
 initialisation onto the trajectory the run had before it failed.
 
 What counts as a failure (config section ``failure``; any one is enough):
+  not finite      a NaN or inf anywhere in the pose, velocity, biases or td (every limit
+                  below compares with >, which a NaN never passes)
   accel bias      |b_a| > max_accel_bias_m_s2   (VINS-Mono: 2.5 m/s^2)
   gyro bias       |b_g| > max_gyro_bias_rad_s   (VINS-Mono: 1.0 rad/s)
   speed           |v|   > max_speed_m_s          (a saturated accelerometer integrates to
@@ -60,6 +62,11 @@ def failure_reason(now: GoodState, prev: GoodState | None, td_start: float, fc: 
                    vision_bad_frames: int = 0) -> str | None:
     """The first failed check in words, or None when the state is sane. vision_bad_frames:
     how many consecutive frames, this one included, had a vision RMS above max_vision_rms."""
+    parts = {"pose": now.pose.matrix(), "velocity": now.v, "bias": now.bias.vector(),
+             "td": np.array([now.td])}
+    bad = [k for k, a in parts.items() if not np.all(np.isfinite(a))]
+    if bad:
+        return f"the estimate is not finite ({', '.join(bad)} NaN or inf)"
     ba = float(np.linalg.norm(now.bias.accelerometer()))
     bg = float(np.linalg.norm(now.bias.gyroscope()))
     if ba > fc["max_accel_bias_m_s2"]:
