@@ -31,7 +31,9 @@ models:                   # extra effect models (names of shared/FORMATS.md); `-
 window:
   size: 10                # [keyframes] sliding-window length
   start_size: 30          # [keyframes] ... after an initialisation from motion, up to this many while the newest state is less than start_span_s after the first (0: off) ...
-  start_span_s: 8.0       # [s] ... the first seconds are written only once the data pins them (a motion start knows scale to ~10 %)
+  start_span_s: 8.0       # [s] ... the first seconds are written only once the data pins them (a motion start knows scale to 10-25 %) ...
+  start_exit_rel_sigma: 0.015   # [-] ... or until the newest velocity's sigma along the motion is below this x the speed, the scale pinned (0.03 ended a 1.2 m/s figure-8's at 6.2 s: ATE 0.126 -> 0.155 m) ...
+  start_exit_min_speed_m_s: 0.3 # [m/s] ... at a speed of at least this
   kf_parallax_px: 20.0    # [px] a frame stays a keyframe if features moved this much since the last (0: every frame); 20 px: the window spans twice the time at the same cost (measured: ATE 0.105 -> 0.069 m on a 1.2 m/s figure-8, 0.131 -> 0.041 m on a 1.0 m/s slalom)
   kf_max_interval_s: 0.5  # [s] ... or this long has passed since the last keyframe
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)

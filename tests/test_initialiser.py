@@ -59,6 +59,9 @@ def test_motion_start_figure8(tmp_path):
         np.isfinite(strict["init_details"]["td_found_sigma_s"])
     assert s["init_decided_at_s"] <= 3.6, s["init_details"]
     assert s["init_details"]["scale_rel_sigma"] <= 0.1
+    # the start window (after a motion start) ends once the velocity, and so the scale, is
+    # pinned: a 2 m/s figure-8 does not need its full window.start_span_s
+    assert s["start_window_s"] is not None and s["start_window_s"] < 6.0, s["start_window_s"]
     ate = _ate_m(sim.seq, tmp_path / "run")
     assert ate < 0.15, ate
     assert abs(s["td_final_s"] - (-0.012)) < max(1.5e-3, 3 * s["td_sigma_s"])

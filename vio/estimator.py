@@ -188,6 +188,7 @@ class Estimator:
         self.rate_window_s = float(cfg["imu"]["rate_window_ms"]) * 1e-3
         self.W = int(cfg["window"]["size"])
         self.t_start = None              # first state of this initialisation (window_size)
+        self.start_window_s = None       # how long the last start window lasted (summary)
         # (newest frame's t_cam, theta after its solve): a clock step's pre-step frames are
         # frozen at the offset from before the step's first frames entered (_clock_step)
         self._theta_hist: list = []
@@ -300,6 +301,7 @@ class Estimator:
         # the start window (window_size) after a motion start only: a static start knows
         # its velocity (zero) and so its scale from the first IMU samples
         self.t_start = kf.t_state if moving else None
+        self.start_window_s = None
         pose = gtsam.Pose3(gtsam.Rot3(R_wb), np.asarray(p_wb, float))
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
         self._insert_kf(kf, pose, np.asarray(v_w, float), bias)
@@ -1009,8 +1011,16 @@ class Estimator:
         n_th = len(want) - 6
         # the camera-IMU extrinsic's marginal sigma (GTSAM tangent [rot rad, trans m]) when it is a state
         ext_idx = [th0 + self.n_theta + j for j in range(6)] if self.ext else []
+        n_ext = 0
         if ext_idx and all(i in pos for i in ext_idx):
             want += [pos[i] for i in ext_idx]
+            n_ext = 6
+        # in the start window: the newest velocity's marginal (its sigma along the motion,
+        # relative to the speed, says how well the scale is known now)
+        vel_idx = [int(i) for i in np.arange(th0 - 9, th0 - 6)]
+        watch_v = self.t_start is not None and all(i in pos for i in vel_idx)
+        if watch_v:
+            want += [pos[i] for i in vel_idx]
         try:
             Hfree = H[np.ix_(fi, fi)] + 1e-12 * np.eye(fi.size)
             E = np.zeros((fi.size, len(want)))
@@ -1020,8 +1030,11 @@ class Estimator:
             pose_cov = Hinv[:6, :6]
         except (np.linalg.LinAlgError, ValueError):
             Hinv, pose_cov = None, np.full((6, 6), np.nan)
-        if Hinv is not None and len(want) > 6 + n_th:
-            self.ext_sigma = np.sqrt(np.clip(np.diag(Hinv[6 + n_th:, 6 + n_th:]), 0, None))
+        if Hinv is not None and n_ext:
+            e = slice(6 + n_th, 6 + n_th + n_ext)
+            self.ext_sigma = np.sqrt(np.clip(np.diag(Hinv[e, e]), 0, None))
+        if watch_v and Hinv is not None:
+            self._maybe_end_start_window(Hinv[-3:, -3:])
         if status in ("estimating", "step") and Hinv is not None:
             Sig = Hinv[6:6 + n_th, 6:6 + n_th]
             self.last_good_td = float(th[0])
@@ -1328,10 +1341,27 @@ class Estimator:
         0.5 m of error over the first 4 s with a 10-keyframe window). A static start knows
         its velocity, zero, and so its scale: no start window."""
         wc = self.cfg["window"]
-        if (self.t_start is not None and self.window
-                and self.window[-1].t_state - self.t_start < float(wc["start_span_s"])):
-            return max(self.W, int(wc["start_size"]))
+        if self.t_start is not None and self.window:
+            if self.window[-1].t_state - self.t_start < float(wc["start_span_s"]):
+                return max(self.W, int(wc["start_size"]))
+            self.start_window_s = float(wc["start_span_s"])
+            self.t_start = None
         return self.W
+
+    def _maybe_end_start_window(self, cov_v: np.ndarray):
+        """End the start window early once the newest velocity's sigma along the motion is
+        below window.start_exit_rel_sigma of the speed: the scale is pinned, and a longer
+        window only costs time (a 2 m/s figure-8 or a shake knows it within a second or two)."""
+        wc = self.cfg["window"]
+        v = np.asarray(self.values.atVector(V(self.window[-1].id)), float)
+        sp = float(np.linalg.norm(v))
+        if sp < float(wc["start_exit_min_speed_m_s"]):
+            return
+        u = v / sp
+        rel = float(np.sqrt(max(u @ cov_v @ u, 0.0))) / sp
+        if rel < float(wc["start_exit_rel_sigma"]):
+            self.start_window_s = float(self.window[-1].t_state - self.t_start)
+            self.t_start = None
 
     def window_full(self) -> bool:
         return len(self.window) > self.window_size()

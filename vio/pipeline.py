@@ -631,6 +631,7 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows: _RunLog, ca
         "init_details": dict(init.details if init is not None else {}, **initer.summary()),
         "frontend": info.frontend,
         "status_counts": rows.counts(),
+        "start_window_s": est.start_window_s,
         "clock_steps": _clock_steps(est.steps, rows, t_ref_ns),
         "clock_steps_retracted": [{"t_s": t_ref_ns * 1e-9 + sp["t_s"], "why": sp["retracted"]}
                                   for sp in est.steps if "retracted" in sp],
