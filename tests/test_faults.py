@@ -303,5 +303,5 @@ def test_a_diverging_estimate_reports_no_clock_step(tmp_path):
     assert len(s["clock_steps_retracted"]) == 1, s["clock_steps_retracted"]
     r = s["clock_steps_retracted"][0]
     assert "failed" in r["why"] and s["reinitialisations"][0]["reason"] in r["why"], r
-    status = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", dtype=str, usecols=4)
+    status = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", dtype=str, usecols=4, skiprows=1)
     assert "step" not in set(status)
