@@ -1158,6 +1158,15 @@ class Estimator:
         self._reopen_prior_td((float(tc["step_sigma_ms"]) * 1e-3) ** 2)
         return True
 
+    def retract_steps_since(self, t_bad: float, t_fail: float, why: str):
+        """Mark the clock steps detected at or after t_bad as retracted: they were found in an
+        estimate that failed at t_fail (vio.health's reason why) and is thrown away. They
+        stay in self.steps (the summary lists them with the reason) but are not steps."""
+        for sp in self.steps:
+            if "retracted" not in sp and sp["t_s"] >= t_bad:
+                sp["retracted"] = (f"the estimate failed {t_fail - sp['t_s']:.2f} s later "
+                                   f"({why}): found in the diverging estimate, not a clock step")
+
     def _prior_theta_cov(self):
         if self.prior is None or T(0) not in self.prior.keys:
             s = self.cfg["td"]["prior_sigma_ms"] * 1e-3

@@ -326,7 +326,8 @@ def _triangulate_pair(P0, P1, x0, x1):
 
 
 def _sampson(R, t, x0h, x1h):
-    """Sampson distances (normalised units) of the pairs (x0h, x1h) under E = [t]x R."""
+    """Sampson distances (normalised units) of the pairs (x0h, x1h) under E = [t]x R.
+    (cv2.sampsonDistance takes one pair per call: this is the vectorised form.)"""
     E = _skew(t) @ R
     Ex0 = x0h @ E.T
     Etx1 = x1h @ E

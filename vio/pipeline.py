@@ -531,10 +531,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             # velocity as a time offset would (measured: a false +71 ms step 0.23 s before
             # the failure check fired), so it is not reported as a step
             t_bad = float(good.t_state) if good is not None else now.t_state - float(fc["rewind_s"])
-            for sp in est.steps:
-                if "retracted" not in sp and sp["t_s"] >= t_bad:
-                    sp["retracted"] = (f"the estimate failed {now.t_state - sp['t_s']:.2f} s later "
-                                       f"({why}): found in the diverging estimate, not a clock step")
+            est.retract_steps_since(t_bad, now.t_state, why)
             print(f"vio run: the estimate failed at t = {now.t_state:.2f} s ({why}); "
                   f"re-initialising", file=sys.stderr)
             td_good = good.td if good is not None else est.last_good_td
