@@ -26,8 +26,8 @@ import numpy as np
 
 import vio  # noqa: F401  (single-threaded BLAS before numpy work)
 from vio.pipeline import run_sequence
-from vio_datasets.sim import simulate
-from vio_eval.cli_eval import evaluate_run
+from vio.datasets.sim import simulate
+from vio.eval.cli_eval import evaluate_run
 
 
 def td_rows(run):

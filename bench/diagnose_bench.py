@@ -12,7 +12,7 @@ the end: true effects named on >= 90 % of the sequences, ATE falls >= 30 % where
 is present, nothing above 0.5 on the clean control.
 
 The fix command of a round configures exactly the probe run the diagnosis already made for
-that effect (td online + the run's models + the effect; vio_eval.diagnose.probe_plan), so the
+that effect (td online + the run's models + the effect; vio.eval.diagnose.probe_plan), so the
 benchmark copies RUN/diagnosis/probe_<effect> to the fix command's --out instead of running
 it a second time (--rerun-fixes runs it through the real `vio` parser instead).
 
@@ -60,7 +60,7 @@ MAX_ROUNDS = 4
 
 
 def _ate(run):
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     try:
         return float(evaluate_run(run, plots=False)["ate_rmse_m"])
     except Exception as err:   # noqa: BLE001 - a benchmark row, not a crash
@@ -100,7 +100,7 @@ def _params(summary: dict, truth: dict, effects: list) -> list[str]:
 
 def _fix_run(finding: dict, rerun: bool) -> Path:
     """The fix command's run: the diagnosis's probe when it already is that run (the finding's
-    fix_run, vio_eval.diagnose), copied to the command's --out; else run through the real parser."""
+    fix_run, vio.eval.diagnose), copied to the command's --out; else run through the real parser."""
     import shutil
     from vio.cli import build_parser
     parser, modules = build_parser()
@@ -116,8 +116,8 @@ def _fix_run(finding: dict, rerun: bool) -> Path:
 
 def run_case(name, out: Path, seed: int, rerun_fixes: bool = False) -> dict:
     from vio.pipeline import run_sequence
-    from vio_datasets.sim import simulate
-    from vio_eval.diagnose import diagnose_run
+    from vio.datasets.sim import simulate
+    from vio.eval.diagnose import diagnose_run
 
     effects, sim_kw = CASES[name]
     tag = name.replace("+", "_")

@@ -59,7 +59,7 @@ def read_source(path: Path):
 
 
 def t0_ns_from_eqvio() -> int:
-    from vio_datasets.eqvio import read_eqvio, stamp_text_to_ns
+    from vio.datasets.eqvio import read_eqvio, stamp_text_to_ns
     return stamp_text_to_ns(read_eqvio().meta["t0_abs"])
 
 

@@ -1,7 +1,7 @@
 """Faults benchmark (issue: survive what real recordings do).
 
 Simulates clean sequences (several routes and seeds; camera stamps 12 ms late: td = -12 ms),
-injects one fault at a time into a copy of the folder (vio_datasets.sim.faults), runs
+injects one fault at a time into a copy of the folder (vio.datasets.sim.faults), runs
 `vio run` from td_init = 0 and prints per fault: ATE (SE3) against the clean run's, the final
 td error and what the run reported (IMU gap counters, complete flag, errors). Nothing
 asserted; CPU seconds per run with OMP_NUM_THREADS=1.
@@ -25,7 +25,7 @@ NO_OUT = {"output": {"mcap": False, "progress": False}}
 
 
 def faults_table():
-    from vio_datasets.sim import faults as F
+    from vio.datasets.sim import faults as F
     return [
         ("IMU gap 0.4 s", lambda d: F.drop_imu(d, 10.0, 10.4), TD_MS),
         ("IMU gap 2.0 s", lambda d: F.drop_imu(d, 10.0, 12.0), TD_MS),
@@ -42,8 +42,8 @@ def faults_table():
 
 def run_one(d: Path, out: Path, td_true_ms: float, cfg: dict | None = None):
     from vio.pipeline import run_sequence
-    from vio_datasets.errors import VioError
-    from vio_eval.cli_eval import evaluate_run
+    from vio.errors import VioError
+    from vio.eval.cli_eval import evaluate_run
     try:
         s = run_sequence(d, out, progress=False, td_init_ms=0.0, **NO_OUT, **(cfg or {}))
     except VioError as e:
@@ -78,7 +78,7 @@ def main():
     ap.add_argument("--duration", type=float, default=24.0)
     ap.add_argument("--out", default="/tmp/faults_bench")
     a = ap.parse_args()
-    from vio_datasets.sim import core as sim_core
+    from vio.datasets.sim import core as sim_core
     out = Path(a.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

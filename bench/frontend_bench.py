@@ -5,8 +5,8 @@ by pytest.
   .venv/bin/python bench/frontend_bench.py                 # plane scene + simulator
   .venv/bin/python bench/frontend_bench.py --duration 60   # the issue's 60 s sequences
 
-Sources: (1) the textured plane of vio_datasets.sim.plane (exact truth for any tracked point) with
-an auto-exposure-like brightness swing; (2) the project's simulator (vio_datasets.sim) with
+Sources: (1) the textured plane of vio.datasets.sim.plane (exact truth for any tracked point) with
+an auto-exposure-like brightness swing; (2) the project's simulator (vio.datasets.sim) with
 images, slalom 3.4 m/s and figure8, auto-exposure 1-20 ms, when it is installed.
 Timing is the front end only (image rendering/loading excluded), single process.
 """
@@ -38,9 +38,9 @@ def machine() -> str:
 
 
 def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
-    from vio_factors.camera import CameraModel
+    from vio.factors.camera import CameraModel
     from vio.frontend import KltFrontend
-    from vio_datasets.sim.plane import PlaneScene, default_calib
+    from vio.datasets.sim.plane import PlaneScene, default_calib
 
     cam = CameraModel(default_calib())
     scene = PlaneScene(cam, seed=11)
@@ -84,10 +84,10 @@ def bench_plane(n_frames: int, config: dict, speed: float = 1.5) -> dict:
 
 
 def bench_sim(route: str, speed: float, duration: float, config: dict) -> dict:
-    from vio_datasets.sim.core import simulate
+    from vio.datasets.sim.core import simulate
     from vio.frontend import KltFrontend
-    from vio_eval.frontend_eval import score_against_simulation
-    from vio_factors.camera import CameraModel
+    from vio.eval.frontend_eval import score_against_simulation
+    from vio.factors.camera import CameraModel
 
     t0 = time.perf_counter()
     sim = simulate(route=route, speed=speed, duration=duration, seed=0, images=True,
@@ -131,7 +131,7 @@ def main() -> int:
           f"velocity error median {100 * p['vel_rel_err_median']:.1f} %")
     if not args.no_sim:
         try:
-            import vio_datasets.sim.images  # noqa: F401
+            import vio.datasets.sim.images  # noqa: F401
         except ImportError as exc:
             print(f"simulator with images not available ({exc}); skipped")
         else:

@@ -79,7 +79,7 @@ def park_drift(seq: Path, run: Path):
     at the start, or None when the sequence does not start parked."""
     import numpy as np
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from vio_datasets.io import load_sequence
+    from vio.datasets.io import load_sequence
     gt = load_sequence(seq).gt
     if gt is None or gt.v is None:
         return None

@@ -17,17 +17,17 @@ import json
 import time
 from pathlib import Path
 
-from vio_datasets.timefmt import td_words
-from vio_eval.compare import compare
-from vio_eval.sweep import make_grid, run_sweep
+from vio.datasets.timefmt import td_words
+from vio.eval.compare import compare
+from vio.eval.sweep import make_grid, run_sweep
 
 
 def geometric_ceiling(out: Path, cells, td_s: float) -> dict:
     """The slope a pure time shift would give: each sweep sequence's ground truth, shifted by
     td (the estimate shows the truth of |td| earlier), evaluated exactly like the runs."""
     import numpy as np
-    from vio_datasets.io import load_sequence
-    from vio_eval import metrics as M
+    from vio.datasets.io import load_sequence
+    from vio.eval import metrics as M
     v, e = [], []
     for seq in sorted({c["seq"] for c in cells}):
         s = load_sequence(out / "seqs" / seq)

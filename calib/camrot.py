@@ -2,7 +2,7 @@
 
 For each pair of consecutive frames, the matched observations (from tracks.csv, or from a
 small pairwise KLT when only images exist) are undistorted with the calibrated camera
-(vio_factors.camera.CameraModel.undistort) and the inter-frame rotation is fitted:
+(vio.factors.camera.CameraModel.undistort) and the inter-frame rotation is fitted:
 
 * rotation only (orthogonal Procrustes on unit bearings, scipy's Rotation.align_vectors,
   inliers from a RANSAC homography on normalised coordinates, which for a pure rotation is
@@ -28,9 +28,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from vio_datasets.errors import VioError
-from vio_datasets.types import CameraCalib, CameraFrames, Tracks
-from vio_factors.camera import CameraModel
+from vio.errors import VioError
+from vio.datasets.types import CameraCalib, CameraFrames, Tracks
+from vio.factors.camera import CameraModel
 
 METHOD_NONE, METHOD_ROTATION, METHOD_ESSENTIAL = 0, 1, 2
 

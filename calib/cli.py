@@ -4,7 +4,7 @@ pin td down (exit status 2, td_s null) instead of printing a confident wrong num
 
 Exit status: 0 a value was returned, 2 the gate refused. `--json` prints exactly one JSON
 object {"td_s", "rho", "prominence", "refused", "reason", ...} on stdout.
-This module only parses arguments, calls vio_calib.td_calib and prints.
+This module only parses arguments, calls vio.calib.td_calib and prints.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 EXIT_OK, EXIT_REFUSED = 0, 2
 
@@ -32,14 +32,14 @@ def add_arguments(p) -> None:
 
 
 def _load(path: str):
-    from vio_datasets.io import load_sequence  # lazy: keeps `vio --help` fast
+    from vio.datasets.io import load_sequence  # lazy: keeps `vio --help` fast
     if not Path(path).exists():
         raise VioError(f"{path}: no such sequence folder")
     return load_sequence(path)
 
 
 def _text(res, seq_name: str) -> str:
-    from vio_datasets.timefmt import td_words
+    from vio.datasets.timefmt import td_words
     lines = []
     if res.refused:
         lines.append(f"calib-td {seq_name}: REFUSED, no td returned: {res.reason}")
@@ -64,7 +64,7 @@ def write_plot(res, png: str | Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from vio_datasets.timefmt import td_words
+    from vio.datasets.timefmt import td_words
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(7, 3.5))

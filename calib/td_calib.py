@@ -1,12 +1,12 @@
 """Offline camera-IMU time offset td by cross-correlating rotation rates (issue 7).
 
 The gyro rate (imu0, rotated into the body frame) is correlated against the camera-derived
-rotation rate between consecutive frames (vio_calib.camrot). Both are resampled onto ONE
+rotation rate between consecutive frames (vio.calib.camrot). Both are resampled onto ONE
 uniform grid over their overlap only (never extrapolated), the gyro first box-filtered over
 one frame interval (the camera's frame-to-frame rotation is the mean rate over the
 interval; the box is symmetric, so it adds no delay). The lag of the normalised
 cross-correlation peak (equal window at every lag, parabolic sub-sample refinement) gives
-the offset, and a gate refuses when the motion does not pin it down (vio_calib.xcorr.gate).
+the offset, and a gate refuses when the motion does not pin it down (vio.calib.xcorr.gate).
 
 Sign: t_imu = t_cam + td. Camera stamps late by d  =>  c(t) = g(t - d)  =>  lag +d  =>  td = -d.
 
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 from . import xcorr
 from .camrot import CamRates, RotFitConfig, camera_rates
@@ -175,7 +175,7 @@ def gyro_body(seq) -> tuple[np.ndarray, np.ndarray]:
 def calibrate_td(seq, max_lag_ms: float = 100.0, grid_hz: float | None = None, signal: str = "auto",
                  thresholds: xcorr.GateThresholds = xcorr.GateThresholds(),
                  rot_cfg: RotFitConfig = RotFitConfig(), progress: bool = False) -> CalibResult:
-    """td of a vio_datasets.types.Sequence (see the module docstring); never raises for
+    """td of a vio.datasets.types.Sequence (see the module docstring); never raises for
     poor motion, it refuses (CalibResult.refused with a sentence in .reason)."""
     if seq.imu is None or len(seq.imu) < 2:
         raise VioError("the sequence has no IMU samples, so td cannot be calibrated")

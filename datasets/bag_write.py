@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import VioError
+from vio.errors import VioError
 from .types import Sequence
 
 FORMATS = ("ros1", "ros2", "ros2-mcap", "mcap")

@@ -8,7 +8,7 @@ inspected, edited and rerun with ``vio run SEQ``.
     vio convert eqvio --out SEQ [--delay-cam-ms 15]    (EuRoC V1_01_easy, 30 s, shipped in gtsam)
     vio convert eqvio_processed_30s.csv --out SEQ      (the same, from an EqVIO processed CSV)
 
-``eqvio`` is gtsam's Data/eqvio_processed_30s.csv (vio_datasets.eqvio): IMU and undistorted
+``eqvio`` is gtsam's Data/eqvio_processed_30s.csv (vio.datasets.eqvio): IMU and undistorted
 feature tracks, calibration included, no images. --delay-cam-ms X writes its camera stamps X ms
 later than recorded (the true td becomes about -X ms; EuRoC itself is synchronised); the
 folder's NOTES.txt says so.
@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import VioError
+from vio.errors import VioError
 from .timefmt import td_words
 
 

@@ -2,7 +2,7 @@
 EqVIO (``gtsam/Data/eqvio_processed_30s.csv``), read into the project's Sequence or written as
 a sequence folder of shared/FORMATS.md.
 
-    from vio_datasets.eqvio import gtsam_eqvio_path, load_eqvio, write_eqvio_sequence
+    from vio.datasets.eqvio import gtsam_eqvio_path, load_eqvio, write_eqvio_sequence
     seq = load_eqvio()                                   # the file inside the installed gtsam
     write_eqvio_sequence("V101_30s")                     # SEQ/mav0/{imu0,cam0}/..., SEQ/NOTES.txt
     write_eqvio_sequence("V101_late15", delay_cam_ms=15) # camera stamps written 15 ms late
@@ -46,7 +46,7 @@ recorded, i.e. what a camera whose stamps are X ms late would produce: the true 
 is td_recording - X (t_imu = t_cam + td; EuRoC is hardware-synchronised, td_recording ~ 0).
 
 Validation (every problem a SequenceError naming the file and the 1-based line, as
-vio_datasets.io does): missing header columns, wrong column count, unknown row types,
+vio.datasets.io does): missing header columns, wrong column count, unknown row types,
 non-numeric fields, NaN/inf, a truncated last line, non-monotonic or duplicate IMU stamps,
 observations of one frame with different stamps, frames out of order, duplicate (frame,
 landmark) observations, missing or contradictory meta keys. repair=True drops or sorts what is
@@ -66,7 +66,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SequenceError, VioError
+from vio.errors import SequenceError, VioError
 from .types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence, Tracks
 
 __all__ = ["EQVIO_FILE", "IMAGE_SIZE", "EUROC_IMU_NOISE", "EqvioData", "gtsam_eqvio_path",
@@ -470,7 +470,7 @@ def _outside_image(uv: np.ndarray) -> int:
 def _annotate_yaml(path: Path, comment: str, notes: list) -> None:
     """Replace write_sequence's generic comment and add '#' lines under it."""
     text = path.read_text()
-    old = "comment: written by vio_datasets.io.write_sequence\n"
+    old = "comment: written by vio.datasets.io.write_sequence\n"
     new = f"comment: {comment}\n" + "".join(f"# {n}\n" for n in notes)
     path.write_text(text.replace(old, new, 1) if old in text else new + text)
 
@@ -497,7 +497,7 @@ def write_eqvio_sequence(out, path=None, delay_cam_ms: float = 0.0,
                     f"gyro random walk {n['gyroscope_random_walk']}, accel random walk "
                     f"{n['accelerometer_random_walk']}). The file's eqf.input_var_* are EqF",
                     "filter tuning, not plainly per-sample variances of this IMU (see",
-                    "vio_datasets.eqvio.EUROC_IMU_NOISE), so they are not used."])
+                    "vio.datasets.eqvio.EUROC_IMU_NOISE), so they are not used."])
     outside = _outside_image(seq.tracks.uv)
     _annotate_yaml(mav / "cam0" / "sensor.yaml",
                    "EuRoC V1_01_easy cam0 from gtsam's eqvio_processed_30s.csv",
@@ -514,7 +514,7 @@ def write_eqvio_sequence(out, path=None, delay_cam_ms: float = 0.0,
         "wheel.",
         f"source: {src}",
         f"source sha256: {sha}",
-        f"converted by vio_datasets.eqvio (vio convert eqvio); t0_abs = "
+        f"converted by vio.datasets.eqvio (vio convert eqvio); t0_abs = "
         f"{data.meta.get('t0_abs', '?')} s",
         f"imu0: {len(seq.imu)} samples at {seq.imu_calib.rate_hz:g} Hz; cam0: {len(seq.frames)} "
         f"frames at {seq.cam.rate_hz:g} Hz, {len(seq.tracks)} observations of "

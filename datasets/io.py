@@ -41,7 +41,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import numpy as np
 import yaml
 
-from .errors import SequenceError, VioError
+from vio.errors import SequenceError, VioError
 from .types import (CameraCalib, CameraFrames, GroundTruth, ImuCalib, ImuData, Sequence,
                     Tracks)
 
@@ -996,7 +996,7 @@ def _matrix_yaml(T) -> str:
 def _imu_yaml(c: ImuCalib) -> str:
     return ("#Default imu sensor yaml file\n"
             "sensor_type: imu\n"
-            "comment: written by vio_datasets.io.write_sequence\n\n"
+            "comment: written by vio.datasets.io.write_sequence\n\n"
             "# Sensor extrinsics wrt. the body-frame.\n"
             + _matrix_yaml(c.T_BS) +
             f"rate_hz: {_rate(c.rate_hz)}\n\n"
@@ -1015,7 +1015,7 @@ def _cam_yaml(c: CameraCalib) -> str:
     w, h = (int(v) for v in c.resolution)
     return ("# General sensor definitions.\n"
             "sensor_type: camera\n"
-            "comment: written by vio_datasets.io.write_sequence\n\n"
+            "comment: written by vio.datasets.io.write_sequence\n\n"
             "# Sensor extrinsics wrt. the body-frame.\n"
             + _matrix_yaml(c.T_BS) +
             "\n# Camera specific definitions.\n"

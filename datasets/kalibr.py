@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .errors import SequenceError, VioError
+from vio.errors import SequenceError, VioError
 from .types import CameraCalib, ImuCalib, Sequence
 
 _DIST_FROM_KALIBR = {"radtan": "radial-tangential", "equidistant": "equidistant",
@@ -162,7 +162,7 @@ def load_kalibr_camchain(path: str | Path, cam: str = "cam0",
 
 
 # ---------------------------------------------------------------------------------------------
-# EuRoC sensor.yaml: read by vio_datasets.io (the project's one EuRoC reader)
+# EuRoC sensor.yaml: read by vio.datasets.io (the project's one EuRoC reader)
 
 def load_euroc_camera(path: str | Path) -> CameraCalib:
     from .io import load_cam_yaml

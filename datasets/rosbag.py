@@ -11,7 +11,7 @@ What is taken from a recording:
   is zero are dropped and counted; stamps that go backwards are counted and the stream
   re-sorted by header stamp; exact repeats are dropped; IMU samples sharing a stamp with
   different values (a burst stamped at arrival, the imu_batch effect) are kept in arrival
-  order, as vio_datasets.io keeps them (``Sequence.counters`` names each kind);
+  order, as vio.datasets.io keeps them (``Sequence.counters`` names each kind);
 * images are decoded to 8-bit grey (mono8, mono16 >> 8, bgr8/rgb8/bgra8/rgba8, bayer, yuv422,
   and CompressedImage via cv2.imdecode).
 
@@ -41,7 +41,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from .errors import VioError
+from vio.errors import VioError
 from .types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
 
 IMU_TYPES = {"sensor_msgs/msg/Imu"}
@@ -476,7 +476,7 @@ def _order(t: np.ndarray, topic: str, counters: dict, values: np.ndarray | None 
     """Indices that sort by header stamp (stable: arrival order kept among equal stamps) and
     drop repeats; counts both. With ``values`` (IMU), messages sharing a stamp but not their
     values are a burst stamped at arrival (the imu_batch effect): kept and counted as
-    ``<topic>:equal_stamp_samples``, as vio_datasets.io does for imu0/data.csv; only a
+    ``<topic>:equal_stamp_samples``, as vio.datasets.io does for imu0/data.csv; only a
     repeat of both stamp and values is a duplicate. Steps longer than gap_factor nominal
     periods are counted as ``<topic>:gaps`` (io's rule)."""
     def count(key, n):

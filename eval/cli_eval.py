@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import SequenceError, VioError
-from vio_datasets.jsonout import jsonable
-from vio_eval import metrics as M
-from vio_eval.tdreport import td_report
-from vio_eval.tum import read_tum
+from vio.errors import SequenceError, VioError
+from vio.datasets.jsonout import jsonable
+from vio.eval import metrics as M
+from vio.eval.tdreport import td_report
+from vio.eval.tum import read_tum
 
 
 RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")
@@ -43,9 +43,9 @@ class Reference:
 
 def _io():
     try:
-        from vio_datasets import io
+        from vio.datasets import io
     except ImportError:
-        raise VioError("reading a sequence folder or EuRoC ground truth needs vio_datasets.io, which is not "
+        raise VioError("reading a sequence folder or EuRoC ground truth needs vio.datasets.io, which is not "
                        "available in this build; pass --gt with a TUM ground-truth file instead") from None
     return io
 
@@ -150,7 +150,7 @@ def evaluate_run(run_dir, gt=None, *, alignment: str = "se3", rpe_lengths_m=None
     keep = ("td_mode", "models", "td_final_s", "td_sigma_s", "frames", "duration_s", "wall_time_s", "realtime_factor", "counters")
     out["summary"] = {k: summary[k] for k in keep if k in summary}
     if plots:
-        from vio_eval import plots as P
+        from vio.eval import plots as P
         rep = ev.ate[alignment]
         figs = out.setdefault("figures", [])
         P.plot_trajectory_top(ev.assoc.gt.p, [(f"estimate ({alignment.upper()}-aligned)", rep.est_aligned.p)],

@@ -6,17 +6,17 @@ overlay figure DIR/compare.png (both trajectories vs ground truth; td over time 
 Runs go to DIR/fixed and DIR/online (each a full run directory with its own eval.json).
 
 Sign convention: t_imu = t_cam + td; td = -12 ms means the camera stamps are 12 ms late.
-This module orchestrates and prints; the metrics are vio_eval.metrics, the estimator is vio.
+This module orchestrates and prints; the metrics are vio.eval.metrics, the estimator is vio.
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from vio_datasets.errors import VioError
-from vio_datasets.jsonout import jsonable
-from vio_eval.cli_eval import evaluate_run, load_reference
-from vio_eval.tdreport import read_td_csv, td_words
+from vio.errors import VioError
+from vio.datasets.jsonout import jsonable
+from vio.eval.cli_eval import evaluate_run, load_reference
+from vio.eval.tdreport import read_td_csv, td_words
 
 MODES = ("fixed", "online")
 
@@ -150,7 +150,7 @@ def compare(seq, out_dir, *, td_init_ms: float = 0.0, config=None, gt=None, mode
     out = {"sequence": str(seq), "ground_truth": ref.source, "td_init_ms": float(td_init_ms), "alignment": alignment,
            "td_true_s": td_true, "modes": rows, "table": table}
     if plots:
-        from vio_eval import plots as P
+        from vio.eval import plots as P
         curves = [(f"td {m} (ATE {rows[m]['ate_rmse_m'] * 1e3:.1f} mm)", evals[m].ate[alignment].est_aligned.p) for m in MODES]
         gt_p = evals[MODES[0]].assoc.gt.p
         P.plot_compare(gt_p, curves, series, out_dir / "compare.png",

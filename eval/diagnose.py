@@ -27,7 +27,7 @@ and once per continuous effect the run does not model, with that one parameter a
 (RUN/diagnosis/probe_<effect>/; each reused while newer than the run). One at a time, because
 switching every model on at once spreads the information over all of them (td's sigma 1 ms
 where td alone gets 0.1 ms on a 1.2 m/s figure-8). Each parameter is scored by how far it is
-from its no-model value in its own sigma AND by how much it moves td (vio_eval.diagnose_checks),
+from its no-model value in its own sigma AND by how much it moves td (vio.eval.diagnose_checks),
 and gets a verdict with honest power: present (size +- sigma), absent (with the smallest size
 this data would have detected) or not testable here (and what motion or duration would make
 it testable). The run's own numbers (td against exposure and time, residuals against image
@@ -47,11 +47,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import VioError
-from vio_datasets.jsonout import jsonable
-from vio_datasets.timefmt import td_words
-from vio_eval import diagnose_checks as C
-from vio_eval.report import read_json as _json, write_report
+from vio.errors import VioError
+from vio.datasets.jsonout import jsonable
+from vio.datasets.timefmt import td_words
+from vio.eval import diagnose_checks as C
+from vio.eval.report import read_json as _json, write_report
 
 EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics",
            "clock_step")
@@ -100,7 +100,7 @@ def fix_command(sequence: str, run_dir: Path, models: list, effect: str) -> str:
 # ------------------------------------------------------------------ evaluation (optional)
 def _error_vs_speed(run_dir: Path, seq) -> tuple[dict | None, tuple | None]:
     """(fit, (speeds, errors)) from RUN/eval.json when it is newer than the trajectory,
-    otherwise computed with vio_eval.metrics against the sequence's ground truth (nothing
+    otherwise computed with vio.eval.metrics against the sequence's ground truth (nothing
     written); (None, None) without ground truth."""
     traj = run_dir / "trajectory.tum"
     ej = run_dir / "eval.json"
@@ -112,8 +112,8 @@ def _error_vs_speed(run_dir: Path, seq) -> tuple[dict | None, tuple | None]:
             return evs, ((seg.get("speed_mps"), seg.get("error_m")) if seg.get("speed_mps") else None)
     if seq is None or seq.gt is None or not traj.is_file():
         return None, None
-    from vio_eval import metrics as M
-    from vio_eval.tum import read_tum
+    from vio.eval import metrics as M
+    from vio.eval.tum import read_tum
     try:
         ev = M.evaluate(read_tum(traj), M.poses_from_groundtruth(seq.gt))
     except VioError:
@@ -161,7 +161,7 @@ def _probe_with_fix_config(probes: dict, models: list, effect: str) -> str | Non
 def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: float, reuse: bool,
               progress: bool) -> dict:
     """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir'} or {'error'}."""
-    from vio_eval.tdreport import read_td_csv
+    from vio.eval.tdreport import read_td_csv
     pdir = run_dir / DIAG_DIR / f"{PROBE_PREFIX}{key}"
     ps = pdir / "summary.json"
     rs = run_dir / "summary.json"
@@ -195,12 +195,12 @@ def baseline_of(run_dir: Path) -> Path | None:
 
 
 def _structure(run_dir: Path, seq, baseline) -> dict | None:
-    """Where the remaining error is (vio_eval.error_structure), against the sequence's ground
+    """Where the remaining error is (vio.eval.error_structure), against the sequence's ground
     truth; with the run before the fix, whether the fix helped less than half."""
     if seq.gt is None or not (run_dir / "trajectory.tum").is_file():
         return None
-    from vio_eval import metrics as M
-    from vio_eval.error_structure import run_error_structure
+    from vio.eval import metrics as M
+    from vio.eval.error_structure import run_error_structure
     try:
         st = run_error_structure(run_dir, M.poses_from_groundtruth(seq.gt), baseline)
     except VioError as err:
@@ -216,7 +216,7 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
     RUN/report.html, returns the diagnosis dict. ``baseline``: the run before the fix that
     made RUN (default: found from RUN's name, see baseline_of), for the error structure."""
     from vio.pipeline import load_source
-    from vio_eval.tdreport import exposure_rows, read_td_csv
+    from vio.eval.tdreport import exposure_rows, read_td_csv
 
     run_dir = Path(run_dir).resolve()
     summary = _json(run_dir / "summary.json")
@@ -360,7 +360,7 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
 
 
 def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, grid, evs, segments, probe_of):
-    from vio_eval import diagnose_plots as P
+    from vio.eval import diagnose_plots as P
     for f in findings:
         name = f["effect"]
         c = checks[name]
@@ -391,7 +391,7 @@ def _draw(ddir, findings, checks, seq, td_series, est_rows, own_exp, row_fit, gr
                                    td_series.t_s if td_series is not None else None,
                                    td_series.td_s if td_series is not None else None)
             elif name == "clock_step":
-                from vio_eval.plots import plot_td_over_time
+                from vio.eval.plots import plot_td_over_time
                 series = td_series if td_series is not None and "step" in set(td_series.status) \
                     else (pr or {}).get("td")
                 if series is None:
@@ -427,7 +427,7 @@ def rank_findings(findings: list, checks: dict) -> list:
 
 
 def _status(c: dict) -> str:
-    """The verdict of a check: parameter checks carry their own (vio_eval.diagnose_checks.verdict);
+    """The verdict of a check: parameter checks carry their own (vio.eval.diagnose_checks.verdict);
     counted input-side checks are present above the threshold, absent below it."""
     if c.get("status"):
         return c["status"]
@@ -498,7 +498,7 @@ def add_arguments(p) -> None:
     p.add_argument("run", metavar="RUN|SEQ",
                    help="run directory written by `vio run` (summary.json, td.csv, residuals.npz, trajectory.tum), "
                         "or a sequence (folder, .bag, ROS2 bag folder, .mcap): then only the input-side checks run, "
-                        "no run needed (vio_eval.diagnose_seq)")
+                        "no run needed (vio.eval.diagnose_seq)")
     p.add_argument("--sequence", default=None, help="the run's input (default: the sequence named in RUN/summary.json)")
     p.add_argument("--no-probe", action="store_true",
                    help="do not run the probes (td online with the run's models, then one of exposure, clock_drift, "
@@ -517,14 +517,14 @@ def add_arguments(p) -> None:
                         "sequence, not inside it: a sequence folder may be read-only); a run's diagnosis always goes "
                         "into RUN")
     try:
-        from vio_datasets.rosbag import add_recording_arguments
+        from vio.datasets.rosbag import add_recording_arguments
         add_recording_arguments(p)
     except ImportError:
         pass
 
 
 def main(args) -> int:
-    from vio_eval import diagnose_seq
+    from vio.eval import diagnose_seq
     if not (Path(args.run) / "summary.json").is_file():
         if diagnose_seq.is_sequence(args.run):
             return diagnose_seq.main_sequence(args)

@@ -13,7 +13,7 @@ The thresholds were chosen on simulated clean and effect runs so that a clean ru
 confidence above 0.5 (tests/test_diagnose.py checks it).
 
 Sign convention: t_imu = t_cam + td. This module does not read files, plot or run the
-estimator (see vio_eval.diagnose).
+estimator (see vio.eval.diagnose).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import math
 import numpy as np
 from scipy import stats
 
-from vio_datasets.timefmt import td_words
+from vio.datasets.timefmt import td_words
 
 Z0 = 4.0            # [sigma] z at which the statistical factor is 0.5
 Z_WIDTH = 0.7       # [sigma] logistic width of the statistical factor

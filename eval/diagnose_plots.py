@@ -1,5 +1,5 @@
 """PNG figures of the evidence behind each `vio diagnose` finding, written to RUN/diagnosis/
-(matplotlib object API on an Agg canvas, as vio_eval.plots). Every number drawn is passed in;
+(matplotlib object API on an Agg canvas, as vio.eval.plots). Every number drawn is passed in;
 nothing is computed here beyond binning for display. Titles carry units and the td sign.
 """
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from vio_eval.plots import TD_SIGN
+from vio.eval.plots import TD_SIGN
 
 
 def _fig(ncols=2, size=(11.0, 4.5)):

@@ -2,7 +2,7 @@
 
 On the loaded sequence only (no estimator run) it measures
   imu_batch        the IMU stamp-difference histogram and the bursts of equal stamps
-                   (vio_eval.diagnose_checks.imu_burst_check, vio.preprocess.find_bursts)
+                   (vio.eval.diagnose_checks.imu_burst_check, vio.preprocess.find_bursts)
   frame_drops      the sensor frame counter (cam0/sequence.csv) against the camera stamps
                    (diagnose_checks.frame_drop_check)
   exposure         the spread of cam0/exposure.csv (5-95 %)
@@ -37,17 +37,17 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_calib.xcorr import GateThresholds
-from vio_datasets.errors import VioError
-from vio_datasets.jsonout import jsonable
-from vio_datasets.types import ImuData
-from vio_eval import diagnose_checks as C
-from vio_eval.diagnose import CLEAN_THRESHOLD
+from vio.calib.xcorr import GateThresholds
+from vio.errors import VioError
+from vio.datasets.jsonout import jsonable
+from vio.datasets.types import ImuData
+from vio.eval import diagnose_checks as C
+from vio.eval.diagnose import CLEAN_THRESHOLD
 
 EFFECTS = ("imu_batch", "frame_drops", "time_offset", "exposure", "clock_drift", "rolling_shutter",
            "extrinsics", "clock_step")
 INPUT_EFFECTS = ("imu_batch", "frame_drops")     # decided from the stamps alone
-# the same line between "present" and "absent" as `vio diagnose RUN` (vio_eval.diagnose)
+# the same line between "present" and "absent" as `vio diagnose RUN` (vio.eval.diagnose)
 PRESENT_CONFIDENCE = CLEAN_THRESHOLD
 
 WINDOW_S = 2.0              # [s] excitation window: the ~1.5 s blocks calib-td scores td on, rounded up
@@ -83,9 +83,9 @@ PLOT_NAME = "excitation.png"
 def is_sequence(path) -> bool:
     """A sequence folder (mav0/), a TUM-VI export, or a ROS1/ROS2 bag / MCAP file that
     vio.pipeline.load_source reads."""
-    from vio_datasets.io import find_mav0
-    from vio_datasets.kalibr import is_tumvi
-    from vio_datasets.rosbag import is_recording
+    from vio.datasets.io import find_mav0
+    from vio.datasets.kalibr import is_tumvi
+    from vio.datasets.rosbag import is_recording
     p = Path(path)
     if not p.exists():
         return False
@@ -232,7 +232,7 @@ def still_periods(seq, cfg: dict) -> dict:
     steps of STILL_STEP_S: the union of the passing spans, and whether it passes at the first
     frame (where the run tries static initialisation first)."""
     from vio.init import static_init
-    from vio_datasets.types import Tracks
+    from vio.datasets.types import Tracks
     still_s = float(cfg["init"]["still_s"])
     imu, imc = seq.imu, seq.imu_calib
     it = np.asarray(imu.t_ns, np.int64)
@@ -381,7 +381,7 @@ def diagnose_sequence(seq_path, *, seq=None, config=None, run_dir=None, models=(
     whose model is among ``models`` is marked modelled and gets no fix."""
     from vio.pipeline import load_source
     from vio.preprocess import find_bursts
-    from vio_configs import load_config
+    from vio.configs.loader import load_config
 
     cfg = load_config(config)
     if seq is None:
@@ -570,7 +570,7 @@ def failure_hint(d: dict, seq_arg=None) -> str:
 
 
 def main_sequence(args) -> int:
-    """`vio diagnose SEQ` (called by vio_eval.diagnose.main)."""
+    """`vio diagnose SEQ` (called by vio.eval.diagnose.main)."""
     recording = {k: getattr(args, k, None) for k in ("calib", "imu_calib", "imu_topic", "image_topic")}
     d = diagnose_sequence(args.run, recording=recording)
     out = write_diagnosis(d, args.out or default_out_dir(args.run), plots=not getattr(args, "no_plots", False))

@@ -3,7 +3,7 @@
 When adding a model lowers the ATE by less than half (issue 15: `time_offset` recovered td to
 +7.95 +- 0.09 ms on a figure-8 after an 8 s parked start, and ATE only fell 0.71 -> 0.60 m), the
 remaining error has a structure that says where to look next. This module measures it on the
-estimate paired with the ground truth (vio_eval.metrics does the pairing, the SE3/Sim3
+estimate paired with the ground truth (vio.eval.metrics does the pairing, the SE3/Sim3
 Umeyama alignments, the error-against-speed fit and the pose-lag search; none of that is
 re-implemented here):
 
@@ -46,8 +46,8 @@ import numpy as np
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.errors import VioError
-from vio_eval import metrics as M
+from vio.errors import VioError
+from vio.eval import metrics as M
 
 # ----------------------------------------------------------------------------- thresholds
 # events found in the ground-truth speed
@@ -78,7 +78,7 @@ SIM3_GAIN_MIN = 0.25        # [-] Sim3 must remove at least a quarter of the SE3
                             # to be what the error is (issue 15: "Sim3 ATE much lower")
 SCALE_SPAN_MIN_S = 10.0     # [s] the span after an event on which the scale is measured again must
                             # be this long: a few seconds of a figure-8 is an arc, its scale loose
-# speed (same calibration as vio_eval.diagnose_checks: Z0 = 4 sigma, relevance 1 ms)
+# speed (same calibration as vio.eval.diagnose_checks: Z0 = 4 sigma, relevance 1 ms)
 SLOPE_Z_MIN = 4.0           # [sigma] slope / its standard error
 TIMING_RELEVANCE_S = 1.0e-3 # [s] a time offset under 1 ms is not worth a model
 FIT_R2_MIN = 0.5            # [-] the line must explain half of the per-segment error variance
@@ -524,7 +524,7 @@ def _interpret(o: dict, evs: list, total: float, t0: float, radius: float) -> li
 
 # ----------------------------------------------------------------------------- a run directory
 def _read_run(run_dir: Path):
-    from vio_eval.tum import read_tum
+    from vio.eval.tum import read_tum
     run_dir = Path(run_dir)
     traj, summ = run_dir / "trajectory.tum", run_dir / "summary.json"
     if not traj.is_file():
@@ -575,7 +575,7 @@ def summary_events(summary: dict, t_first_pose_s: float) -> tuple[list[tuple], l
     gap_s = (summary.get("counters") or {}).get("imu0:gap_seconds")
     if gap_s:
         notes.append(f"the run bridged {float(gap_s):.2f} s of IMU gaps, which summary.json does not place in time; "
-                     f"pass them as events (vio_factors.imu.ImuBuffer.gaps plus the first IMU stamp) to test them")
+                     f"pass them as events (vio.factors.imu.ImuBuffer.gaps plus the first IMU stamp) to test them")
     return ev, notes
 
 

@@ -1,5 +1,5 @@
 """Scores the front end's tracks (vio.frontend.FrameTracks per frame) against the simulator's
-truth (vio_datasets.sim.core.SimResult): pixel error along each track, velocity error, id
+truth (vio.datasets.sim.core.SimResult): pixel error along each track, velocity error, id
 stability. Used by tests/test_frontend.py and bench/frontend_bench.py.
 
 Association: each tracked id is tied to the landmark whose TRUE projection is nearest to the
@@ -16,8 +16,8 @@ from scipy.spatial import cKDTree
 
 def true_projections(sim) -> tuple[list, list]:
     """Per written frame: (uv (L,2) with NaN where not visible, visible (L,) bool), every landmark."""
-    from vio_datasets.sim.camera import Projector, project_frame
-    from vio_datasets.sim.core import T0_NS
+    from vio.datasets.sim.camera import Projector, project_frame
+    from vio.datasets.sim.core import T0_NS
 
     proj = Projector(sim.extras["calib_true"])
     X = np.asarray(sim.landmarks, float)
@@ -58,7 +58,7 @@ def score_against_simulation(frames: list, sim, assoc_px: float = 2.0,
     apparent time bias [ms]: the least-squares time shift that best explains the pixel errors
     along the true image motion (|v| > min_vel_px [px/s]); positive = the tracks show the
     scene later than the frame's capture instant. A front end must not add a td of its own."""
-    from vio_factors.camera import CameraModel
+    from vio.factors.camera import CameraModel
 
     cam = CameraModel(sim.extras["calib_true"])
     uvs, oks = true_projections(sim)

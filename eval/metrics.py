@@ -20,7 +20,7 @@ import numpy as np
 from scipy import stats
 from scipy.spatial.transform import Rotation, Slerp
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 ALIGNMENTS = ("se3", "4dof", "sim3")
 # rpg_trajectory_evaluation's default sub-trajectory lengths are a percentage of the total
@@ -63,7 +63,7 @@ class Poses:
 
 
 def poses_from_groundtruth(gt) -> Poses:
-    """vio_datasets.types.GroundTruth (t_ns int64, p, q wxyz, v) -> Poses in seconds."""
+    """vio.datasets.types.GroundTruth (t_ns int64, p, q wxyz, v) -> Poses in seconds."""
     t_ns = np.asarray(gt.t_ns, dtype=np.int64)
     return Poses(t_ns.astype(np.float64) * 1e-9, gt.p, gt.q, getattr(gt, "v", None))
 

@@ -15,7 +15,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from vio_eval.tdreport import held_intervals
+from vio.eval.tdreport import held_intervals
 
 TD_SIGN = "t_imu = t_cam + td;  td < 0: camera stamps are late"
 _COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]

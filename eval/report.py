@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from html import escape
 from pathlib import Path
 
-from vio_datasets.errors import VioError
-from vio_datasets.timefmt import td_words
+from vio.errors import VioError
+from vio.datasets.timefmt import td_words
 
 REPORT_NAME = "report.html"
 DIAG_DIR = "diagnosis"

@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import VioError
-from vio_datasets.jsonout import jsonable
-from vio_eval.metrics import fit_error_vs_speed
-from vio_eval.tdreport import td_words
+from vio.errors import VioError
+from vio.datasets.jsonout import jsonable
+from vio.eval.metrics import fit_error_vs_speed
+from vio.eval.tdreport import td_words
 
 SWEEP_FORMAT = "vio-sweep/1"
 
@@ -82,7 +82,7 @@ def simulate_task(cell: dict, seq_dir: str, simulate=None) -> str:
     if seq_dir.exists():                      # a half-written sequence from an interrupted sweep
         shutil.rmtree(seq_dir)
     if simulate is None:
-        from vio_datasets.sim.core import simulate
+        from vio.datasets.sim.core import simulate
     sim = simulate(route=cell["route"], speed=cell["speed_mps"], duration=cell["duration_s"], seed=cell["seed"],
                    effects=sim_effects(cell))
     sim.write(seq_dir)
@@ -93,8 +93,8 @@ def simulate_task(cell: dict, seq_dir: str, simulate=None) -> str:
 def run_task(cell: dict, seq_dir: str, run_dir: str, config=None, run_sequence=None, plots: bool = True,
              segment_s: float = 2.0) -> dict:
     """Run the estimator on the cell's sequence and evaluate it; returns the results row."""
-    from vio_eval.cli_eval import evaluate_run
-    from vio_eval.compare import _default_run_fn, read_truth, row_from_eval
+    from vio.eval.cli_eval import evaluate_run
+    from vio.eval.compare import _default_run_fn, read_truth, row_from_eval
     run = run_sequence or _default_run_fn()
     t0 = time.time()
     # no per-frame progress bars from the workers (the sweep has its own)
@@ -225,7 +225,7 @@ def run_sweep(cells: list[dict], out_dir, *, client=None, scheduler: str | None 
     agg["failed"] = [{"cell": r["cell"], "error": r.get("error")} for r in failed]
     agg["table"] = format_table(agg, rows)
     if agg["groups"]:
-        from vio_eval import plots as P
+        from vio.eval import plots as P
         P.plot_sweep([(g["label"], g["speed_mean_mps"], g["ate_mean_m"], g["fit_ate_mean"]) for g in agg["groups"]],
                      out_dir / "sweep.png")
         agg["figure"] = "sweep.png"

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from vio_datasets.errors import SequenceError, VioError
+from vio.errors import SequenceError, VioError
 
-from vio_datasets.timefmt import td_words
+from vio.datasets.timefmt import td_words
 
 STATUSES = ("estimating", "held", "fixed", "step")   # step: a clock step was detected there
 _SPLIT = re.compile(r"\s*,\s*")
@@ -176,7 +176,7 @@ def td_report(run_dir: str | Path, frame_t_ns=None, exposure_ns=None, plots: boo
     if exposure_ns is not None and frame_t_ns is not None:
         rep["vs_exposure"] = td_vs_exposure(s, frame_t_ns, exposure_ns)
     if plots:
-        from vio_eval import plots as P
+        from vio.eval import plots as P
         P.plot_td_over_time([(run_dir.name or "run", s)], run_dir / "td_over_time.png")
         rep["figures"] = ["td_over_time.png"]
         if "vs_exposure" in rep:

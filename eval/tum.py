@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import SequenceError, VioError
-from vio_eval.metrics import Poses
+from vio.errors import SequenceError, VioError
+from vio.eval.metrics import Poses
 
 _SPLIT = re.compile(r"[,\s]+")
 QUAT_NORM_TOL = 1e-3

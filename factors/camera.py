@@ -5,11 +5,14 @@ image coordinates and works there, so distortion never enters its hot path.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 
-from vio_datasets.errors import VioError
-from vio_datasets.types import CameraCalib
+from vio.errors import VioError
+if TYPE_CHECKING:   # annotations only: factors sit below datasets and never import it
+    from vio.datasets.types import CameraCalib
 
 _RADTAN = {"radial-tangential", "radtan", "plumb_bob", "pinhole-radtan"}
 _EQUI = {"equidistant", "equi", "fisheye", "kannala-brandt"}

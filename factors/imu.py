@@ -3,10 +3,13 @@
 intervals whenever the keyframe instants move with td. No I/O, no state."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import gtsam
 import numpy as np
 
-from vio_datasets.types import ImuCalib
+if TYPE_CHECKING:   # annotations only: factors sit below datasets and never import it
+    from vio.datasets.types import ImuCalib
 
 
 def make_params(imu_calib: ImuCalib, gravity: float = 9.81, noise_scale: float = 1.0,

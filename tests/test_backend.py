@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from vio.pipeline import run_sequence
-from vio_datasets.io import load_sequence
-from vio_datasets.sim import simulate
+from vio.datasets.io import load_sequence
+from vio.datasets.sim import simulate
 
 
 def _td_csv(run):

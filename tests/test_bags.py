@@ -14,14 +14,14 @@ import cv2
 import numpy as np
 import pytest
 
-from vio_datasets.bag_write import write_recording
-from vio_datasets.errors import VioError
-from vio_datasets.io import load_sequence, write_sequence
-from vio_datasets.kalibr import (is_tumvi, load_calibration, load_tumvi, read_tumvi_times,
+from vio.datasets.bag_write import write_recording
+from vio.errors import VioError
+from vio.datasets.io import load_sequence, write_sequence
+from vio.datasets.kalibr import (is_tumvi, load_calibration, load_tumvi, read_tumvi_times,
                                  write_kalibr_camchain, write_kalibr_imu)
-from vio_datasets.rosbag import (decode_image, is_recording, list_topics, load_recording,
+from vio.datasets.rosbag import (decode_image, is_recording, list_topics, load_recording,
                                  stream)
-from vio_datasets.timefmt import td_words
+from vio.datasets.timefmt import td_words
 
 FIXTURES = Path(__file__).parent / "fixtures" / "kalibr"
 FORMATS = ("ros1", "ros2", "ros2-mcap", "mcap")
@@ -37,7 +37,7 @@ def _cache(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    from vio_datasets.sim.core import simulate
+    from vio.datasets.sim.core import simulate
     r = simulate(route="slalom", duration=2.5, seed=7, images=True)
     root = tmp_path_factory.mktemp("sim") / "seq"
     write_sequence(r.seq, root, images=r.images)
@@ -109,7 +109,7 @@ def test_cache_is_reused_and_invalidated(sim, recordings, monkeypatch):
     root, seq = sim
     rec = recordings[1]["ros2"]
     first = load_recording(rec, calib=root)
-    import vio_datasets.rosbag as rb
+    import vio.datasets.rosbag as rb
 
     def boom(*a, **k):
         raise AssertionError("decoded again although cached")
@@ -313,7 +313,7 @@ def test_kalibr_timeshift_sign_on_data():
     our td must undo what the simulator does to a camera whose stamps are 12.3 ms late
     (its own stamping model, independent of the Kalibr reader): every written camera stamp
     plus td lands on the simulator's true capture instant in the IMU clock."""
-    from vio_datasets.sim.core import simulate
+    from vio.datasets.sim.core import simulate
     r = simulate(route="slalom", duration=2.0, seed=5, effects=["time_offset:td_ms=-12.3"])
     td = load_calibration(FIXTURES / "camchain-imucam.yaml").td_prior_s
     t_written = r.seq.frames.t_ns * 1e-9
@@ -496,7 +496,7 @@ def _read_rows(path: Path) -> np.ndarray:
 @pytest.mark.slow
 def test_folder_and_recordings_run_identically(tmp_path):
     from vio import pipeline
-    from vio_datasets.sim.core import simulate
+    from vio.datasets.sim.core import simulate
     r = simulate(route="slalom", duration=2.5, seed=11, images=True)
     seq = r.seq
     # what a recording carries: IMU, images, calibration (no tracks/exposure/counter files)
@@ -553,7 +553,7 @@ def test_plain_mcap_with_ros1_encoded_messages(sim, tmp_path):
     with a typestore built from the file's own ros1msg schemas."""
     from mcap.writer import Writer
     from rosbags.typesys import Stores, get_typestore
-    from vio_datasets.bag_write import IMAGE_MSG, IMU_MSG, _Messages, _to_rosbags
+    from vio.datasets.bag_write import IMAGE_MSG, IMU_MSG, _Messages, _to_rosbags
     root, seq = sim
     ts = get_typestore(Stores.ROS1_NOETIC)
     build = _Messages(seq, "imu", "cam0")

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vio_calib import xcorr
-from vio_calib.camrot import (METHOD_ESSENTIAL, METHOD_ROTATION, CamRates, camera_rates,
+from vio.calib import xcorr
+from vio.calib.camrot import (METHOD_ESSENTIAL, METHOD_ROTATION, CamRates, camera_rates,
                               fit_rotation, rate_from_rotation)
-from vio_calib.td_calib import calibrate_td, calibrate_td_from_rates, initial_td_from_calib
-from vio_datasets.types import (CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence, Tracks)
-from vio_factors.camera import CameraModel
+from vio.calib.td_calib import calibrate_td, calibrate_td_from_rates, initial_td_from_calib
+from vio.datasets.types import (CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence, Tracks)
+from vio.factors.camera import CameraModel
 
 IMU_HZ, CAM_HZ = 400.0, 30.0
 
@@ -252,7 +252,7 @@ def _args(seq_path, **kw):
 
 
 def test_cli_json_and_exit_status(capsys, tmp_path):
-    from vio_calib.cli import run
+    from vio.calib.cli import run
     seq = _synthetic_shake_sequence(0.012, duration=6.0)
     assert run(seq, _args("x", plot=str(tmp_path / "xc.png"))) == 0
     out = json.loads(capsys.readouterr().out)               # exactly one JSON object
@@ -271,7 +271,7 @@ def test_cli_json_and_exit_status(capsys, tmp_path):
 
 
 # ------------------------------------------------------------- simulated sequences
-from vio_datasets.sim import core as sim  # noqa: E402  (a broken simulator must fail, not skip)
+from vio.datasets.sim import core as sim  # noqa: E402  (a broken simulator must fail, not skip)
 
 
 @pytest.mark.parametrize("td_ms, cam_hz, imu_hz", [(-12.0, 20.0, 200.0), (7.5, 30.0, 400.0)])
@@ -311,7 +311,7 @@ def test_cli_main_on_written_folders(tmp_path, capsys):
 @pytest.mark.slow
 def test_simulated_shake_from_images_without_tracks(tmp_path):
     """No tracks.csv: the pairwise KLT of camrot measures the rotation from the PNGs."""
-    from vio_datasets.io import load_sequence
+    from vio.datasets.io import load_sequence
     s = sim.simulate(route="shake", duration=6.0, seed=2, effects=["time_offset:td_ms=-12"],
                      images=True, still_start_s=0.0)
     seq = load_sequence(s.write(tmp_path / "img"))

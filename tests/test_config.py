@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from vio_configs import DEFAULT_PATH, load_config
-from vio_datasets.errors import VioError
+from vio.configs.loader import DEFAULT_PATH, load_config
+from vio.errors import VioError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,7 +37,7 @@ def test_unknown_keys_are_refused(tmp_path, how):
 
 def test_run_overrides_refuse_unknown_keys(tmp_path):
     from vio.pipeline import run_sequence
-    from vio_datasets.sim import simulate
+    from vio.datasets.sim import simulate
     d = simulate(route="slalom", duration=1.0, seed=0).write(tmp_path / "seq")
     with pytest.raises(VioError, match=r"unknown option 'sise'"):
         run_sequence(d, tmp_path / "run", progress=False, window={"sise": 3})

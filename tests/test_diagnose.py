@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vio_datasets.sim import simulate
-from vio_eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
+from vio.datasets.sim import simulate
+from vio.eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
 
 SIM = dict(route="figure8", speed=3.0, duration=12.0, seed=3, still_start_s=1.0)
 CASES = {
@@ -58,7 +58,7 @@ def _run_command(cmd: str) -> Path:
 
 
 def _ate(run) -> float:
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     return float(evaluate_run(run, plots=False)["ate_rmse_m"])
 
 
@@ -66,7 +66,7 @@ def _case(work: Path, name: str) -> dict:
     """simulate -> run without the model -> diagnose -> run the fix; cached per effect."""
     if name in _CACHE:
         return _CACHE[name]
-    from vio_eval.diagnose import diagnose_run
+    from vio.eval.diagnose import diagnose_run
     c = {"name": name}
     seq = work / name
     sim = simulate(effects=CASES.get(name, []), **SIM)
@@ -104,8 +104,8 @@ def _need(c, key="diag"):
 
 def _frame_td_error(run: Path, truth: dict) -> float:
     """RMS over the converged estimating frames (second half) of truth td - modelled td."""
-    from vio_eval.diagnose import read_theta_csv
-    from vio_eval.tdreport import read_td_csv
+    from vio.eval.diagnose import read_theta_csv
+    from vio.eval.tdreport import read_td_csv
     s = read_td_csv(run / "td.csv")
     th = read_theta_csv(run / "theta.csv")
     ft = np.array(truth["frames"]["t_written_ns"], np.int64)
@@ -255,7 +255,7 @@ def test_fix_recovers_the_parameter(work, effect, request):
 
 # ---------------------------------------------------------------- fast unit checks of the measurements
 def test_imu_burst_histogram_is_scored_from_the_stamps():
-    from vio_eval.diagnose_checks import imu_burst_check
+    from vio.eval.diagnose_checks import imu_burst_check
     t = np.arange(2000, dtype=np.int64) * 5_000_000
     assert imu_burst_check(t, 200.0)["confidence"] < 0.01
     last = np.minimum((np.arange(2000) // 8 + 1) * 8 - 1, 1999)
@@ -265,7 +265,7 @@ def test_imu_burst_histogram_is_scored_from_the_stamps():
 
 
 def test_frame_counter_gaps_the_stamps_do_not_show():
-    from vio_eval.diagnose_checks import frame_drop_check
+    from vio.eval.diagnose_checks import frame_drop_check
     per = 50_000_000
     counter = np.array([0, 1, 2, 4, 5, 6, 8, 9])
     local = np.arange(counter.size) * per          # stamped by the count of delivered frames
@@ -279,7 +279,7 @@ def test_frame_counter_gaps_the_stamps_do_not_show():
 def test_a_clock_step_in_the_stamps_is_not_a_frame_drop():
     """Measured in the loop benchmark: a 40 ms camera clock step (stamp interval 90 ms, counter +1)
     was read as a frame drop (confidence 0.7) and named frame_drops instead of clock_step."""
-    from vio_eval.diagnose_checks import clock_step_check, frame_drop_check
+    from vio.eval.diagnose_checks import clock_step_check, frame_drop_check
     per = 50_000_000
     counter = np.arange(20)
     t = counter * per + np.where(counter >= 12, 40_000_000, 0)    # camera stamps 40 ms later from frame 12
@@ -297,14 +297,14 @@ def test_a_clock_step_in_the_stamps_is_not_a_frame_drop():
 
 
 def test_parameter_confidence_needs_significance_and_size():
-    from vio_eval.diagnose_checks import parameter_confidence
+    from vio.eval.diagnose_checks import parameter_confidence
     assert parameter_confidence(0.5, 0.02, 9e-3, 1e-3)[0] > 0.99     # 25 sigma, 9 ms of td
     assert parameter_confidence(0.05, 0.02, 1e-3, 1e-3)[0] < 0.1     # 2.5 sigma
     assert parameter_confidence(0.5, 0.01, 2e-4, 1e-3)[0] < 0.1      # clear but too small to matter
 
 
 def test_fix_command_keeps_the_runs_models(tmp_path):
-    from vio_eval.diagnose import fix_command
+    from vio.eval.diagnose import fix_command
     cmd = fix_command("/data/seq one", tmp_path / "run", ["exposure"], "clock_drift")
     assert cmd == (f"vio run '/data/seq one' --out {tmp_path.resolve()}/run_clock_drift --td online "
                    f"--model exposure --model clock_drift")
@@ -312,7 +312,7 @@ def test_fix_command_keeps_the_runs_models(tmp_path):
 
 
 def test_detectable_size_is_where_the_confidence_rule_crosses_one_half():
-    from vio_eval import diagnose_checks as C
+    from vio.eval import diagnose_checks as C
     rel = 1e-3
     # a precise test: the size factor decides, the smallest detectable size is the relevance itself
     v = C.detectable_value(1e-6, 1.0, rel)
@@ -328,7 +328,7 @@ def test_detectable_size_is_where_the_confidence_rule_crosses_one_half():
 
 
 def test_verdict_says_present_absent_or_not_testable_with_what_would_make_it_testable():
-    from vio_eval import diagnose_checks as C
+    from vio.eval import diagnose_checks as C
     rel = C.RELEVANCE["drift_change_s"]
     span = 60.0
     # 80 ppm over 60 s is 4.8 ms of td change; sigma 5 ppm -> z 16: present
@@ -349,7 +349,7 @@ def test_verdict_says_present_absent_or_not_testable_with_what_would_make_it_tes
 def test_present_effects_are_ranked_input_side_first_then_by_likelihood_ratio():
     """Measured on a 12 s figure-8 with a 30 us line time: every single-parameter probe absorbs
     part of it (confidence ~1 for exposure, drift and line time); the line time's z is largest."""
-    from vio_eval.diagnose import rank_findings
+    from vio.eval.diagnose import rank_findings
     checks = {"exposure": {"z": 16.2}, "clock_drift": {"z": 7.0}, "rolling_shutter": {"z": 51.8},
               "extrinsics": {"z": float("nan")}, "imu_batch": {}, "frame_drops": {}}
     f = [{"effect": "exposure", "status": "present", "confidence": 1.0},

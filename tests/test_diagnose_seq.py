@@ -1,4 +1,4 @@
-"""`vio diagnose SEQ` (vio_eval.diagnose_seq): the input-side diagnosis of a sequence without a
+"""`vio diagnose SEQ` (vio.eval.diagnose_seq): the input-side diagnosis of a sequence without a
 run, against the simulator's known truth, and the hint `vio run` adds to its error.
 
 Truth: the effects injected (imu_batch bursts of 8, frame drops with the sensor counter
@@ -17,11 +17,11 @@ import shlex
 import numpy as np
 import pytest
 
-from vio_datasets.errors import VioError
-from vio_datasets.sim import simulate
-from vio_datasets.sim.routes import G_W
-from vio_datasets.types import Tracks
-from vio_eval import diagnose_seq as DS
+from vio.errors import VioError
+from vio.datasets.sim import simulate
+from vio.datasets.sim.routes import G_W
+from vio.datasets.types import Tracks
+from vio.eval import diagnose_seq as DS
 
 SIMS = {
     # the sequence whose run cannot initialise: burst-stamped IMU and a shaking start

@@ -1,5 +1,5 @@
 """Real data: gtsam's eqvio_processed_30s.csv (EuRoC V1_01_easy, 30 s) through
-vio_datasets.eqvio: parse counts, exact stamps, the folder round trip, `vio convert eqvio`
+vio.datasets.eqvio: parse counts, exact stamps, the folder round trip, `vio convert eqvio`
 (with --delay-cam-ms), bad input (file and 1-based line in every message, counted repairs),
 and the direction of the file's T_ci checked against the data: the camera rotation fitted
 from the tracks between frames 0.5 s apart must match the gyro-integrated rotation (and the
@@ -14,12 +14,12 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from vio_calib.camrot import fit_rotation
-from vio_datasets.eqvio import (EUROC_IMU_NOISE, gtsam_eqvio_path, is_eqvio_csv, load_eqvio,
+from vio.calib.camrot import fit_rotation
+from vio.datasets.eqvio import (EUROC_IMU_NOISE, gtsam_eqvio_path, is_eqvio_csv, load_eqvio,
                                 read_eqvio, stamp_text_to_ns, to_sequence, write_eqvio_sequence)
-from vio_datasets.errors import SequenceError, VioError
-from vio_datasets.io import load_sequence
-from vio_factors.camera import CameraModel
+from vio.errors import SequenceError, VioError
+from vio.datasets.io import load_sequence
+from vio.factors.camera import CameraModel
 
 GT_TUM = Path(__file__).resolve().parents[1] / "bench" / "data" / "V1_01_easy_gt_30s.tum"
 T0_NS = 1_403_715_273_262_143_000          # t0_abs 1403715273.2621431 s, to the microsecond
@@ -397,7 +397,7 @@ def test_t_ci_is_camera_to_imu(seq):
 @pytest.mark.skipif(not GT_TUM.is_file(), reason="bench/data ground truth slice not present")
 def test_t_ci_direction_against_ground_truth(seq):
     """The same check with the ground-truth orientation instead of the gyro (no bias to fit)."""
-    from vio_eval.tum import read_tum
+    from vio.eval.tum import read_tum
     gt = read_tum(GT_TUM)
     t1, t2, Rc = _visual_rotations(seq)
     Rg = Rotation.from_quat(gt.q[:, [1, 2, 3, 0]])
@@ -417,7 +417,7 @@ def test_t_ci_direction_against_ground_truth(seq):
 
 @pytest.mark.skipif(not GT_TUM.is_file(), reason="bench/data ground truth slice not present")
 def test_ground_truth_slice():
-    from vio_eval.tum import read_tum
+    from vio.eval.tum import read_tum
     gt = read_tum(GT_TUM)
     assert len(gt.t_s) == 603
     assert abs(gt.t_s[0] - T0_NS * 1e-9) < 1e-6 and gt.t_s[-1] >= T0_NS * 1e-9 + 30.0

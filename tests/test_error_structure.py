@@ -1,4 +1,4 @@
-"""vio_eval.error_structure against known truth: synthetic figure-8 trajectories (closed form,
+"""vio.eval.error_structure against known truth: synthetic figure-8 trajectories (closed form,
 numpy only, no VIO run) carrying one injected error each (a scale, an offset growing after the
 motion onset, a time lag, a body-frame lever arm, a park drift, a jump at an IMU gap, a yaw
 drift) must be described by that error with its numbers and point at the right part of the
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.errors import VioError
-from vio_eval import error_structure as ES
-from vio_eval import metrics as M
-from vio_eval.metrics import Poses
-from vio_eval.tum import write_tum
+from vio.errors import VioError
+from vio.eval import error_structure as ES
+from vio.eval import metrics as M
+from vio.eval.metrics import Poses
+from vio.eval.tum import write_tum
 
 T0 = 1700000000.0      # absolute stamps exercise float precision
 PARK_S = 8.0           # the issue's 8 s parked start

@@ -8,7 +8,7 @@ from gtsam.symbol_shorthand import T, X
 
 from vio import preprocess
 from vio.estimator import Estimator, Prior, _inv3, _segment_sum
-from vio_datasets.types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
+from vio.datasets.types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
 
 
 def test_prior_td_random_walk_adds_exactly_q_to_the_td_variance():

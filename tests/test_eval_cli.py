@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import vio_eval.cli_eval as CE
+import vio.eval.cli_eval as CE
 from vio.cli import main as vio_main
-from vio_eval.compare import compare
-from vio_eval.metrics import poses_from_groundtruth
-from vio_eval.tum import write_tum
+from vio.eval.compare import compare
+from vio.eval.metrics import poses_from_groundtruth
+from vio.eval.tum import write_tum
 from test_eval_synth import fake_load_sequence, fake_run_sequence, slalom, gt_stamps, write_fake_sequence
 
 
@@ -93,7 +93,7 @@ def test_compare_fixed_vs_online(fake_seq, tmp_path):
 
 
 def test_compare_cli_dispatch(fake_seq, tmp_path, monkeypatch, capsys):
-    import vio_eval.compare as C
+    import vio.eval.compare as C
     monkeypatch.setattr(C, "_default_run_fn", lambda: fake_run_sequence)
     assert vio_main(["compare", str(fake_seq), "--td-init-ms", "-5", "--out", str(tmp_path / "c2")]) == 0
     out = capsys.readouterr().out
@@ -102,12 +102,12 @@ def test_compare_cli_dispatch(fake_seq, tmp_path, monkeypatch, capsys):
 
 @pytest.fixture(scope="module")
 def sim_run(tmp_path_factory):
-    """The real contract: simulator -> sequence folder -> vio_datasets.io, with a stand-in run
+    """The real contract: simulator -> sequence folder -> vio.datasets.io, with a stand-in run
     whose poses lag the truth by 12 ms and whose td.csv rows are stamped in the IMU clock at each
     frame. Returns (sequence folder, loaded sequence, run folder, pose stamps)."""
-    from vio_datasets import io
-    from vio_datasets.sim import core as sim
-    from vio_eval.metrics import interpolate_poses, poses_from_groundtruth
+    from vio.datasets import io
+    from vio.datasets.sim import core as sim
+    from vio.eval.metrics import interpolate_poses, poses_from_groundtruth
     tmp = tmp_path_factory.mktemp("sim")
     seq_dir = tmp / "slalom"
     sim.simulate(route="slalom", speed=2.2, duration=8.0, seed=0, effects=["time_offset:td_ms=-12"]).write(seq_dir)

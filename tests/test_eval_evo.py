@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vio_eval import metrics as M
-from vio_eval.tum import read_tum, write_tum
+from vio.eval import metrics as M
+from vio.eval.tum import read_tum, write_tum
 from test_eval_synth import camera_stamps, estimate, gt_stamps, slalom
 
 from evo.tools import file_interface as evo_file  # noqa: E402  (evo is a test dependency: missing must fail)

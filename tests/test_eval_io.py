@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from vio_datasets.errors import SequenceError
-from vio_eval import tdreport as TR
-from vio_eval.tum import read_tum, write_tum
+from vio.errors import SequenceError
+from vio.eval import tdreport as TR
+from vio.eval.tum import read_tum, write_tum
 from test_eval_synth import camera_stamps, slalom
 
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.errors import VioError
-from vio_eval import metrics as M
+from vio.errors import VioError
+from vio.eval import metrics as M
 from test_eval_synth import T0, camera_stamps, estimate, gt_stamps, slalom, transform
 
 

@@ -6,8 +6,8 @@ import threading
 
 import pytest
 
-import vio_eval.cli_eval as CE
-from vio_eval import sweep as S
+import vio.eval.cli_eval as CE
+from vio.eval import sweep as S
 from test_eval_synth import fake_load_sequence, fake_run_sequence, fake_simulate
 
 from dask import distributed  # noqa: E402  (a declared dependency: missing must fail)

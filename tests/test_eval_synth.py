@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vio_eval.metrics import Poses
-from vio_eval.tum import write_tum
+from vio.eval.metrics import Poses
+from vio.eval.tum import write_tum
 
 T0 = 1403636579.0   # EuRoC-like absolute stamps exercise float precision
 
@@ -57,7 +57,7 @@ def gt_stamps(duration=31.0, rate=200.0):
 
 
 class FakeGroundTruth:
-    """Duck-typed vio_datasets.types.GroundTruth."""
+    """Duck-typed vio.datasets.types.GroundTruth."""
     def __init__(self, poses: Poses):
         self.t_ns = np.round((poses.t_s - T0) * 1e9).astype(np.int64) + np.int64(T0 * 1e9)
         self.p, self.q, self.v, self.bg, self.ba = poses.p, poses.q, poses.v, None, None
@@ -76,7 +76,7 @@ def write_fake_sequence(seq_dir, v0=2.0, td_true_ms=-12.0, duration=30.0, exposu
 
 
 def fake_load_sequence(seq_dir):
-    """Stands in for vio_datasets.io.load_sequence on a fake sequence."""
+    """Stands in for vio.datasets.io.load_sequence on a fake sequence."""
     from types import SimpleNamespace
     seq_dir = Path(seq_dir)
     prm = json.loads((seq_dir / "fake_params.json").read_text())

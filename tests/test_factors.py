@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from vio_factors.reprojection import reprojection
+from vio.factors.reprojection import reprojection
 
 
 def _setup(seed=0, n=7, n_theta=3):

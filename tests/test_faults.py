@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from vio.pipeline import run_sequence
-from vio_datasets.errors import VioError
-from vio_datasets.sim import core as sim_core
-from vio_datasets.sim import faults
+from vio.errors import VioError
+from vio.datasets.sim import core as sim_core
+from vio.datasets.sim import faults
 
 NO_OUT = {"output": {"mcap": False, "progress": False}}
 
@@ -73,7 +73,7 @@ def test_camera_that_never_overlaps_the_imu(seq_dir, tmp_path):
 
 def test_interrupted_run_leaves_a_valid_partial_run(seq_dir, tmp_path, monkeypatch):
     from vio.estimator import Estimator
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     calls = {"n": 0}
     orig = Estimator.optimise
 
@@ -111,14 +111,14 @@ def fast_slalom(tmp_path_factory):
     root = tmp_path_factory.mktemp("gap")
     d = sim.write(root / "seq")
     clean = run_sequence(d, root / "run", progress=False, **NO_OUT)
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     return sim, d, evaluate_run(root / "run")["ate_rmse_m"], clean
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("gap_s,factor", [(0.4, 2.0), (2.0, 5.0)])
 def test_imu_gap_is_bridged(fast_slalom, tmp_path, gap_s, factor, capfd):
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     sim, d0, ate_clean, _ = fast_slalom
     d = _copy(d0, tmp_path / "seq")
     n = faults.drop_imu(d, 7.0, 7.0 + gap_s)
@@ -220,7 +220,7 @@ def test_simulator_clock_step_effect():
 
 
 def test_diagnose_names_a_detected_clock_step():
-    from vio_eval.diagnose_checks import clock_step_check
+    from vio.eval.diagnose_checks import clock_step_check
     steps = [{"t_s": 1700000012.1, "size_s": -0.0397, "sigma_s": 0.0005}]
     c = clock_step_check(steps, None, "online")
     assert c["testable"] and c["confidence"] == 1.0 and "-39.7 ms" in c["evidence"]
@@ -233,7 +233,7 @@ def test_diagnose_names_a_detected_clock_step():
 def test_saturated_accelerometer_is_removed_and_bridged(fast_slalom, tmp_path, capfd):
     # an impact: accel x pinned at 16 g for 0.5 s. Integrated, it put 80 m/s into the
     # velocity (measured: ATE 346 m on a 24 s run); the samples are not measurements
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     _, d0, ate_clean, _ = fast_slalom
     d = _copy(d0, tmp_path / "seq")
     n = faults.imu_saturate(d, 7.0, 7.5)
@@ -251,7 +251,7 @@ def test_saturated_accelerometer_is_removed_and_bridged(fast_slalom, tmp_path, c
 def test_junk_imu_samples_are_removed_and_bridged(fast_slalom, tmp_path):
     # 0.5 s of junk on accel x (uniform +-16 g, no clipping to recognise): measured ATE 31 m
     # and td -62 ms on a 24 s run before; the local-median test finds it
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     _, d0, ate_clean, _ = fast_slalom
     d = _copy(d0, tmp_path / "seq")
     faults.imu_saturate(d, 7.0, 7.5, accel_m_s2=None)
@@ -268,7 +268,7 @@ def test_a_diverged_estimate_is_detected_and_reinitialised(fast_slalom, tmp_path
     # failure.max_speed_m_s within 0.3 s; without failure detection the run ends 346 m off
     # (measured, 24 s), with it the run re-initialises from motion once the impact is over,
     # re-anchored on the state from before it, and continues in the same frame
-    from vio_eval.cli_eval import evaluate_run
+    from vio.eval.cli_eval import evaluate_run
     _, d0, ate_clean, clean = fast_slalom
     assert clean["reinitialisations"] == []               # no false alarm on the clean run
     d = _copy(d0, tmp_path / "seq")

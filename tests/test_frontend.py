@@ -1,9 +1,9 @@
 """Tests of the image front end (vio.frontend) against exact truth.
 
-Two sources of images: (1) vio_datasets.sim.plane, a textured plane seen by a moving camera, where
+Two sources of images: (1) vio.datasets.sim.plane, a textured plane seen by a moving camera, where
 the true position of ANY tracked point follows from where its track started (so KLT drift and
 velocity errors are measured exactly, with both camera models); (2) the project's simulator
-(vio_datasets.sim, images=True), where each tracked id is associated with the nearest true
+(vio.datasets.sim, images=True), where each tracked id is associated with the nearest true
 landmark projection in its first frame and then checked along the whole track.
 """
 from __future__ import annotations
@@ -11,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vio_datasets.errors import VioError
-from vio_datasets.types import CameraFrames, ImuCalib, ImuData, Sequence
-from vio_factors.camera import CameraModel
+from vio.errors import VioError
+from vio.datasets.types import CameraFrames, ImuCalib, ImuData, Sequence
+from vio.factors.camera import CameraModel
 from vio.frontend import (DEFAULTS, FrameTracks, KltFrontend, frontend_config, track_sequence,
                           velocities_from_tracks, write_tracks_csv)
-from vio_datasets.sim.plane import PlaneScene, default_calib
+from vio.datasets.sim.plane import PlaneScene, default_calib
 
 RATE_HZ = 20.0
 
@@ -217,7 +217,7 @@ def _sequence(cam_calib, t_ns, paths):
 
 def test_track_sequence_from_pngs_writes_tracks_csv_and_debug_frames(radtan_scene, tmp_path):
     import cv2
-    from vio_datasets.io import load_tracks_csv
+    from vio.datasets.io import load_tracks_csv
 
     frames = render_run(radtan_scene, n=12)
     paths = []
@@ -298,12 +298,12 @@ def test_noise_sigma_estimate():
 
 # ----------------------------------------------------------------------------- simulator
 def _simulate(**kw):
-    from vio_datasets.sim import core
+    from vio.datasets.sim import core
     return core.simulate(seed=1, images=True, duration=4.0, still_start_s=0.3, **kw)
 
 
 def _run_on_sim(sim, config=None):
-    from vio_eval.frontend_eval import score_against_simulation
+    from vio.eval.frontend_eval import score_against_simulation
     fe = KltFrontend(CameraModel(sim.seq.cam), config or {})
     frames = [fe.process(int(sim.seq.frames.t_ns[k]), sim.images[k]) for k in range(len(sim.seq.frames))]
     return fe, score_against_simulation(frames, sim)
@@ -376,7 +376,7 @@ def test_full_run_with_klt_recovers_injected_td_sign(tmp_path):
     """simulate (td = -12 ms: camera stamps 12 ms late) -> write images -> vio run with the KLT
     front end -> td has the right sign and size."""
     from vio import pipeline
-    from vio_datasets.sim import core
+    from vio.datasets.sim import core
     sim = core.simulate(route="figure8", speed=2.0, duration=8.0, seed=0, images=True,
                         exposure="auto", effects=["time_offset:td_ms=-12"])
     root = sim.write(tmp_path / "seq")

@@ -10,9 +10,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from vio import health
-from vio_configs import load_config
-from vio_factors.imu import ImuBuffer, make_params
-from vio_datasets.types import ImuCalib
+from vio.configs.loader import load_config
+from vio.factors.imu import ImuBuffer, make_params
+from vio.datasets.types import ImuCalib
 
 FC = load_config(None)["failure"]
 

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from vio.init import motion_init, preintegrate, make_preint_params, static_init
-from vio_datasets.types import ImuData
+from vio.datasets.types import ImuData
 
 G = 9.81
 G_W = np.array([0.0, 0.0, -G])
@@ -322,11 +322,11 @@ def test_two_view_with_gyro_rotation_finds_a_forward_translation():
 
 # --------------------------------------------------------------------- project simulator
 
-from vio_datasets.sim import core as sim_core  # noqa: E402  (a broken simulator must fail, not skip)
+from vio.datasets.sim import core as sim_core  # noqa: E402  (a broken simulator must fail, not skip)
 
 
 def _sim_obs(seq, n):
-    from vio_factors.camera import CameraModel
+    from vio.factors.camera import CameraModel
     cam = CameraModel(seq.cam)
     ft = seq.frames.t_ns[:n]
     tr = seq.tracks

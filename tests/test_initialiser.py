@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from vio.pipeline import run_sequence
-from vio_datasets.errors import VioError
-from vio_datasets.sim import core as sim_core
+from vio.errors import VioError
+from vio.datasets.sim import core as sim_core
 
 NO_OUT = {"output": {"mcap": False, "progress": False}}
 
@@ -163,7 +163,7 @@ def test_large_offset_from_a_motion_start_is_found_before_the_window_commits(tmp
 def test_a_far_td_is_taken_from_the_scan_since_the_first_frame_once_it_is_pinned(
         monkeypatch, n_frames, wide_ms, long_ms, long_sigma_ms, waited_s, expect_ms):
     import vio.initializer as I
-    from vio_configs import load_config
+    from vio.configs.loader import load_config
     cfg = load_config(None)
     ic = cfg["init"]
     assert ic["td_search_ms"] > ic["td_search_near_ms"] and ic["td_long_spacing_s"] == 0.4

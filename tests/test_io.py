@@ -1,4 +1,4 @@
-"""Sequence reader/writer (vio_datasets.io): exact round trip, the EuRoC-shaped fixture, and one
+"""Sequence reader/writer (vio.datasets.io): exact round trip, the EuRoC-shaped fixture, and one
 test per kind of bad input, each checking the file and the 1-based line in the message, plus the
 repair mode's counters."""
 from __future__ import annotations
@@ -12,10 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
-from vio_datasets.errors import SequenceError
-from vio_datasets.io import (load_cam_yaml, load_sequence, load_tracks_csv, resolve_inside,
+from vio.errors import SequenceError
+from vio.datasets.io import (load_cam_yaml, load_sequence, load_tracks_csv, resolve_inside,
                              write_sequence)
-from vio_datasets.types import (CameraCalib, CameraFrames, GroundTruth, ImuCalib, ImuData,
+from vio.datasets.types import (CameraCalib, CameraFrames, GroundTruth, ImuCalib, ImuData,
                                 Sequence, Tracks)
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "euroc_mini"

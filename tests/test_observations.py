@@ -7,8 +7,8 @@ import vio  # noqa: F401
 import numpy as np
 
 from vio.observations import FrameObservations
-from vio_datasets.sim import core as sim_core
-from vio_factors.camera import CameraModel
+from vio.datasets.sim import core as sim_core
+from vio.factors.camera import CameraModel
 
 
 def _reference(seq, cam):

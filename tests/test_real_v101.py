@@ -12,7 +12,7 @@ import json
 import pytest
 
 from vio.pipeline import run_sequence
-from vio_datasets.eqvio import write_eqvio_sequence
+from vio.datasets.eqvio import write_eqvio_sequence
 
 
 @pytest.fixture(scope="module")

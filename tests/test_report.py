@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from vio.cli import main as vio_main
-from vio_datasets.timefmt import td_words
-from vio_eval.report import write_report
+from vio.datasets.timefmt import td_words
+from vio.eval.report import write_report
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 TAB_BLUE = np.array([31, 119, 180]) / 255.0   # matplotlib's first line colour; the page's CSS never uses it
@@ -60,8 +60,8 @@ def _diagnosis(run: Path) -> dict:
 @pytest.fixture(scope="module")
 def report_run(tmp_path_factory):
     from vio.pipeline import run_sequence
-    from vio_datasets.sim import simulate
-    from vio_eval.cli_eval import evaluate_run
+    from vio.datasets.sim import simulate
+    from vio.eval.cli_eval import evaluate_run
     work = tmp_path_factory.mktemp("report")
     seq, run = work / "seq", work / "run"
     simulate(route="slalom", speed=3.4, duration=3.0, seed=0, still_start_s=0.8,

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.errors import VioError
-from vio_datasets.sim import parse_effect, simulate, truth_path
-from vio_datasets.sim.camera import HEIGHT, Projector, default_calib
-from vio_datasets.sim.routes import G_W, make_route
-from vio_factors.camera import CameraModel
+from vio.errors import VioError
+from vio.datasets.sim import parse_effect, simulate, truth_path
+from vio.datasets.sim.camera import HEIGHT, Projector, default_calib
+from vio.datasets.sim.routes import G_W, make_route
+from vio.factors.camera import CameraModel
 
 MS = 1_000_000  # ns per ms
 
@@ -372,7 +372,7 @@ def test_parse_effect():
 
 # ------------------------------------------------------------------ files and reproducibility
 def test_write_load_round_trip(tmp_path):
-    from vio_datasets.io import load_sequence
+    from vio.datasets.io import load_sequence
 
     res = simulate("figure8", duration=5.0, effects=["time_offset:td_ms=-12", "frame_drops:rate=0.1",
                                                     "extrinsics"])
@@ -421,7 +421,7 @@ def test_reproducible_with_seed():
 def test_cli_writes_sequence_and_truth(tmp_path, capsys):
     import argparse
 
-    from vio_datasets.sim import cli
+    from vio.datasets.sim import cli
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
@@ -437,7 +437,7 @@ def test_cli_writes_sequence_and_truth(tmp_path, capsys):
 
 
 def test_imu_batch_sequence_loads_with_equal_stamps_kept(tmp_path):
-    from vio_datasets.io import load_sequence
+    from vio.datasets.io import load_sequence
 
     res = simulate("corridor", duration=3.0, effects=["imu_batch:size=32"])
     res.write(tmp_path / "B")

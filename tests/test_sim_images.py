@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vio_datasets.sim import simulate
+from vio.datasets.sim import simulate
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_long_exposure_blurs():
 
 
 def test_images_written_and_loaded(tmp_path):
-    from vio_datasets.io import load_sequence
+    from vio.datasets.io import load_sequence
 
     res = simulate("shake", duration=1.5, images=True)
     out = tmp_path / "SEQ"

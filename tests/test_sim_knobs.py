@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.errors import VioError
-from vio_datasets.sim import simulate, truth_path
-from vio_datasets.sim.camera import Projector, default_calib, project_frame
-from vio_datasets.sim.routes import G_W
+from vio.errors import VioError
+from vio.datasets.sim import simulate, truth_path
+from vio.datasets.sim.camera import Projector, default_calib, project_frame
+from vio.datasets.sim.routes import G_W
 
 
 def _R_from_q(q):
@@ -257,7 +257,7 @@ def test_preset_v101like_and_overrides():
 
 
 def test_cli_knobs_reach_the_truth_and_the_words(tmp_path, capsys):
-    from vio_datasets.sim import cli
+    from vio.datasets.sim import cli
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)

@@ -10,15 +10,15 @@ import sys
 
 # subcommand -> (module, one-line help). Modules are imported lazily.
 COMMANDS = {
-    "simulate": ("vio_datasets.sim.cli", "simulate a sequence folder with injectable timing effects"),
+    "simulate": ("vio.datasets.sim.cli", "simulate a sequence folder with injectable timing effects"),
     "run": ("vio.run", "run VIO on a sequence folder, ROS bag or MCAP"),
-    "eval": ("vio_eval.cli_eval", "evaluate a run against ground truth (ATE, RPE, error vs speed)"),
-    "compare": ("vio_eval.compare", "run a sequence with td fixed and online and compare"),
-    "sweep": ("vio_eval.sweep", "many runs over a grid, aggregated (fleet regression)"),
-    "diagnose": ("vio_eval.diagnose", "which effect a run's model is missing (RUN), or what a sequence's inputs show (SEQ)"),
-    "report": ("vio_eval.report", "one self-contained page of a run: RUN/report.html (findings, fixes, figures)"),
-    "calib-td": ("vio_calib.cli", "offline td by gyro/camera rotation-rate cross-correlation"),
-    "convert": ("vio_datasets.convert", "convert a ROS1/ROS2 bag or MCAP into a sequence folder"),
+    "eval": ("vio.eval.cli_eval", "evaluate a run against ground truth (ATE, RPE, error vs speed)"),
+    "compare": ("vio.eval.compare", "run a sequence with td fixed and online and compare"),
+    "sweep": ("vio.eval.sweep", "many runs over a grid, aggregated (fleet regression)"),
+    "diagnose": ("vio.eval.diagnose", "which effect a run's model is missing (RUN), or what a sequence's inputs show (SEQ)"),
+    "report": ("vio.eval.report", "one self-contained page of a run: RUN/report.html (findings, fixes, figures)"),
+    "calib-td": ("vio.calib.cli", "offline td by gyro/camera rotation-rate cross-correlation"),
+    "convert": ("vio.datasets.convert", "convert a ROS1/ROS2 bag or MCAP into a sequence folder"),
     "demo": ("vio.demo", "simulate -> run -> eval -> diagnose on a built-in default"),
 }
 
@@ -46,7 +46,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from vio_datasets.errors import VioError
+    from vio.errors import VioError
 
     parser, modules = build_parser()
     args = parser.parse_args(argv)

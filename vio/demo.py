@@ -12,7 +12,7 @@ import json
 import shlex
 from pathlib import Path
 
-from vio_datasets.timefmt import td_words
+from vio.datasets.timefmt import td_words
 
 
 def add_arguments(p):
@@ -32,8 +32,8 @@ def _vio(argv: list[str]) -> int:
 
 
 def main(args) -> int:
-    from vio_datasets.errors import VioError
-    from vio_datasets.sim import simulate
+    from vio.errors import VioError
+    from vio.datasets.sim import simulate
 
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)

@@ -41,8 +41,8 @@ import numpy as np
 import scipy.linalg
 from gtsam.symbol_shorthand import B, C, T, V, X
 
-from vio_factors.imu import ImuBuffer, make_params
-from vio_factors.reprojection import reprojection
+from vio.factors.imu import ImuBuffer, make_params
+from vio.factors.reprojection import reprojection
 
 THETA_NAMES = ("td", "exposure", "clock_drift", "rolling_shutter")
 

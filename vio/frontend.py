@@ -26,8 +26,8 @@ import time
 import cv2
 import numpy as np
 
-from vio_datasets.errors import SequenceError, VioError
-from vio_datasets.types import Tracks
+from vio.errors import SequenceError, VioError
+from vio.datasets.types import Tracks
 
 # Configuration (the ``frontend:`` section of configs/default.yaml). Units in the comments.
 DEFAULTS: dict = {
@@ -498,7 +498,7 @@ def _image_source(seq, images):
 
 
 def iter_frames(seq, frontend: "KltFrontend", images=None, progress: bool = True):
-    """Yield (frame index, FrameTracks) for every frame of ``seq`` (a vio_datasets Sequence)."""
+    """Yield (frame index, FrameTracks) for every frame of ``seq`` (a vio.datasets Sequence)."""
     get = _image_source(seq, images)
     rng = range(len(seq.frames))
     if progress:
@@ -531,7 +531,7 @@ def track_sequence(seq, config: dict | None = None, progress: bool = True,
     history: dict = {}
     t_list, id_list, uv_list = [], [], []
     if frontend is None:
-        from vio_factors.camera import CameraModel
+        from vio.factors.camera import CameraModel
         frontend = KltFrontend(CameraModel(seq.cam), config)
     focal = frontend.camera.focal
     for k, ft in iter_frames(seq, frontend, images=get, progress=progress):
@@ -560,8 +560,8 @@ def track_sequence(seq, config: dict | None = None, progress: bool = True,
 
 def write_tracks_csv(path: str | Path, tracks: Tracks) -> Path:
     """Write a Tracks table as cam0/tracks.csv (FORMATS.md; read back by
-    vio_datasets.io.load_tracks_csv). Pixels with 4 decimals (0.1 mpx: far below KLT noise)."""
-    from vio_datasets.io import TRACKS_HEADER
+    vio.datasets.io.load_tracks_csv). Pixels with 4 decimals (0.1 mpx: far below KLT noise)."""
+    from vio.datasets.io import TRACKS_HEADER
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="\n") as f:

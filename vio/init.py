@@ -41,7 +41,7 @@ import scipy.optimize
 from gtsam.symbol_shorthand import B, L, V, X
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.types import ImuData
+from vio.datasets.types import ImuData
 
 log = logging.getLogger(__name__)
 

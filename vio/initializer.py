@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vio_datasets.errors import VioError
-from vio_datasets.timefmt import td_words
+from vio.errors import VioError
+from vio.datasets.timefmt import td_words
 
-from vio_calib.camrot import fit_rotation
+from vio.calib.camrot import fit_rotation
 
 from .init import motion_init, static_init, td_scan
 
@@ -274,7 +274,7 @@ class Initialiser:
     def _td_from_rotations(self, kfs: list, ft: np.ndarray) -> float | None:
         """Shift of the frame instants ft (s) that best aligns the camera rotations between
         consecutive keyframes (homography/essential fits on their common tracks,
-        vio_calib.camrot) with the gyro; 0 without clear evidence (vio.init.td_scan).
+        vio.calib.camrot) with the gyro; 0 without clear evidence (vio.init.td_scan).
 
         Two scans: within +-init.td_search_near_ms on the window, and (when init.td_search_ms
         is wider) over the whole range on everything since the first frame (_long_scan). A

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 ODOM_TOPIC, PATH_TOPIC, TD_TOPIC, DIAG_TOPIC = "/vio/odometry", "/vio/path", "/vio/td", "/vio/diagnostics"
 WORLD_FRAME, BODY_FRAME = "world", "body"

@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vio_configs import load_config, merge as merge_config
-from vio_datasets.errors import VioError
-from vio_datasets.jsonout import jsonable
-from vio_datasets.timefmt import td_words
-from vio_datasets.types import Sequence
-from vio_factors.camera import CameraModel
-from vio_factors.imu import ImuBuffer
+from vio.configs.loader import load_config, merge as merge_config
+from vio.errors import VioError
+from vio.datasets.jsonout import jsonable
+from vio.datasets.timefmt import td_words
+from vio.datasets.types import Sequence
+from vio.factors.camera import CameraModel
+from vio.factors.imu import ImuBuffer
 
 from gtsam.symbol_shorthand import B, V, X
 
@@ -45,14 +45,14 @@ def load_source(source, repair: bool = True, recording: dict | None = None,
     p = Path(source)
     if not p.exists():
         raise VioError(f"{p} does not exist")
-    from vio_datasets.kalibr import is_tumvi, load_tumvi
-    from vio_datasets.rosbag import is_recording, load_recording
+    from vio.datasets.kalibr import is_tumvi, load_tumvi
+    from vio.datasets.rosbag import is_recording, load_recording
     if is_tumvi(p):
         return load_tumvi(p)
     if is_recording(p):
         kw = {k: v for k, v in (recording or {}).items() if v is not None}
         return load_recording(p, progress=progress, **kw)
-    from vio_datasets.io import load_sequence
+    from vio.datasets.io import load_sequence
     return load_sequence(p, repair=repair)
 
 
@@ -189,7 +189,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     preprocess.check_coverage(seq, source, frontend)
     calib_report = None
     if td_init_ms == "calib":
-        from vio_calib.td_calib import initial_td_from_calib
+        from vio.calib.td_calib import initial_td_from_calib
         td_s, cres = initial_td_from_calib(seq)
         calib_report = {"td_s": td_s, "refused": bool(cres.refused), "reason": cres.reason}
         if td_s is None:

@@ -5,13 +5,13 @@
   from the sensor's own frame counter (cam0/sequence.csv).
 They change stamps only, report what they did, and never drop data silently.
 Checks every run does: monotonic IMU stamps, saturated IMU samples (removed and counted:
-the gap they leave is bridged, see vio_factors.imu), and the coverage of the inputs."""
+the gap they leave is bridged, see vio.factors.imu), and the coverage of the inputs."""
 from __future__ import annotations
 
 import numpy as np
 
-from vio_datasets.errors import VioError
-from vio_datasets.types import Sequence
+from vio.errors import VioError
+from vio.datasets.types import Sequence
 
 
 def find_bursts(t_ns: np.ndarray, period_ns: float, gap_ratio: float = 0.2):

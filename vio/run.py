@@ -17,8 +17,8 @@ from __future__ import annotations
 import json
 import sys
 
-from vio_datasets.errors import VioError
-from vio_datasets.timefmt import td_words
+from vio.errors import VioError
+from vio.datasets.timefmt import td_words
 
 from .pipeline import MODEL_NAMES as MODELS
 
@@ -39,11 +39,11 @@ REPEATED_OPTIONS = (("--config", "config"), ("--td", "td"), ("--td-init-ms", "td
 
 def with_input_hint(err: VioError, args, cfg: dict, recording: dict) -> VioError:
     """The run's error (cannot initialise, diverged, ...) followed by what the input-side
-    checks of `vio diagnose SEQ` (vio_eval.diagnose_seq) find: the effects present in the
+    checks of `vio diagnose SEQ` (vio.eval.diagnose_seq) find: the effects present in the
     input with the `vio run ... --model NAME` to try, the start (still or in motion) and the
     effects this motion cannot test. The original error, unchanged, if the diagnosis fails."""
     try:
-        from vio_eval.diagnose_seq import diagnose_sequence, failure_hint
+        from vio.eval.diagnose_seq import diagnose_sequence, failure_hint
         extra = []
         for flag, attr in REPEATED_OPTIONS:
             v = getattr(args, attr, None)
@@ -73,14 +73,14 @@ def add_arguments(p):
     p.add_argument("--no-mcap", action="store_true", help="do not write RUN/vio.mcap")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     try:
-        from vio_datasets.rosbag import add_recording_arguments
+        from vio.datasets.rosbag import add_recording_arguments
         add_recording_arguments(p)
     except ImportError:
         pass
 
 
 def main(args) -> int:
-    from vio_configs import load_config
+    from vio.configs.loader import load_config
     from .pipeline import run_sequence
 
     cfg = load_config(args.config)

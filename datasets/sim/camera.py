@@ -2,7 +2,7 @@
 of each observation (optionally per row for a rolling shutter), visibility, and a tracker
 that turns visibility into stable track ids.
 
-Projection goes through vio_factors.camera.CameraModel (OpenCV radial-tangential), the same
+Projection goes through vio.factors.camera.CameraModel (OpenCV radial-tangential), the same
 model the estimator uses. Camera frame: z along the optical axis, x right, y down. The
 default camera looks forward along body x with a few cm of lever arm and a small rotation.
 This module adds no noise and writes nothing.
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.types import CameraCalib
-from vio_factors.camera import CameraModel
+from vio.datasets.types import CameraCalib
+from vio.factors.camera import CameraModel
 
 WIDTH, HEIGHT = 752, 480
 INTRINSICS = (458.654, 457.296, 367.215, 248.375)        # EuRoC cam0 fu, fv, cu, cv

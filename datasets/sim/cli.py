@@ -88,7 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def describe_truth(truth: dict) -> list[str]:
     """The truth in words, one line per item."""
-    from vio_datasets.timefmt import td_words
+    from vio.datasets.timefmt import td_words
 
     lines = []
     effs = {e["name"]: e for e in truth["effects"]}
@@ -179,7 +179,7 @@ def describe_knobs(truth: dict) -> list[str]:
 
 
 def main(args) -> int:
-    from vio_datasets.errors import VioError
+    from vio.errors import VioError
 
     from .core import simulate, truth_path
 

@@ -5,7 +5,7 @@ Clocks: the IMU clock is true time, starting at T0_NS (a realistic epoch). Frame
 capture instant (mid-exposure, row H/2) is t_i = t_cam_start + i * period; tracks are the
 projections at t_i (per row with a rolling shutter). What is written (``SimResult.seq``) has
 the effects applied (effects.py); ``SimResult.truth`` (json-serialisable) keeps what really
-happened. ``SimResult.write(out_dir)`` writes the sequence folder through vio_datasets.io and
+happened. ``SimResult.write(out_dir)`` writes the sequence folder through vio.datasets.io and
 the truth to ``<out_dir>.truth.json`` NEXT TO (not inside) the folder.
 Realism knobs (knobs.py, all off by default): rotor vibration of the IMU, initial bias
 magnitudes, the track budget, outlier observations, presets; each is recorded in the truth.
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_datasets.errors import VioError
-from vio_datasets.types import CameraFrames, GroundTruth, ImuData, Sequence, Tracks
+from vio.errors import VioError
+from vio.datasets.types import CameraFrames, GroundTruth, ImuData, Sequence, Tracks
 
 from . import effects as fx
 from . import knobs as kn
@@ -96,8 +96,8 @@ class SimResult:
     extras: dict = field(default_factory=dict)   # noise-free uv etc., for tests
 
     def write(self, out_dir) -> Path:
-        """Write the sequence folder (vio_datasets.io.write_sequence) and the truth next to it."""
-        from vio_datasets.io import write_sequence   # the project's one writer
+        """Write the sequence folder (vio.datasets.io.write_sequence) and the truth next to it."""
+        from vio.datasets.io import write_sequence   # the project's one writer
         out = Path(out_dir)
         root = write_sequence(self.seq, out, images=self.images)
         tp = truth_path(out)

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 # name -> {param: default}; None = required
 EFFECT_PARAMS: dict[str, dict] = {

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vio_datasets.types import GroundTruth, ImuCalib, ImuData
+from vio.datasets.types import GroundTruth, ImuCalib, ImuData
 
 from .knobs import initial_bias
 from .routes import G_W

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 # ---------------------------------------------------------------- vibration
 VIB_HZ = 120.0                 # default band centre, Hz (rotor vibration)

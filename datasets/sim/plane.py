@@ -2,10 +2,10 @@
 image point, used to test and benchmark the front end (vio.frontend) on its own.
 
 Because the scene is a plane, each frame is a homography of one texture, pushed through the
-camera's real distortion (vio_factors.camera.CameraModel) with cv2.remap; the true position of
+camera's real distortion (vio.factors.camera.CameraModel) with cv2.remap; the true position of
 a tracked point in every frame follows from the first frame's position by the same maps, so
 KLT drift and velocity errors are measured exactly. This is not the project's simulator
-(vio_datasets.sim.core, next to it): no IMU, no timing effects, no 3D structure; do not use it for
+(vio.datasets.sim.core, next to it): no IMU, no timing effects, no 3D structure; do not use it for
 estimation.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from vio_datasets.types import CameraCalib
+from vio.datasets.types import CameraCalib
 
 
 def default_calib(model: str = "radial-tangential") -> CameraCalib:
@@ -39,7 +39,7 @@ def _rotvec_to_R(w):
 @dataclass
 class PlaneScene:
     """World plane Z = 0 carrying a texture; the camera sits at Z = -depth looking along +Z."""
-    camera: object                    # vio_factors.camera.CameraModel
+    camera: object                    # vio.factors.camera.CameraModel
     depth_m: float = 2.0
     extent_m: tuple = (7.0, 5.5)      # texture size on the plane (X, Y)
     texel_m: float = 0.0025

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 G_W = np.array([0.0, 0.0, -9.81])   # gravity in the world frame, m/s^2
 RAMP_S = 2.0                        # duration of every speed ramp (quintic smoothstep), s

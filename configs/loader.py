@@ -1,4 +1,4 @@
-"""Configuration files (YAML, imported as ``vio_configs``): every option is documented in
+"""Configuration files (YAML, imported as ``vio.configs``): every option is documented in
 place with its unit (see default.yaml). ``load_config(path_or_none, overrides)`` returns a
 plain nested dict: the defaults, overlaid by a user file, overlaid by CLI overrides."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-from vio_datasets.errors import VioError
+from vio.errors import VioError
 
 DEFAULT_PATH = Path(__file__).with_name("default.yaml")
 
