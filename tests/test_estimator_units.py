@@ -7,7 +7,11 @@ import pytest
 from gtsam.symbol_shorthand import T, X
 
 from vio import preprocess
-from vio.estimator import Estimator, Prior, _inv3, _segment_sum
+from vio.estimator import Estimator, Prior
+from vio.estimator.landmarks import Landmarks
+from vio.estimator.linalg import inv3 as _inv3, segment_sum as _segment_sum
+from vio.estimator.solver import damped_step
+from vio.estimator.vision import VisionTerm
 from vio.datasets.types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
 
 
@@ -18,10 +22,8 @@ def test_prior_td_random_walk_adds_exactly_q_to_the_td_variance():
     H = A @ A.T + np.eye(n)
     g = rng.normal(size=n)
     pr = Prior([X(1), T(0)], [6, 3], H.copy(), g.copy(), gtsam.Values())
-    est = Estimator.__new__(Estimator)
-    est.prior = pr
     q = 2.5e-3
-    est._inflate_prior_theta(q)
+    pr.inflate_td(q)
     o = 6                                  # td is the first entry of T(0)
     C0 = np.linalg.inv(H)
     C1 = np.linalg.inv(pr.H)
@@ -84,9 +86,10 @@ def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
     # prior residual).
     from gtsam.symbol_shorthand import B, V
     from vio.estimator import Counters, Keyframe, StageTimes
+    from vio.estimator.timemodel import TimeModel
     est = Estimator.__new__(Estimator)
-    est.gravity = np.array([0.0, 0.0, -9.81])
-    est.recut = 0.001
+    est.tm = TimeModel.__new__(TimeModel)
+    est.tm.recut = 0.001
     est.counters, est.times = Counters(), StageTimes()
     est.factors = []
     vals, lin = gtsam.Values(), gtsam.Values()
@@ -113,9 +116,11 @@ def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
     A = rng.normal(size=(n, n))
     est.prior = Prior(keys, dims, A @ A.T + np.eye(n), rng.normal(size=n), lin)
     w_b, a_b = np.array([0.3, -0.2, 0.5]), np.array([1.0, 4.0, 9.0])
-    est._body_rates = lambda kf, bias: (w_b, a_b)
-    dx0 = est._prior_dx(est.values)
-    cost0 = est._prior_cost(est.values)
+    from vio.estimator.imu_term import ImuTerm
+    est.imu_term = ImuTerm.__new__(ImuTerm)
+    est.imu_term.gravity = np.array([0.0, 0.0, -9.81])
+    est.imu_term.body_rates = lambda t, bias: (w_b, a_b)
+    dx0 = est.prior.dx(est.values)
     p_before = [est.values.atPose3(X(i)).translation().copy() for i in range(3)]
     est._maybe_recut()
     assert est.counters.recuts == 1
@@ -126,35 +131,30 @@ def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
     # ...and the prior's dx did not, to second order: the right-multiplied rotation turns
     # the tangent space by |w| d = 0.03 rad, so a 1e-3 dx changes by ~3e-5 (the missing
     # 1/2 a d^2 was millimetres)
-    np.testing.assert_allclose(est._prior_dx(est.values), dx0, atol=2e-4)
+    np.testing.assert_allclose(est.prior.dx(est.values), dx0, atol=2e-4)
 
 
 def test_chunk_table_compaction_keeps_every_referenced_chunk_and_resets_reused_slots():
     from vio.estimator import Keyframe
-    est = Estimator.__new__(Estimator)
-    est._ch_cap, est.n_chunks = 0, 0
-    est.ch_P = np.zeros((0, 3)); est.ch_state = np.zeros(0, np.int8)
-    est.ch_first = np.zeros(0, np.int64); est.ch_track = np.zeros(0, np.int64)
-    est.ch_has_init = np.zeros(0, bool)
+    est = Landmarks({})
     for c in range(5000):                       # 5000 chunks, all consumed ...
-        est._new_chunk(c, 0, np.full(3, float(c)))
-    est.ch_state[:5000] = 0
+        est.new(c, 0, np.full(3, float(c)))
+    est.state[:5000] = 0
     keep = [10, 4000, 4999]                     # ... but three still referenced
-    est.ch_state[4999] = 2
+    est.state[4999] = 2
     kf = Keyframe(1, 0.0, np.ones(1), 0.0, np.array([7, 8, 9]), np.zeros((3, 2)), np.zeros((3, 2)),
                   np.zeros(3), np.array([10, -1, 4000]))
-    est.window = [kf]
     est.track_chunk = {9: 4999}
-    est._compact_chunks()
-    assert est.n_chunks == 3
+    est.compact([kf])
+    assert est.n == 3
     np.testing.assert_array_equal(kf.chunk, [0, -1, 1])          # order kept
     assert est.track_chunk == {9: 2}
-    np.testing.assert_array_equal(est.ch_P[:3, 0], keep)          # their data moved with them
-    np.testing.assert_array_equal(est.ch_track[:3], keep)
-    assert est.ch_state[2] == 2
+    np.testing.assert_array_equal(est.P[:3, 0], keep)          # their data moved with them
+    np.testing.assert_array_equal(est.track[:3], keep)
+    assert est.state[2] == 2
     # a new chunk in a reused slot starts clean (no stale point from the dead chunk there)
-    c = est._new_chunk(77, 1)
-    assert c == 3 and not est.ch_has_init[c] and not est.ch_P[c].any() and est.ch_state[c] == 1
+    c = est.new(77, 1)
+    assert c == 3 and not est.has_init[c] and not est.P[c].any() and est.state[c] == 1
 
 
 def test_landmark_schur_complement_and_back_substitution_equal_the_dense_solve():
@@ -176,9 +176,8 @@ def test_landmark_schur_complement_and_back_substitution_equal_the_dense_solve()
     Bm = np.stack([Hfull[:D, D + 3 * l: D + 3 * l + 3] for l in range(L)])           # (L,D,3)
     Hll = np.stack([Hfull[D + 3 * l: D + 3 * l + 3, D + 3 * l: D + 3 * l + 3] for l in range(L)])
     vis = {"Hxx": Hxx, "gx": gfull[:D], "Bm": Bm, "Hll": Hll, "gl": gfull[D:].reshape(L, 3)}
-    est = Estimator.__new__(Estimator)
-    Hr, gr, _ = est._schur_vision(vis)
-    dx, dP = est._solve(Hr, gr, vis, np.ones(D, bool), 0.0, np.arange(D), D)
+    Hr, gr, _ = VisionTerm.eliminate_landmarks(vis)
+    dx, dP = damped_step(Hr, gr, vis, np.ones(D, bool), 0.0, np.arange(D), D)
     ref = np.linalg.solve(Hfull, gfull)
     np.testing.assert_allclose(dx, ref[:D], rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(dP.ravel(), ref[D:], rtol=1e-6, atol=1e-8)

@@ -1,0 +1,786 @@
+"""The estimator: the window's states and factors, and the three things done to them each
+frame - add a keyframe, optimise, marginalise the oldest.
+
+Owns: the GTSAM values of the window (X pose, V velocity, B bias per keyframe; T(0) the time
+parameters; C(0) the camera extrinsic when estimated), the list of factors with the
+keyframes they touch, the prior (vio.estimator.prior), the landmarks (vio.estimator.landmarks)
+and the results written so far (finished poses, residual records). Each part's maths lives
+in its own module: the IMU term, the vision term, the prior, the time model, stillness, the
+keyframe policy, the solver; this module wires them together and is the one the pipeline
+talks to (the public methods and properties below; nothing starting with an underscore).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, C, T, V, X
+
+from vio.factors.imu import ImuBuffer
+
+from . import window as win
+from .imu_term import ImuTerm, shift_along_motion
+from .keyframes import keep_as_keyframe
+from .landmarks import PENDING, Landmarks
+from .linalg import schur_eliminate
+from .prior import Prior
+from .solver import LM_LAMBDA_MAX, LM_LAMBDA_MIN, LM_TRIES, damped_step, marginal_cov
+from .stillness import Stillness
+from .timemodel import ClockSteps, TimeModel, freeze_before, split_offset, window_td_sigma
+from .vision import VisionTerm, measured_image_velocities, predicted_image_velocity
+from .window import STATE_DIM, Keyframe
+
+# The gauge of the first keyframe: position and yaw are unobservable in VIO, so they are fixed
+# (1e-4: tight, not a hard constraint that would make the system singular in a solver that
+# needs a positive-definite Hessian); roll and pitch come from gravity, known to ~0.6 deg at a
+# static start (0.1 m/s^2 accelerometer bias / g) and ~1.1 deg from a motion alignment.
+GAUGE_SIGMA_POS_YAW = 1e-4          # [m], [rad]
+GAUGE_SIGMA_ROLL_PITCH_STATIC = 0.01   # [rad]
+GAUGE_SIGMA_ROLL_PITCH_MOTION = 0.02   # [rad]
+# a motion start knows its velocity less well than a static one: its prior sigma is this x
+# init.velocity_sigma
+MOTION_VELOCITY_SIGMA_FACTOR = 10
+# LM: a step is converged when it lowers the cost by less than this fraction; a step
+# smaller than MIN_STEP in every coordinate ends the iterations
+CONVERGED_REL_COST = 1e-4
+MIN_STEP = 1e-7
+
+
+@dataclass
+class StepResult:
+    t_state: float
+    td: float
+    sigma: float
+    excitation: float
+    status: str
+    theta: np.ndarray
+    theta_sigma: np.ndarray
+    pose_cov: np.ndarray | None = None   # (6,6) newest keyframe, [rot, trans], body frame
+    vision_rms: float = float("nan")     # whitened (robust) RMS of the window's reprojection
+                                         # residuals at the last linearisation (~1 when sane)
+
+
+@dataclass
+class Counters:
+    obs_rejected_chi2: int = 0
+    obs_rejected_depth: int = 0     # before the solve: the landmark is at or behind the camera plane
+    obs_unused_pending: int = 0
+    chunks_rejected_depth: int = 0
+    chunks_consumed: int = 0
+    recuts: int = 0
+    frames_dropped_not_keyframe: int = 0
+    static_intervals: int = 0
+    lm_iterations: int = 0
+    clock_steps: int = 0
+
+
+@dataclass
+class StageTimes:
+    preintegration: float = 0.0
+    linearise_optimise: float = 0.0
+    marginalise: float = 0.0
+    bookkeeping: float = 0.0
+
+    def as_dict(self):
+        return {k: round(v, 4) for k, v in self.__dict__.items()}
+
+
+class Estimator:
+    def __init__(self, cfg: dict, imu: ImuBuffer, imu_calib, T_bc: np.ndarray, focal: float,
+                 theta_models: list[str], estimate_extrinsics: bool, td_init_s: float,
+                 td_mode: str, t_drift_ref: float = 0.0):
+        self._init_args = (cfg, imu, imu_calib, T_bc, focal, theta_models, estimate_extrinsics,
+                           td_init_s, td_mode, t_drift_ref)
+        self.cfg = cfg
+        self.imu_term = ImuTerm(cfg["imu"], imu, imu_calib)
+        self.tm = TimeModel(cfg, theta_models, td_mode, td_init_s, t_drift_ref)
+        self.clock = ClockSteps(cfg["td"], self.tm.gate_sigma)
+        self.T_bc0 = gtsam.Pose3(np.asarray(T_bc, float))
+        self.ext = bool(estimate_extrinsics)
+        self.n_glob = self.tm.n + (6 if self.ext else 0)
+        self.td_mode = td_mode
+        self.vision = VisionTerm(cfg["vision"], focal, self.tm.models, self.ext)
+        self.lmk = Landmarks(cfg["vision"])
+        self.still = Stillness(cfg["static"])
+        self.focal = focal
+        self.W = int(cfg["window"]["size"])
+        self.t_start = None              # first state of this initialisation (window_size)
+        self.start_window_s = None       # how long the last start window lasted (summary)
+
+        self.values = gtsam.Values()
+        self.values.insert(T(0), self.tm.initial(td_init_s))
+        if self.ext:
+            self.values.insert(C(0), self.T_bc0)
+        self.window: list[Keyframe] = []
+        self.factors: list = []      # (gtsam factor, set of keyframe ids, tag)
+        self.prior: Prior | None = None
+        self.next_id = 0
+        self.counters = Counters()
+        self.times = StageTimes()
+        self.status = "held"
+        self.ext_sigma = None     # marginal sigma of the extrinsic ([rot rad, trans m]) when estimated
+        self.finished_poses: list = []   # (t_state, Pose3) of keyframes that left the window
+        # dropped (non-key) frames: kept relative to the keyframe before them and written when
+        # that keyframe is final, so the trajectory is one consistent estimate, not a mix of
+        # 1-frame-old poses (dropped) and window-refined ones (keyframes): a sawtooth of
+        # several cm between neighbours when the window corrects a drift
+        self._dropped_rel: dict = {}     # keyframe id -> [(t_cam, coeff, Pose3 relative to it)]
+        self.lam = cfg["window"]["lm_lambda0"]
+        self.residual_log: list = []
+        # where the final residuals of observations leaving the window go (rows of 10
+        # floats, VisionTerm.residual_rows): kept in memory unless the caller streams them
+        self.residual_sink = self.residual_log.append
+
+    # ------------------------------------------------------------------ public state
+    @property
+    def theta_models(self) -> list:
+        return self.tm.models
+
+    @property
+    def n_theta(self) -> int:
+        return self.tm.n
+
+    @property
+    def last_good_td(self) -> float:
+        return self.tm.last_good_td
+
+    @property
+    def steps(self) -> list:
+        """Clock steps found (ClockSteps.detect records), retracted ones included."""
+        return self.clock.steps
+
+    @property
+    def gravity(self) -> np.ndarray:
+        return self.imu_term.gravity
+
+    @property
+    def params(self):
+        return self.imu_term.params
+
+    def theta(self) -> np.ndarray:
+        return np.asarray(self.values.atVector(T(0)), float)
+
+    def T_bc(self) -> gtsam.Pose3:
+        return self.values.atPose3(C(0)) if self.ext else self.T_bc0
+
+    def newest_state(self):
+        """(keyframe, Pose3, velocity, ConstantBias) of the newest keyframe."""
+        kf = self.window[-1]
+        return (kf, self.values.atPose3(X(kf.id)), np.asarray(self.values.atVector(V(kf.id)), float),
+                self.values.atConstantBias(B(kf.id)))
+
+    def newest_pose(self) -> gtsam.Pose3:
+        return self.values.atPose3(X(self.window[-1].id))
+
+    # ------------------------------------------------------------------ initialisation
+    def initialise(self, kf: Keyframe, R_wb: np.ndarray, p_wb: np.ndarray, v_w: np.ndarray,
+                   bg: np.ndarray, ba: np.ndarray, moving: bool,
+                   velocity_sigma: float | None = None):
+        ic = self.cfg["init"]
+        # the start window (window_size) after a motion start only: a static start knows
+        # its velocity (zero) and so its scale from the first IMU samples
+        self.t_start = kf.t_state if moving else None
+        self.start_window_s = None
+        pose = gtsam.Pose3(gtsam.Rot3(R_wb), np.asarray(p_wb, float))
+        bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
+        self._insert_kf(kf, pose, np.asarray(v_w, float), bias)
+        # gauge: position and yaw fixed; roll/pitch from gravity (static) or alignment
+        rp = GAUGE_SIGMA_ROLL_PITCH_MOTION if moving else GAUGE_SIGMA_ROLL_PITCH_STATIC
+        pose_sig = np.r_[rp, rp, [GAUGE_SIGMA_POS_YAW] * 4]
+        self._add_factor(gtsam.PriorFactorPose3(X(kf.id), pose, gtsam.noiseModel.Diagonal.Sigmas(pose_sig)), {kf.id}, "init")
+        vs = (ic["velocity_sigma"] * (MOTION_VELOCITY_SIGMA_FACTOR if moving else 1)
+              if velocity_sigma is None else velocity_sigma)
+        self._add_factor(gtsam.PriorFactorVector(V(kf.id), np.asarray(v_w, float), gtsam.noiseModel.Isotropic.Sigma(3, vs)), {kf.id}, "init")
+        bsig = np.r_[[ic["bias_accel_sigma"]] * 3, [ic["bias_gyro_sigma"]] * 3]
+        self._add_factor(gtsam.PriorFactorConstantBias(B(kf.id), bias, gtsam.noiseModel.Diagonal.Sigmas(bsig)), {kf.id}, "init")
+        self._add_factor(gtsam.PriorFactorVector(T(0), self.theta(), gtsam.noiseModel.Diagonal.Sigmas(self.tm.prior_sigmas())), set(), "theta_prior")
+        if self.ext:
+            mc = self.cfg["models"]
+            es = np.r_[[np.deg2rad(mc["extrinsics_prior_sigma_deg"])] * 3, [mc["extrinsics_prior_sigma_cm"] * 0.01] * 3]
+            self._add_factor(gtsam.PriorFactorPose3(C(0), self.T_bc0, gtsam.noiseModel.Diagonal.Sigmas(es)), set(), "ext_prior")
+        self._attach_observations(kf)
+
+    def restart(self, td_s: float):
+        """Forget the window, its prior and its landmarks (the estimate failed, see
+        vio.health) and start from td_s, ready for initialise(). What the run has produced
+        stays: finished poses, counters, stage times, residual records, clock steps. The
+        keyframes still in the window are not written (they are the failed estimate)."""
+        keep = {k: getattr(self, k) for k in ("counters", "times", "finished_poses", "residual_log",
+                                             "residual_sink", "next_id")}
+        steps = self.clock.steps
+        theta = self.theta()
+        self.__init__(*self._init_args)
+        for k, v in keep.items():
+            setattr(self, k, v)
+        self.clock.steps = steps
+        self.set_td(td_s, theta)
+
+    def set_td(self, td_s: float, theta: np.ndarray | None = None):
+        """Start from another td (before initialise: the initialisation found a better
+        starting value than td_init)."""
+        theta = self.theta() if theta is None else theta
+        theta[0] = float(td_s)
+        self.values.update(T(0), theta)
+        self.tm.last_good_td = float(td_s)
+
+    def seed_landmarks(self, points: dict):
+        """World points of tracks known before the window (from the initialisation)."""
+        self.lmk.seed(points, self.window)
+
+    def retract_steps_since(self, t_bad: float, t_fail: float, why: str):
+        self.clock.retract_since(t_bad, t_fail, why)
+
+    def _insert_kf(self, kf, pose, vel, bias):
+        self.values.insert(X(kf.id), pose)
+        self.values.insert(V(kf.id), vel)
+        self.values.insert(B(kf.id), bias)
+        self.window.append(kf)
+
+    def _add_factor(self, f, kf_ids: set, tag: str):
+        self.factors.append((f, set(kf_ids), tag))
+
+    def make_keyframe(self, t_cam, exposure_s, track_ids, xy, vel, row_c) -> Keyframe:
+        coeff = self.tm.coeff(t_cam, exposure_s)
+        s = float(coeff @ self.theta())
+        kf = Keyframe(self.next_id, t_cam, coeff, s, np.asarray(track_ids, np.int64), np.asarray(xy, float),
+                      np.asarray(vel, float), np.asarray(row_c, float), -np.ones(len(track_ids), np.int64))
+        self.next_id += 1
+        return kf
+
+    # ------------------------------------------------------------------ adding frames
+    def add_keyframe(self, kf: Keyframe, static: bool):
+        t0 = time.perf_counter()
+        prev = self.window[-1]
+        f, pim = self.imu_term.factor(self.values, prev, kf)
+        prev_pose = self.values.atPose3(X(prev.id))
+        state = gtsam.NavState(prev_pose, self.values.atVector(V(prev.id)))
+        bias = self.values.atConstantBias(B(prev.id))
+        pred = pim.predict(state, bias)
+        kf.static = static
+        self._insert_kf(kf, pred.pose(), pred.velocity(), bias)
+        self._add_factor(f, {prev.id, kf.id}, "imu")
+        if static:
+            self.counters.static_intervals += 1
+        for fs, tag in self.still.factors(kf.id, prev_pose, static):
+            self._add_factor(fs, {kf.id}, tag)
+        # td random walk between frames, applied to the prior's td entry (covariance form)
+        dt = kf.t_cam - prev.t_cam
+        if self.prior is not None and self.td_mode == "online" and dt > 0:
+            self.prior.inflate_td(self.tm.rw_var_per_s * dt)
+        self.times.preintegration += time.perf_counter() - t0
+        t1 = time.perf_counter()
+        self._attach_observations(kf)
+        self.times.bookkeeping += time.perf_counter() - t1
+
+    def _attach_observations(self, kf: Keyframe):
+        self.lmk.attach(kf)
+        # image velocity from the neighbouring frames, never from the observation itself
+        # (only needed when the td Jacobian uses measured velocities)
+        if self.cfg["vision"]["velocity"] == "measured":
+            measured_image_velocities(self.window)
+
+    # ------------------------------------------------------------------ keyframe selection
+    def select_keyframe(self):
+        """Decide whether the second-newest frame stays a keyframe (vio.estimator.keyframes);
+        drop it if not."""
+        kc = self.cfg["window"]
+        if len(self.window) < 3 or float(kc["kf_parallax_px"]) <= 0:
+            for kf in self.window[:-1]:
+                kf.is_keyframe = True if kf.is_keyframe is None else kf.is_keyframe
+            return
+        a, b, c = self.window[-3], self.window[-2], self.window[-1]
+        if b.is_keyframe is not None:
+            return
+        if keep_as_keyframe(a, b, kc, self.focal):
+            b.is_keyframe = True
+            return
+        self._drop(b, a, c)
+
+    def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
+        self.counters.frames_dropped_not_keyframe += 1
+        rel = self.values.atPose3(X(a.id)).between(self.values.atPose3(X(b.id)))
+        self._dropped_rel.setdefault(a.id, []).append((b.t_cam, b.coeff, rel))
+        self.factors = [(f, k, t) for f, k, t in self.factors if b.id not in k]
+        if self.prior is not None and X(b.id) in self.prior.keys:
+            self.prior.marginalise([X(b.id), V(b.id), B(b.id)])
+        for key in (X(b.id), V(b.id), B(b.id)):
+            self.values.erase(key)
+        self.window.remove(b)
+        self._add_factor(self.imu_term.factor(self.values, a, c)[0], {a.id, c.id}, "imu")
+        # its observations are dropped; chunks that started there start at c (or end)
+        self.lmk.frame_dropped(self.window, b, c)
+
+    # ------------------------------------------------------------------ observations
+    def _camera_poses(self):
+        Tbc = self.T_bc()
+        poses = [self.values.atPose3(X(kf.id)).compose(Tbc) for kf in self.window]
+        return (np.array([p.rotation().matrix() for p in poses]),
+                np.array([p.translation() for p in poses]))
+
+    def _build_obs(self):
+        return self.vision.build(self.window, self.lmk, self._predicted_velocity)
+
+    def _predicted_velocity(self, ws, P_w):
+        Rs, ps = win.pose_arrays(self.values, self.window)
+        vw = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window])
+        om = np.zeros((len(self.window), 3))
+        for w, kf in enumerate(self.window):
+            rates = self.imu_term.body_rates(kf.t_state, self.values.atConstantBias(B(kf.id)))
+            if rates is not None:
+                om[w] = rates[0]
+        return predicted_image_velocity(ws, P_w, Rs, ps, vw, om, self.T_bc())
+
+    def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None):
+        Rs, ps = win.pose_arrays(values, self.window)
+        Tbc = values.atPose3(C(0)) if self.ext else self.T_bc0
+        return self.vision.linearise(ob, Rs, ps, Tbc, np.asarray(values.atVector(T(0)), float), P,
+                                     self.n_glob if n_glob is None else n_glob, want_jac=want_jac,
+                                     mask_lm=mask_lm, theta_free=theta_free)
+
+    def _whitened_errors(self, ob, P):
+        Rs, ps = win.pose_arrays(self.values, self.window)
+        return self.vision.whitened_errors(ob, Rs, ps, self.T_bc(), self.theta(), P)
+
+    def _drop_observations(self, ob, bad):
+        self.lmk.drop_observations(self.window, ob, bad)
+
+    # ------------------------------------------------------------------ the GTSAM factors
+    def _factor_system(self, values, off, N, factor_sel=None, split_tag=None):
+        """Normal equations of the GTSAM factors (linearised in C++). With split_tag, the
+        Hessian of the factors with that tag is also returned on its own."""
+        H = np.zeros((N, N))
+        g = np.zeros(N)
+        Hs = np.zeros((N, N)) if split_tag else None
+        cost = 0.0
+        for i, (f, _, tag) in enumerate(self.factors):
+            if factor_sel is not None and not factor_sel[i]:
+                continue
+            jf = f.linearize(values)
+            A, b = jf.jacobian()
+            idx = win.rows(off, list(jf.keys()))
+            AtA = A.T @ A
+            H[np.ix_(idx, idx)] += AtA
+            if split_tag and tag == split_tag:
+                Hs[np.ix_(idx, idx)] += AtA
+            g[idx] += A.T @ b
+            cost += 0.5 * float(b @ b)
+        if split_tag:
+            return H, g, cost, Hs
+        return H, g, cost
+
+    def _factor_cost(self, values):
+        return sum(float(f.error(values)) for f, _, _ in self.factors)
+
+    def _prior_system(self, values, off, N, drop_theta=False):
+        if self.prior is None:
+            return np.zeros((N, N)), np.zeros(N), 0.0
+        return self.prior.system(values, off, N, self.tm.n, drop_theta=drop_theta)
+
+    def _prior_cost(self, values):
+        return 0.0 if self.prior is None else self.prior.cost(values)
+
+    def _prior_theta_cov(self):
+        cov = None if self.prior is None else self.prior.theta_cov(self.tm.n)
+        if cov is None:
+            s = self.cfg["td"]["prior_sigma_ms"] * 1e-3
+            return np.eye(self.tm.n) * s * s
+        return cov
+
+    # ------------------------------------------------------------------ optimisation
+    def _presolve_gate(self, ob, P):
+        """Observations that cannot be right are rejected before the solve, not only after
+        it (_reject_outliers), because one solve is enough for them to pull td:
+        - a landmark at (or behind) the camera plane of a frame that sees it (a
+          triangulation from a bad match, a step that went too far): its predicted image
+          velocity - the td Jacobian - grows as 1/depth^2; one such observation (476,000
+          px/s at 17 mm behind the camera, measured on a V1_01-like figure-8) gave td a
+          0.1 ms sigma and a 14 ms jump in one frame;
+        - gross mismatches: the newest frame's bad matches at its IMU-predicted pose (with
+          30 % bad matches td jumped 15-25 ms for one frame and back at the next, again and
+          again), and older frames' observations of a landmark re-triangulated since the
+          last solve. Only gross ones (vision.presolve_gate_factor x the chi-square gate):
+          the full gate at a predicted pose rejected 10 % of a clean slalom's observations.
+          The gate scales with the frame's own residual spread, as the clock-step test's
+          does (_step_inliers), so a frame whose observations are ALL shifted (a clock
+          step, a poor prediction) keeps them."""
+        e2, depth = self._whitened_errors(ob, P)
+        near = depth < self.cfg["vision"]["min_depth_m"]
+        gross = e2 > float(self.cfg["vision"]["presolve_gate_factor"]) * self.vision.frame_gates(ob, e2)
+        bad = near | gross
+        if not bad.any():
+            return ob, P
+        self.counters.obs_rejected_depth += int(near.sum())
+        self.counters.obs_rejected_chi2 += int((bad & ~near).sum())
+        self._drop_observations(ob, bad)
+        ob = self._build_obs()
+        return ob, self.lmk.P[ob["uniq"]].copy()
+
+    def optimise(self) -> StepResult:
+        t0 = time.perf_counter()
+        self.lmk.triangulate_pending(self.window, *self._camera_poses(), self.vision.sigma_n,
+                                     self.vision.residual_scale, self.counters)
+        ob = self._build_obs()
+        P = self.lmk.P[ob["uniq"]].copy()
+        if ob["w"].size:
+            ob, P = self._presolve_gate(ob, P)
+        off, N = win.layout(self.window, self.tm.n, self.ext)
+        vidx = win.vision_rows(len(self.window), self.n_glob)
+        th0 = STATE_DIM * len(self.window)
+        free = np.ones(N, bool)
+        status = "fixed" if self.td_mode != "online" else None
+        excitation = 0.0
+        lam = self.lam
+        values = self.values
+        max_it = int(self.cfg["window"]["max_iterations"])
+        max_it_moving = int(self.cfg["window"]["max_iterations_td_moving"])
+        td_start = float(self.theta()[0])
+        last = None
+        it = -1
+        while True:
+            it += 1
+            # while td is still moving (convergence, re-cuts) the window gets more iterations
+            moving = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) > self.tm.recut
+            if it >= (max_it_moving if moving else max_it):
+                break
+            self.counters.lm_iterations += 1
+            cost_v, vis = self._vision(ob, values, P, theta_free=True)
+            Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
+            Hf, gf, cost_f, Hth = self._factor_system(values, off, N, split_tag="theta_prior")
+            Hp, gp, cost_p = self._prior_system(values, off, N)
+            H = Hf + Hp
+            g = gf + gp
+            H[np.ix_(vidx, vidx)] += Hv
+            g[vidx] += gv
+            cost0 = cost_v + cost_f + cost_p
+            if it == 0:
+                # the gate: the window's own td information, the prior's td taken out
+                Hw = (Hf - Hth) + self._prior_system(values, off, N, drop_theta=True)[0]
+                Hw[np.ix_(vidx, vidx)] += Hv
+                sigma_win = window_td_sigma(Hw, th0, self.tm.n)
+                excitation = self.tm.excitation(sigma_win)
+                if status is None:
+                    status = self.tm.gate(sigma_win)
+                if status not in ("estimating", "step"):
+                    free[th0:th0 + self.tm.n] = False
+            last = (H, g)
+            last_nonvis = (Hf + Hp, gf + gp)    # reused by the clock-step test
+            accepted = False
+            converged = False
+            for _ in range(LM_TRIES):
+                dx, dP = damped_step(H, g, vis, free, lam, vidx, N)
+                if dx is None:
+                    lam *= 10
+                    continue
+                new_values = values.retract(win.to_vector_values(dx, off))
+                new_P = P + dP
+                cost1 = (self._vision(ob, new_values, new_P, want_jac=False)[0]
+                         + self._factor_cost(new_values) + self._prior_cost(new_values))
+                if cost1 <= cost0:
+                    values, P = new_values, new_P
+                    lam = max(lam / 10, LM_LAMBDA_MIN)
+                    accepted = True
+                    converged = (cost0 - cost1) < CONVERGED_REL_COST * max(cost0, 1.0)
+                    break
+                lam *= 10
+            if not accepted or converged or np.abs(dx).max() < MIN_STEP:
+                break
+        self.values = values
+        self.lam = min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX)
+        self.lmk.P[ob["uniq"]] = P
+        e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
+        if status == "estimating" and self.cfg["td"]["detect_steps"]:
+            ob_in, P_in = self._step_inliers(ob, P, e2)
+            if self._clock_step(ob_in, values, P_in, last_nonvis):
+                status = "step"
+        bad = self.vision.outliers(e2, depth)
+        if bad.any():
+            self.counters.obs_rejected_chi2 += int(bad.sum())
+            self._drop_observations(ob, bad)
+        self.times.linearise_optimise += time.perf_counter() - t0
+        return self._report(last, free, th0, status, excitation, ob, cost_v)
+
+    def _report(self, last, free, th0, status, excitation, ob, cost_v) -> StepResult:
+        """Marginal covariances of the newest pose (GTSAM tangent [rot, trans], body frame)
+        and, when estimating, of the time parameters (when held they come from the prior
+        alone); the extrinsic's sigma when it is a state; the start window's velocity test."""
+        th = self.theta()
+        H, _ = last
+        n_th_all = self.tm.n
+        cov_idx = list(range(th0, th0 + n_th_all))
+        want = list(range(th0 - STATE_DIM, th0 - STATE_DIM + 6))
+        est_theta = status in ("estimating", "step")
+        if est_theta:
+            want += cov_idx
+        n_th = len(want) - 6
+        ext_idx = [th0 + n_th_all + j for j in range(6)] if self.ext else []
+        n_ext = 0
+        if ext_idx and all(free[i] for i in ext_idx):
+            want += ext_idx
+            n_ext = 6
+        # in the start window: the newest velocity's marginal (its sigma along the motion,
+        # relative to the speed, says how well the scale is known now)
+        vel_idx = list(range(th0 - 9, th0 - 6))
+        watch_v = self.t_start is not None and all(free[i] for i in vel_idx)
+        if watch_v:
+            want += vel_idx
+        Hinv = marginal_cov(H, free, want)
+        pose_cov = Hinv[:6, :6] if Hinv is not None else np.full((6, 6), np.nan)
+        if Hinv is not None and n_ext:
+            e = slice(6 + n_th, 6 + n_th + n_ext)
+            self.ext_sigma = np.sqrt(np.clip(np.diag(Hinv[e, e]), 0, None))
+        if watch_v and Hinv is not None:
+            self._maybe_end_start_window(Hinv[-3:, -3:])
+        if est_theta and Hinv is not None:
+            Sig = Hinv[6:6 + n_th, 6:6 + n_th]
+            self.tm.last_good_td = float(th[0])
+        else:
+            Sig = self._prior_theta_cov()
+        sig = np.sqrt(np.clip(np.diag(Sig), 0, None))
+        if status == "fixed":
+            sig[0] = 0.0
+        self.status = status
+        self.tm.record(self.window[-1].t_cam, th, 4 * self.W)
+        self._maybe_recut()
+        n_obs = int(ob["w"].size)
+        v_rms = float(np.sqrt(2.0 * cost_v / n_obs)) if n_obs and last is not None else float("nan")
+        return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
+                          pose_cov, v_rms)
+
+    # ------------------------------------------------------------------ clock steps
+    def _step_inliers(self, ob, P, e2):
+        """The observations the clock-step test uses: in each frame, those within the outlier
+        gate of that frame's own residual spread. A step shifts every observation of the
+        newest frames together (their spread grows, they stay in); a bad match stands out
+        from its frame. Why: with 30 % bad matches (an id switch stays on the wrong feature
+        for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
+        false step; the window-wide gate of the outlier rejection would instead drop the very
+        observations that carry a real step."""
+        keep = e2 <= self.vision.frame_gates(ob, e2)
+        if keep.all():
+            return ob, P
+        return VisionTerm.subset(ob, keep, P)
+
+    def _split_td(self, ob, values, P, k: int, nonvis):
+        """Test of a td change inside the window: the newest k frames get a td of their own,
+        td + delta, and delta is estimated with everything else (poses, landmarks, td, the
+        prior) free: the vision at the converged state, the IMU/static factors and the prior
+        as linearised in the last iteration (nonvis = (H, g); one step away, and re-building
+        them costs a GTSAM linearisation per frame). Returns (delta, sigma) in seconds.
+        (The window-alone td step is no test for this: a single td for a window that
+        straddles a step explains neither side, and the poses absorb the step instead.)"""
+        nW = len(self.window)
+        if nW < k + 3:
+            return 0.0, np.inf
+        newest = np.zeros(nW, bool)
+        newest[-k:] = True
+        ob2 = dict(ob)
+        ob2["coeff"] = np.column_stack([ob["coeff"], ob["coeff"][:, 0] * newest[ob["w"]]])
+        th = np.asarray(values.atVector(T(0)), float)
+        vals2 = gtsam.Values(values)
+        vals2.update(T(0), np.r_[th, 0.0])
+        _, vis = self._vision(ob2, vals2, P, n_glob=self.n_glob + 1)
+        Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
+        off, N = win.layout(self.window, self.tm.n, self.ext)
+        vidx = win.vision_rows(nW, self.n_glob)
+        # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
+        nv = Hv.shape[0]
+        d_pos = 6 * nW + self.tm.n
+        idx = np.empty(nv, np.int64)
+        base = [i for i in range(nv) if i != d_pos]
+        idx[base] = vidx
+        idx[d_pos] = N
+        H = np.zeros((N + 1, N + 1))
+        g = np.zeros(N + 1)
+        H[:N, :N] = nonvis[0]
+        g[:N] = nonvis[1]
+        H[np.ix_(idx, idx)] += Hv
+        g[idx] += gv
+        return split_offset(H, g, N)
+
+    def _clock_step(self, ob, values, P, nonvis) -> bool:
+        """Run the clock-step test (vio.estimator.timemodel.ClockSteps); on a step, the frames
+        before its onset keep the offset from before the step's first frames entered, and td
+        is re-opened in the prior."""
+        found = self.clock.detect(lambda k: self._split_td(ob, values, P, k, nonvis),
+                                  self.window, self.W)
+        if found is None:
+            return False
+        onset, step = found
+        self.counters.clock_steps += 1
+        # the offset the pre-step frames were taken with is the one from before any post-step
+        # frame entered: the solves since then pulled the single td of the straddling window
+        # (measured: -11.5 -> -6.5 ms in the 4 frames before a -40 ms step was declared), and
+        # freezing them there put the new td 5 ms short for the rest of the run
+        th_pre = self.tm.before(onset, self.theta())
+        step["td_before_s"] = float(th_pre[0])
+        freeze_before(self.window, self._dropped_rel, onset, th_pre)
+        if self.prior is not None:
+            self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2,
+                                 float(self.theta()[0]))
+        return True
+
+    # ------------------------------------------------------------------ re-cutting
+    def _maybe_recut(self):
+        """When td moved by more than td.recut_threshold_ms since a keyframe's interval was
+        cut, move every state to its new instant along its own motion and re-cut the IMU
+        factors (VINS-Mono's coarse-to-fine compensation): tens of ms handled, not only small
+        shifts. The prior's linearisation point moves by exactly the state's shift, so the
+        prior's dx is unchanged (with the 1/2 a d^2 term: without it a 50 ms re-cut at
+        5 m/s^2 leaves a fake 6 mm prior residual)."""
+        th = self.theta()
+        moved = [abs(float(kf.coeff @ th) - kf.s_lin) for kf in self.window]
+        if max(moved) <= self.tm.recut:
+            return
+        self.counters.recuts += 1
+        t0 = time.perf_counter()
+        for kf in self.window:
+            s_new = float(kf.coeff @ th)
+            d = s_new - kf.s_lin
+            if d == 0.0:
+                continue
+            pose = self.values.atPose3(X(kf.id))
+            vel = np.asarray(self.values.atVector(V(kf.id)))
+            bias = self.values.atConstantBias(B(kf.id))
+            w_b, acc_w = self.imu_term.motion_at(pose, self.imu_term.body_rates(kf.t_state, bias))
+            new_pose, new_vel = shift_along_motion(pose, vel, w_b, acc_w, d)
+            self.values.update(X(kf.id), new_pose)
+            self.values.update(V(kf.id), new_vel)
+            if self.prior is not None and X(kf.id) in self.prior.keys:
+                lp = self.prior.lin.atPose3(X(kf.id))
+                self.prior.lin.update(X(kf.id), shift_along_motion(lp, vel, w_b, acc_w, d)[0])
+                self.prior.lin.update(V(kf.id), np.asarray(self.prior.lin.atVector(V(kf.id))) + acc_w * d)
+            kf.s_lin = s_new
+        # rebuild the IMU factors between window keyframes
+        ids = {kf.id: kf for kf in self.window}
+        new = []
+        for f, kids, tag in self.factors:
+            if tag == "imu":
+                a, b = sorted(kids)
+                f = self.imu_term.factor(self.values, ids[a], ids[b])[0]
+            new.append((f, kids, tag))
+        self.factors = new
+        self.times.preintegration += time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ marginalisation
+    def window_size(self) -> int:
+        """Keyframes the window keeps now: window.size, or up to window.start_size while the
+        newest state is less than window.start_span_s after the first state of an
+        initialisation from motion. There the estimate knows least: the scale is known to
+        10-25 %, and on gentle motion only seconds later is it known better; a fixed-lag
+        window writes those poses as it marginalises them, so the first seconds are kept
+        until the data has pinned them (measured on a 1.2 m/s figure-8 started in motion:
+        0.5 m of error over the first 4 s with a 10-keyframe window). A static start knows
+        its velocity, zero, and so its scale: no start window."""
+        wc = self.cfg["window"]
+        if self.t_start is not None and self.window:
+            if self.window[-1].t_state - self.t_start < float(wc["start_span_s"]):
+                return max(self.W, int(wc["start_size"]))
+            self.start_window_s = float(wc["start_span_s"])
+            self.t_start = None
+        return self.W
+
+    def _maybe_end_start_window(self, cov_v: np.ndarray):
+        """End the start window early once the newest velocity's sigma along the motion is
+        below window.start_exit_rel_sigma of the speed: the scale is pinned, and a longer
+        window only costs time (a 2 m/s figure-8 or a shake knows it within a second or two)."""
+        wc = self.cfg["window"]
+        v = np.asarray(self.values.atVector(V(self.window[-1].id)), float)
+        sp = float(np.linalg.norm(v))
+        if sp < float(wc["start_exit_min_speed_m_s"]):
+            return
+        u = v / sp
+        rel = float(np.sqrt(max(u @ cov_v @ u, 0.0))) / sp
+        if rel < float(wc["start_exit_rel_sigma"]):
+            self.start_window_s = float(self.window[-1].t_state - self.t_start)
+            self.t_start = None
+
+    def window_full(self) -> bool:
+        return len(self.window) > self.window_size()
+
+    def marginalise_oldest(self):
+        """The exact Schur complement of the linearised factors touching the oldest keyframe
+        (its IMU and prior factors, the vision of the chunks it anchors, the global priors)
+        becomes the new dense prior on the rest of the window (nothing is thrown away)."""
+        t0 = time.perf_counter()
+        kf0 = self.window[0]
+        holding = self.td_mode == "online" and self.status != "estimating" and self.prior is not None
+        var_before = float(self._prior_theta_cov()[0, 0]) if holding else None
+        off, N = win.layout(self.window, self.tm.n, self.ext)
+        vidx = win.vision_rows(len(self.window), self.n_glob)
+        sel = [(kf0.id in kids) or (len(kids) == 0) for _, kids, _ in self.factors]
+        Hf, gf, _ = self._factor_system(self.values, off, N, factor_sel=sel)
+        Hp, gp, _ = self._prior_system(self.values, off, N)
+        H = Hf + Hp
+        g = gf + gp
+        # vision: chunks whose first keyframe is kf0 (active ones are consumed)
+        ob = self._build_obs()
+        if ob["uniq"].size:
+            consumed = (self.lmk.first[ob["uniq"]] == kf0.id)
+            if consumed.any():
+                P = self.lmk.P[ob["uniq"]]
+                _, vis = self._vision(ob, self.values, P, mask_lm=consumed,
+                                      theta_free=(self.status == "estimating"))
+                keep_l = vis["lm_used"]
+                for k in ("Hll", "gl", "Bm"):
+                    vis[k] = vis[k][keep_l]
+                Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
+                H[np.ix_(vidx, vidx)] += Hv
+                g[vidx] += gv
+                self._record_residuals(ob, P, consumed)
+                self.lmk.consume(ob["uniq"][consumed], self.counters)
+        # pending chunks anchored at kf0 lose that observation and stay pending
+        if ((kf0.chunk >= 0) & (self.lmk.state[kf0.chunk] == PENDING)).any():
+            pose0 = self.values.atPose3(X(kf0.id)).compose(self.T_bc())
+            R0, c0 = pose0.rotation().matrix(), pose0.translation()
+        else:
+            R0 = c0 = None
+        self.lmk.oldest_leaves(kf0, self.window[1].id, R0, c0, self.counters)
+        Hn, gn, _ = schur_eliminate(H, g, np.arange(0, STATE_DIM))
+        keys, dims = [], []
+        for kf in self.window[1:]:
+            for key, d in ((X(kf.id), 6), (V(kf.id), 3), (B(kf.id), 6)):
+                keys.append(key)
+                dims.append(d)
+        keys.append(T(0))
+        dims.append(self.tm.n)
+        if self.ext:
+            keys.append(C(0))
+            dims.append(6)
+        self.prior = Prior.at(keys, dims, Hn, gn, self.values)
+        if holding:
+            # While held, td must not be learnt - not even through its correlation with
+            # states that the zero-velocity anchor pins: its variance may only grow.
+            var_after = float(self._prior_theta_cov()[0, 0])
+            if var_after < var_before:
+                self.prior.inflate_td(var_before - var_after)
+        self.factors = [f for f, s in zip(self.factors, sel) if not s]
+        self._finish(kf0)
+        for key in (X(kf0.id), V(kf0.id), B(kf0.id)):
+            self.values.erase(key)
+        self.window.pop(0)
+        self.lmk.forget_gone_tracks(self.window)
+        self.times.marginalise += time.perf_counter() - t0
+
+    def _record_residuals(self, ob, P, lm_mask):
+        """Final residuals of observations leaving the window, for `vio diagnose`."""
+        sel = lm_mask[ob["lm"]]
+        if not sel.any():
+            return
+        Rs, ps = win.pose_arrays(self.values, self.window)
+        self.residual_sink(self.vision.residual_rows(ob, sel, Rs, ps, self.T_bc(), self.theta(), P))
+
+    def _finish(self, kf: Keyframe):
+        """kf's pose is final: write it and the dropped frames that hang on it."""
+        P = self.values.atPose3(X(kf.id))
+        self.finished_poses.append((kf.t_state, P))
+        th = self.theta()
+        for t_cam, coeff, rel in self._dropped_rel.pop(kf.id, []):
+            # its instant with the time parameters as they are now (td may have moved since)
+            self.finished_poses.append((t_cam + float(coeff @ th), P.compose(rel)))
+
+    def flush(self):
+        for kf in self.window:
+            self._finish(kf)
+        self.window = []

@@ -1,0 +1,227 @@
+"""The window's landmarks: explicit world points, one per track *chunk*.
+
+A chunk collects a track's observations while its first keyframe is in the window and is
+marginalised with that keyframe; the track then continues as a new chunk initialised at the
+old estimate. Every observation enters the estimator exactly once (no double counting) and
+each keeps its own td shift (Qin & Shen 2018), which anchored inverse depth would not (its
+anchor observation is treated as exact).
+
+Owns: the chunk table (point, state, first keyframe, track, whether it has an initial
+point), the per-track memory (current chunk, last point, the seed ray from before the
+window) and triangulation. Must not touch: values, factors, the prior; poses come in as
+arrays. Chunk states: 0 free slot / dead, 1 pending (not triangulated), 2 active."""
+from __future__ import annotations
+
+import numpy as np
+
+PENDING, ACTIVE = 1, 2
+# the table is compacted only once it has this many slots, and most of them are dead
+COMPACT_MIN_SLOTS = 4096
+
+
+class Landmarks:
+    def __init__(self, cfg_vision: dict):
+        self.vc = cfg_vision
+        self._cap = 0
+        self.P = np.zeros((0, 3))
+        self.state = np.zeros(0, np.int8)
+        self.first = np.zeros(0, np.int64)
+        self.track = np.zeros(0, np.int64)
+        self.has_init = np.zeros(0, bool)
+        self.n = 0
+        self.track_chunk: dict[int, int] = {}
+        self.track_point: dict[int, np.ndarray] = {}
+        self.track_seed: dict[int, tuple] = {}   # track -> (camera centre, world ray) before the window
+
+    def new(self, track: int, first: int, P=None) -> int:
+        if self.n >= self._cap:
+            cap = max(1024, 2 * self._cap)
+            for name, dt, shape in (("P", float, (cap, 3)), ("state", np.int8, (cap,)),
+                                    ("first", np.int64, (cap,)), ("track", np.int64, (cap,)),
+                                    ("has_init", bool, (cap,))):
+                old = getattr(self, name)
+                new = np.zeros(shape, dt)
+                new[: old.shape[0]] = old
+                setattr(self, name, new)
+            self._cap = cap
+        c = self.n
+        self.n += 1
+        self.state[c] = PENDING
+        self.first[c] = first
+        self.track[c] = track
+        # (a slot can be a reused one after compact: everything is set here)
+        self.P[c] = 0.0 if P is None else P
+        self.has_init[c] = P is not None
+        return c
+
+    def attach(self, kf):
+        """Give each observation of kf its track's chunk (a new one when the track has none)."""
+        for j, tid in enumerate(kf.track_ids.tolist()):
+            c = self.track_chunk.get(tid)
+            if c is None or self.state[c] == 0:
+                c = self.new(tid, kf.id, self.track_point.get(tid))
+                self.track_chunk[tid] = c
+            kf.chunk[j] = c
+
+    def seed(self, points: dict, window: list):
+        """World points of tracks known before the window (from the initialisation): the
+        chunks of the window's frames start from them instead of waiting for triangulation."""
+        for tid, P in points.items():
+            self.track_point[int(tid)] = np.asarray(P, float)
+        for kf in window:
+            for c in kf.chunk:
+                t = int(self.track[c])
+                if c >= 0 and t in self.track_point:
+                    self.P[c] = self.track_point[t]
+                    self.has_init[c] = True
+
+    def triangulate_pending(self, window: list, Rwc: np.ndarray, pwc: np.ndarray, sigma_n: float,
+                            residual_scale: float, counters):
+        """Triangulate (or re-admit) pending chunks from the camera poses (Rwc, pwc) of the
+        window's frames: a point needs min_parallax_deg of parallax (with the track's seed ray
+        from before the window), a depth within [min_depth_m, max_depth_m] in every frame and
+        must fit the rays it was made from (presolve_gate_factor x chi2_gate)."""
+        vc = self.vc
+        obs = {}
+        for w, kf in enumerate(window):
+            m = (kf.chunk >= 0) & (self.state[kf.chunk] == PENDING)
+            for j in np.nonzero(m)[0]:
+                obs.setdefault(int(kf.chunk[j]), []).append((w, j))
+        if not obs:
+            return
+        cos_min = np.cos(np.deg2rad(vc["min_parallax_deg"]))
+        gross = float(vc["presolve_gate_factor"]) * float(vc["chi2_gate"]) * max(1.0, residual_scale)
+        for c, lst in obs.items():
+            if len(lst) < 2:
+                continue
+            ws = np.array([w for w, _ in lst])
+            xy = np.array([window[w].xy[j] for w, j in lst])
+            d = np.einsum("nij,nj->ni", Rwc[ws], np.column_stack([xy, np.ones(len(lst))]))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            if self.has_init[c]:
+                P = self.P[c]
+            else:
+                if len(lst) < 3:
+                    continue
+                # rays of this track seen before the window (its seed) lengthen the baseline:
+                # at low speed the window alone rarely has the parallax to triangulate
+                seed = self.track_seed.get(int(self.track[c]))
+                dd, cc = d, pwc[ws]
+                if seed is not None:
+                    dd = np.vstack([seed[1][None], d])
+                    cc = np.vstack([seed[0][None], cc])
+                if (dd @ dd.T).min() > cos_min:
+                    continue        # not enough parallax yet
+                A = np.eye(3)[None] - dd[:, :, None] * dd[:, None, :]
+                P = np.linalg.solve(A.sum(0), np.einsum("nij,nj->i", A, cc))
+            Pc = np.einsum("nji,nj->ni", Rwc[ws], P[None] - pwc[ws])  # in each camera
+            zc = Pc[:, 2]
+            # a point must fit the rays it was made from: a kept estimate after its chunk
+            # lost observations (or a triangulation from a bad match) can sit 0.23 m from
+            # the camera with a 900 px error in another frame - admitted, its 1/depth^2
+            # image velocity gave td a fake 0.5 ms sigma and a 10 ms jump
+            with np.errstate(divide="ignore", invalid="ignore"):
+                e2 = (((Pc[:, :2] / zc[:, None] - xy) / sigma_n) ** 2).sum(1)
+            if (zc.min() < vc["min_depth_m"] or zc.max() > vc["max_depth_m"]
+                    or not np.all(e2 <= gross)):
+                if self.has_init[c]:
+                    self.has_init[c] = False   # retry from scratch
+                else:
+                    counters.chunks_rejected_depth += 1
+                continue
+            self.P[c] = P
+            self.state[c] = ACTIVE
+
+    def drop_observations(self, window: list, ob: dict, bad: np.ndarray):
+        """Take the observations `bad` of `ob` out of their chunks for good; chunks left with
+        fewer than 2 observations go back to pending (re-triangulated later)."""
+        for n in np.nonzero(bad)[0]:
+            kf = window[int(ob["w"][n])]
+            j = np.nonzero(kf.chunk == ob["cid"][n])[0]
+            kf.chunk[j] = -1
+        cnt = np.bincount(ob["lm"][~bad], minlength=len(ob["uniq"]))
+        for li in np.nonzero(cnt < 2)[0]:
+            self.state[ob["uniq"][li]] = PENDING
+
+    def frame_dropped(self, window: list, b, c):
+        """Frame b left the window without its observations (no keyframe, c is the frame
+        after it): chunks that started at b start at c (or end); active chunks left with
+        fewer than two observations go back to pending, keeping their point."""
+        in_c = set(c.track_ids.tolist())
+        for j in np.nonzero(b.chunk >= 0)[0]:
+            ch = int(b.chunk[j])
+            if self.first[ch] == b.id:
+                if int(b.track_ids[j]) in in_c:
+                    self.first[ch] = c.id
+                else:
+                    self.state[ch] = 0
+        cnt = {}
+        for kf in window:
+            for ch in kf.chunk[kf.chunk >= 0].tolist():
+                cnt[ch] = cnt.get(ch, 0) + 1
+        for ch in set(b.chunk[b.chunk >= 0].tolist()):
+            if self.state[ch] == ACTIVE and cnt.get(ch, 0) < 2:
+                self.state[ch] = PENDING
+                self.has_init[ch] = True
+
+    def consume(self, chunks: np.ndarray, counters):
+        """Chunks marginalised with their first keyframe: their tracks keep the point."""
+        for c in chunks:
+            self.track_point[int(self.track[c])] = self.P[c].copy()
+            self.state[c] = 0
+            counters.chunks_consumed += 1
+
+    def oldest_leaves(self, kf0, next_id: int, R0: np.ndarray, c0: np.ndarray, counters):
+        """The oldest keyframe kf0 (camera rotation R0, centre c0) is marginalised: its pending
+        chunks lose that observation, keep the oldest ray of their track as a seed (the
+        longest baseline) and start at the next keyframe next_id."""
+        pend = (kf0.chunk >= 0) & (self.state[kf0.chunk] == PENDING)
+        counters.obs_unused_pending += int(pend.sum())
+        for j in np.nonzero(pend)[0]:
+            t = int(kf0.track_ids[j])
+            if t not in self.track_seed:
+                d0 = R0 @ np.r_[kf0.xy[j], 1.0]
+                self.track_seed[t] = (c0.copy(), d0 / np.linalg.norm(d0))
+        for c in kf0.chunk[pend]:
+            self.first[c] = next_id
+            known = int(self.track[c]) in self.track_point
+            self.has_init[c] = self.has_init[c] or known
+            if known:
+                self.P[c] = self.track_point[int(self.track[c])]
+
+    def forget_gone_tracks(self, window: list):
+        """Drop the point and seed ray of tracks no window frame observes any more (a track id
+        is not reused once its track ends): without this the two dicts grew by ~2.5 MB per
+        minute of a 150-track sequence, for tracks long gone."""
+        if not window:
+            return
+        live = set(np.concatenate([kf.track_ids for kf in window]).tolist())
+        for d in (self.track_point, self.track_seed, self.track_chunk):
+            if len(d) > len(live):
+                for t in [t for t in d if t not in live]:
+                    del d[t]
+        self.compact(window)
+
+    def compact(self, window: list):
+        """Renumber the chunks still referenced (by a window frame's observation, a track's
+        current chunk, or not yet consumed) to 0..n-1 once the dead ones are most of the
+        table: the per-chunk arrays otherwise grew by ~13,000 chunks a minute for good."""
+        n = self.n
+        if n < COMPACT_MIN_SLOTS:
+            return
+        refs = [kf.chunk[kf.chunk >= 0] for kf in window]
+        refs.append(np.fromiter(self.track_chunk.values(), np.int64, len(self.track_chunk)))
+        refs.append(np.nonzero(self.state[:n] != 0)[0])
+        live = np.unique(np.concatenate(refs))
+        if 4 * live.size > n:
+            return
+        remap = np.full(n, -1, np.int64)
+        remap[live] = np.arange(live.size)
+        for name in ("P", "state", "first", "track", "has_init"):
+            a = getattr(self, name)
+            a[:live.size] = a[live]
+        for kf in window:
+            m = kf.chunk >= 0
+            kf.chunk[m] = remap[kf.chunk[m]]
+        self.track_chunk = {t: int(remap[c]) for t, c in self.track_chunk.items()}
+        self.n = int(live.size)

@@ -1,0 +1,145 @@
+"""The marginalisation prior: what the window knows about its variables from everything
+that has left it, as a dense Gaussian in local coordinates.
+
+Owns: the prior's keys, dims, information H, vector g and linearisation point, and every
+operation on them: its normal equations and cost at given values, marginalising keys out
+of it (a dropped frame), the td random walk (variance added, Woodbury), re-opening td after
+a clock step, td's covariance from it. Must not touch: the window's values or factors (the
+caller passes values in and builds a new Prior at each marginalisation)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import T
+
+from .linalg import schur_eliminate
+from .window import rows, value_of
+
+# Ridges of the small solves on the prior: the theta block when it is marginalised out of
+# the prior for the window-alone td sigma, and the prior's H when its theta covariance is
+# read (H may be singular in the gauge directions the first keyframe's prior left).
+THETA_RIDGE = 1e-12
+COV_RIDGE = 1e-9
+
+
+@dataclass
+class Prior:
+    """Dense Gaussian on `keys` in local coordinates at `lin` (0.5 dx'H dx - g'dx)."""
+    keys: list
+    dims: list
+    H: np.ndarray
+    g: np.ndarray
+    lin: gtsam.Values
+
+    @classmethod
+    def at(cls, keys: list, dims: list, H: np.ndarray, g: np.ndarray, values: gtsam.Values) -> "Prior":
+        """A prior on keys linearised at their current values."""
+        lin = gtsam.Values()
+        for key in keys:
+            lin.insert(key, value_of(values, key))
+        return cls(keys, dims, H, g, lin)
+
+    def offset(self, key) -> int:
+        """Index of key's first dimension in H and g."""
+        o = 0
+        for k, d in zip(self.keys, self.dims):
+            if k == key:
+                return o
+            o += d
+        raise KeyError(key)
+
+    def dx(self, values: gtsam.Values) -> np.ndarray:
+        out = []
+        for k in self.keys:
+            if gtsam.Symbol(k).chr() in (ord("x"), ord("c")):
+                out.append(self.lin.atPose3(k).localCoordinates(values.atPose3(k)))
+            elif gtsam.Symbol(k).chr() == ord("b"):
+                out.append(values.atConstantBias(k).vector() - self.lin.atConstantBias(k).vector())
+            else:
+                out.append(np.asarray(values.atVector(k)) - np.asarray(self.lin.atVector(k)))
+        return np.concatenate(out)
+
+    def cost(self, values: gtsam.Values) -> float:
+        dx = self.dx(values)
+        return 0.5 * float(dx @ self.H @ dx) - float(self.g @ dx)
+
+    def system(self, values: gtsam.Values, off: dict, N: int, n_theta: int, drop_theta=False):
+        """The prior's normal equations (H, g) in the window's layout `off` (size N) and its
+        cost at values. With drop_theta: only its information about the states (theta
+        marginalised out, g left zero): the window-alone td sigma must not see the prior's td."""
+        H = np.zeros((N, N))
+        g = np.zeros(N)
+        dx = self.dx(values)
+        Hp, gp = self.H, self.g - self.H @ dx
+        cost = 0.5 * float(dx @ self.H @ dx) - float(self.g @ dx)
+        idx = rows(off, self.keys)
+        if drop_theta and T(0) in self.keys:
+            o = self.offset(T(0))
+            th = np.arange(o, o + n_theta)
+            keep = np.setdiff1d(np.arange(Hp.shape[0]), th)
+            Htt = Hp[np.ix_(th, th)] + THETA_RIDGE * np.eye(len(th))
+            Hk = Hp[np.ix_(keep, keep)] - Hp[np.ix_(keep, th)] @ np.linalg.solve(Htt, Hp[np.ix_(th, keep)])
+            H[np.ix_(idx[keep], idx[keep])] += Hk
+            return H, g, cost
+        H[np.ix_(idx, idx)] += Hp
+        g[idx] += gp
+        return H, g, cost
+
+    def marginalise(self, drop_keys: list):
+        """Marginalise drop_keys out (Schur complement): a frame dropped as no keyframe."""
+        m = np.concatenate([np.arange(self.offset(k), self.offset(k) + d)
+                            for k, d in zip(self.keys, self.dims) if k in drop_keys])
+        self.H, self.g, _ = schur_eliminate(self.H, self.g, m)
+        kept = [(k, d) for k, d in zip(self.keys, self.dims) if k not in drop_keys]
+        self.keys = [k for k, _ in kept]
+        self.dims = [d for _, d in kept]
+        for k in drop_keys:
+            self.lin.erase(k)
+
+    def inflate_td(self, q: float):
+        """Add variance q to td: H' = H - H e (1/q + e'He)^-1 e'H (Woodbury, valid for a
+        singular H), mean unchanged."""
+        if T(0) not in self.keys:
+            return
+        o = self.offset(T(0))
+        He = self.H[:, o].copy()
+        denom = 1.0 / q + He[o]
+        self.H = self.H - np.outer(He, He) / denom
+        self.g = self.g - He * (self.g[o] / denom)
+
+    def reopen_td(self, var: float, td_now: float):
+        """After a clock step the prior's td is not just uncertain, it is another quantity:
+        its information about td AND its coupling to the states (fitted under the old offset,
+        where moving td moved the poses along their velocity) are removed by marginalising td
+        out (Schur complement on its row), then td gets a fresh, independent prior of
+        variance var about td_now. (Adding variance alone, Woodbury, keeps the coupling:
+        measured, td then covered only 27 of 40 ms in 5 s.)"""
+        if T(0) not in self.keys:
+            return
+        o = self.offset(T(0))
+        h = self.H[:, o].copy()
+        hoo = float(h[o])
+        if hoo > 0:
+            self.H = self.H - np.outer(h, h) / hoo
+            self.g = self.g - h * (self.g[o] / hoo)
+        self.H[o, :] = 0.0
+        self.H[:, o] = 0.0
+        self.H[o, o] = 1.0 / var
+        self.g[o] = 0.0                  # centred on the current value (lin + dx of the prior)
+        # the residual for td is measured from the linearisation point: put that at td_now
+        # so the fresh prior is centred there
+        lin_th = np.asarray(self.lin.atVector(T(0)), float).copy()
+        lin_th[0] = float(td_now)
+        self.lin.update(T(0), lin_th)
+
+    def theta_cov(self, n_theta: int) -> np.ndarray | None:
+        """Covariance of the time parameters from the prior alone (None: not in the prior)."""
+        if T(0) not in self.keys:
+            return None
+        o = self.offset(T(0))
+        n = self.H.shape[0]
+        E = np.zeros((n, n_theta))
+        E[o:o + n_theta] = np.eye(n_theta)
+        return np.linalg.solve(self.H + COV_RIDGE * np.eye(n), E)[o:o + n_theta]

@@ -1,0 +1,247 @@
+"""The vision term: the window's observations, their td-aware reprojection residuals
+linearised for all observations at once, and the elimination of the landmarks.
+
+Each observation z is shifted along its image velocity v by the change of its time shift
+(Qin & Shen 2018): z(theta) = z + (coeff.theta - s_lin) v, so the td Jacobian is the image
+velocity (vio.factors.reprojection has the residual and its analytic Jacobians). The
+residuals are whitened by the pixel sigma and Huber-weighted; the landmark blocks (3x3,
+one landmark per observation) are eliminated by a block-diagonal Schur complement.
+
+Owns: the observation arrays of one solve (`ob`, built from the window and the landmark
+table), the robust weights and the vision normal equations over [pose dims of every
+window slot, global dims]. Must not touch: values, factors, the prior, the landmark table
+(it reads points; the caller writes them back)."""
+from __future__ import annotations
+
+import numpy as np
+
+from vio.factors.reprojection import reprojection
+
+from .landmarks import ACTIVE
+from .linalg import inv3, segment_sum
+
+# median of a chi-square with 2 degrees of freedom: a frame's (or the window's) residual
+# spread is its median whitened squared error over this (1 when the noise model is right)
+CHI2_2DOF_MEDIAN = 1.386
+# ridge on each landmark's 3x3 information block (a point seen along nearly one ray)
+LANDMARK_RIDGE = 1e-9
+# a step that puts a landmark behind a camera costs this much per observation: refused
+BEHIND_CAMERA_COST = 1e3
+BEHIND_CAMERA_DEPTH_M = 1e-3
+
+
+class VisionTerm:
+    def __init__(self, cfg_vision: dict, focal: float, theta_models: list, ext: bool):
+        self.vc = cfg_vision
+        self.sigma_n = cfg_vision["pixel_sigma_px"] / focal
+        self.huber = cfg_vision["huber_px"] / cfg_vision["pixel_sigma_px"]
+        self.focal = focal
+        self.theta_models = theta_models
+        self.ext = ext
+        self.residual_scale = 1.0        # the window's robust residual spread (reject_outliers)
+
+    # ------------------------------------------------------------------ observations
+    def build(self, window: list, lmk, predicted_velocity=None) -> dict:
+        """The observations of active chunks in the window, as flat arrays in keyframe
+        order. predicted_velocity(ws, P_w) replaces the measured image velocities (the
+        `vision.velocity: predicted` setting)."""
+        L = []
+        for w, kf in enumerate(window):
+            m = (kf.chunk >= 0) & (lmk.state[kf.chunk] == ACTIVE)
+            js = np.nonzero(m)[0]
+            L.append((np.full(js.shape[0], w), js, kf))
+        ws = np.concatenate([a for a, _, _ in L])
+        cids = np.concatenate([kf.chunk[js] for _, js, kf in L])
+        z = np.concatenate([kf.xy[js] for _, js, kf in L])
+        v = np.concatenate([kf.vel[js] for _, js, kf in L])
+        coeff = np.concatenate([np.repeat(kf.coeff[None], js.shape[0], 0) for _, js, kf in L])
+        if "rolling_shutter" in self.theta_models:
+            k = self.theta_models.index("rolling_shutter")
+            coeff[:, k] = np.concatenate([kf.row_c[js] for _, js, kf in L])
+        s_lin = np.concatenate([np.full(js.shape[0], kf.s_lin) for _, js, kf in L])
+        row = np.concatenate([kf.row_c[js] for _, js, kf in L])
+        tcam = np.concatenate([np.full(js.shape[0], kf.t_cam) for _, js, kf in L])
+        tids = np.concatenate([kf.track_ids[js] for _, js, kf in L])
+        uniq, lm = np.unique(cids, return_inverse=True)
+        if self.vc["velocity"] == "predicted" and ws.size and predicted_velocity is not None:
+            v = predicted_velocity(ws, lmk.P[uniq][lm])
+        return dict(w=ws, cid=cids, lm=lm, uniq=uniq, z=z, v=v, coeff=coeff, s_lin=s_lin,
+                    row=row, t_cam=tcam, track_id=tids,
+                    kf_obs=[(w, js) for w, js, _ in L])
+
+    @staticmethod
+    def subset(ob: dict, keep: np.ndarray, P: np.ndarray):
+        """The observations `keep` of ob (landmarks renumbered) and their points."""
+        sub = {k: ob[k][keep] for k in ("w", "cid", "z", "v", "coeff", "s_lin", "row", "t_cam",
+                                        "track_id")}
+        uniq, lm = np.unique(sub["cid"], return_inverse=True)
+        sub.update(uniq=uniq, lm=lm)
+        return sub, P[np.searchsorted(ob["uniq"], uniq)]
+
+    # ------------------------------------------------------------------ linearisation
+    def linearise(self, ob, Rs, ps, Tbc, theta, P, n_glob: int, want_jac=True, mask_lm=None,
+                  theta_free=True):
+        """Whitened, robustly weighted vision terms at body poses (Rs, ps), extrinsic Tbc,
+        time parameters theta and points P. Returns the robust cost and (with want_jac) the
+        blocks: Hll, gl (per landmark), Bm (pose/global x landmark), Hxx, gx over [pose dims of
+        all slots, global dims (n_glob)]."""
+        nW = Rs.shape[0]
+        sel = slice(None) if mask_lm is None else mask_lm[ob["lm"]]
+        w = ob["w"][sel]
+        lm = ob["lm"][sel]
+        lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm],
+                           ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel],
+                           theta, want_jacobians=want_jac, want_ext=self.ext)
+        r = lin.r / self.sigma_n
+        e = np.sqrt((r * r).sum(1))
+        k = self.huber
+        wt = np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
+        cost = float(np.where(e <= k, 0.5 * e * e, k * e - 0.5 * k * k).sum())
+        cost += BEHIND_CAMERA_COST * float(np.sum(lin.depth < BEHIND_CAMERA_DEPTH_M))
+        if not want_jac:
+            return cost, None
+        sw = np.sqrt(wt)[:, None] / self.sigma_n
+        r_w = lin.r * sw
+        Jp = lin.J_pose * sw[:, :, None]
+        Jl = lin.J_point * sw[:, :, None]
+        Jg = lin.J_theta * sw[:, :, None]
+        if not theta_free:
+            Jg = np.zeros_like(Jg)
+        if self.ext:
+            Jg = np.concatenate([Jg, lin.J_ext * sw[:, :, None]], axis=2)
+        nL = P.shape[0]
+        ng = n_glob
+        D = 6 * nW + ng
+        # one batched outer product per observation of M = [J_pose | J_glob | J_point | r]
+        M = np.concatenate([Jp, Jg, Jl, r_w[:, :, None]], axis=2)   # (N,2,K)
+        O = np.matmul(M.transpose(0, 2, 1), M)                        # (N,K,K)
+        ip, ig, il, ir = slice(0, 6), slice(6, 6 + ng), slice(6 + ng, 9 + ng), 9 + ng
+        # per-landmark sums (segment sums in landmark order) and per-keyframe sums
+        order = np.argsort(lm, kind="stable")
+        lb = np.searchsorted(lm[order], np.arange(nL + 1))
+        Ol = segment_sum(O[order], lb)
+        Hll = Ol[:, il, il]
+        gl = -Ol[:, il, ir]
+        Bm = np.zeros((nL, D, 3))
+        rows = (6 * w)[:, None] + np.arange(6)[None]
+        Bm[lm[:, None], rows] = O[:, ip, il]                      # one obs per (lm, slot)
+        Bm[:, 6 * nW:] = Ol[:, ig, il]
+        wb = np.searchsorted(w, np.arange(nW + 1))                 # obs are in keyframe order
+        Ow = segment_sum(O, wb)
+        Hxx = np.zeros((D, D))
+        gx = np.zeros(D)
+        for s_ in range(nW):
+            sl = slice(6 * s_, 6 * s_ + 6)
+            Hxx[sl, sl] = Ow[s_, ip, ip]
+            Hxx[sl, 6 * nW:] = Ow[s_, ip, ig]
+            Hxx[6 * nW:, sl] = Ow[s_, ig, ip]
+            gx[sl] = -Ow[s_, ip, ir]
+        Og = Ow.sum(0)
+        Hxx[6 * nW:, 6 * nW:] = Og[ig, ig]
+        gx[6 * nW:] = -Og[ig, ir]
+        return cost, dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
+
+    @staticmethod
+    def eliminate_landmarks(vis: dict, lam_l: float = 0.0):
+        """Schur complement of the landmark blocks: the reduced (H, g) over the pose and
+        global dims, and the landmark blocks' inverses."""
+        Hll = vis["Hll"] + lam_l * np.eye(3)[None] + LANDMARK_RIDGE * np.eye(3)[None]
+        Hinv = inv3(Hll)
+        Bm = vis["Bm"]
+        C_ = np.einsum("ldk,lkm->ldm", Bm, Hinv)                 # (L,D,3)
+        D = Bm.shape[1]
+        Ct = C_.transpose(1, 0, 2).reshape(D, -1)
+        Bt = Bm.transpose(1, 0, 2).reshape(D, -1)
+        H = vis["Hxx"] - Ct @ Bt.T
+        g = vis["gx"] - np.einsum("ldm,lm->d", C_, vis["gl"])
+        return H, g, Hinv
+
+    @staticmethod
+    def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float) -> np.ndarray:
+        """Landmark steps for the pose/global step dx_vis, with the same LM damping lam."""
+        Hll = (vis["Hll"] + lam * np.einsum("lii->li", vis["Hll"])[:, :, None] * np.eye(3)[None]
+               + LANDMARK_RIDGE * np.eye(3)[None])
+        rhs = vis["gl"] - np.einsum("ldm,d->lm", vis["Bm"], dx_vis)
+        return np.einsum("lij,lj->li", inv3(Hll), rhs)
+
+    # ------------------------------------------------------------------ residuals and gates
+    def whitened_errors(self, ob, Rs, ps, Tbc, theta, P):
+        """Per observation: the whitened squared reprojection error (2 dof), and the depth."""
+        lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
+                           ob["z"], ob["v"], ob["coeff"], ob["s_lin"], theta, want_jacobians=False)
+        return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
+
+    def frame_gates(self, ob, e2):
+        """Per observation, the chi-square gate scaled by its frame's own residual spread."""
+        gate = np.zeros(e2.shape)
+        for w in np.unique(ob["w"]):
+            m = ob["w"] == w
+            gate[m] = self.vc["chi2_gate"] * max(1.0, float(np.median(e2[m])) / CHI2_2DOF_MEDIAN)
+        return gate
+
+    def outliers(self, e2, depth) -> np.ndarray:
+        """The observations to reject after a solve. The gate scales with the window's robust
+        residual spread: a systematic model error, e.g. a wrong fixed td at speed, inflates
+        every residual, and a fixed gate would then reject most of the good observations and
+        let the IMU drift away - an outlier gate is for outliers."""
+        scale = max(1.0, float(np.median(e2)) / CHI2_2DOF_MEDIAN) if e2.size else 1.0
+        self.residual_scale = scale
+        return (e2 > self.vc["chi2_gate"] * scale) | (depth < self.vc["min_depth_m"])
+
+    def residual_rows(self, ob, sel, Rs, ps, Tbc, theta, P):
+        """Final residuals of the observations sel (rows of 10 floats: t_cam, track, row-H/2,
+        x, y, vx, vy, rx, ry, depth), for `vio diagnose`."""
+        w = ob["w"][sel]
+        lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"][sel]],
+                           ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel], theta,
+                           want_jacobians=False)
+        return np.column_stack([ob["t_cam"][sel], ob["track_id"][sel], ob["row"][sel],
+                                ob["z"][sel], ob["v"][sel], lin.r, lin.depth])
+
+
+def predicted_image_velocity(ws, P_w, Rs, ps, vw, om, Tbc):
+    """Image velocity predicted by the state (body velocity vw, body rate om: gyro minus bias)
+    at each keyframe instant: d/dt pi(P_c). Free of pixel noise."""
+    Rbc = Tbc.rotation().matrix()
+    P_b = np.einsum("nji,nj->ni", Rs[ws], P_w - ps[ws])
+    dPb = -np.cross(om[ws], P_b) - np.einsum("nji,nj->ni", Rs[ws], vw[ws])
+    P_c = (P_b - Tbc.translation()) @ Rbc
+    dPc = dPb @ Rbc
+    z = P_c[:, 2:3]
+    return dPc[:, :2] / z - P_c[:, :2] * dPc[:, 2:3] / (z * z)
+
+
+def measured_image_velocities(window: list):
+    """Image velocity of each observation of the newest frames from the two nearest OTHER
+    observations of its track: central (k-1, k+1) when both exist, else lagged (k-2, k-1) or
+    leading (k+1, k+2). A difference that contains the observation's own pixel noise
+    correlates with its residual and biases td (errors in variables): measured +1.75 ms on a
+    0.7 px slalom with backward differences, ~0 with this rule."""
+    n = len(window)
+    if n < 2:
+        return
+    lo = max(0, n - 4)
+    maps = [None] * n
+    for k in range(lo, n):
+        maps[k] = {t: i for i, t in enumerate(window[k].track_ids.tolist())}
+    for k in range(max(lo, n - 3), n):
+        kf = window[k]
+        vel = np.zeros_like(kf.xy)
+
+        def get(j, t):
+            if lo <= j < n and t in maps[j]:
+                return window[j].xy[maps[j][t]], window[j].t_cam
+            return None
+        for i, t in enumerate(kf.track_ids.tolist()):
+            a, b = get(k - 1, t), get(k + 1, t)
+            if a is None or b is None:
+                if a is not None:
+                    b, a = a, get(k - 2, t)
+                elif b is not None:
+                    a, b = b, get(k + 2, t)
+                if a is None or b is None:
+                    continue
+            dt = b[1] - a[1]
+            if dt != 0:
+                vel[i] = (b[0] - a[0]) / dt
+        kf.vel = vel

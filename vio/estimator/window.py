@@ -1,0 +1,88 @@
+"""The window's bookkeeping: the Keyframe record and the layout of the dense system.
+
+Owns: the Keyframe dataclass and the mapping from GTSAM keys to rows of the dense system
+(15 rows per keyframe: pose 6, velocity 3, bias 6; then the global block: the time
+parameters theta, and the camera extrinsic when it is a state). Must not touch: values,
+factors, the prior (vio.estimator.core owns them)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, C, T, V, X
+
+STATE_DIM = 15          # per keyframe: pose (6, GTSAM tangent [rot, trans]), velocity (3), bias (6)
+
+
+@dataclass
+class Keyframe:
+    id: int
+    t_cam: float            # camera stamp, seconds from the sequence reference (camera clock)
+    coeff: np.ndarray       # frame-level coefficients of theta (row term excluded)
+    s_lin: float            # time shift used to cut this keyframe's instant
+    track_ids: np.ndarray
+    xy: np.ndarray          # (n,2) undistorted normalised coordinates
+    vel: np.ndarray         # (n,2) image velocity [1/s] in normalised coordinates
+    row_c: np.ndarray       # (n,) row - H/2 [px]
+    chunk: np.ndarray       # (n,) chunk id per observation (-1: none)
+    static: bool = False
+    is_keyframe: bool | None = None   # decided when it becomes the second newest
+
+    @property
+    def t_state(self) -> float:
+        return self.t_cam + self.s_lin
+
+
+def layout(window: list, n_theta: int, ext: bool):
+    """key -> (first row, dims) for every variable of the window, and the system size."""
+    off = {}
+    for w, kf in enumerate(window):
+        off[X(kf.id)] = (STATE_DIM * w, 6)
+        off[V(kf.id)] = (STATE_DIM * w + 6, 3)
+        off[B(kf.id)] = (STATE_DIM * w + 9, 6)
+    n = STATE_DIM * len(window)
+    off[T(0)] = (n, n_theta)
+    if ext:
+        off[C(0)] = (n + n_theta, 6)
+    return off, n + n_theta + (6 if ext else 0)
+
+
+def rows(off: dict, keys) -> np.ndarray:
+    """The rows of `keys` in the layout `off`, concatenated in the order given."""
+    return np.concatenate([np.arange(off[k][0], off[k][0] + off[k][1]) for k in keys])
+
+
+def vision_rows(n_window: int, n_glob: int) -> np.ndarray:
+    """Rows of the vision system's dims [pose 6 of every slot, global dims] in the layout."""
+    idx = [np.arange(STATE_DIM * s, STATE_DIM * s + 6) for s in range(n_window)]
+    idx.append(np.arange(STATE_DIM * n_window, STATE_DIM * n_window + n_glob))
+    return np.concatenate(idx)
+
+
+def pose_arrays(values: gtsam.Values, window: list):
+    """(R (n,3,3), p (n,3)) of the body poses of the window's keyframes in `values`."""
+    Rs = np.empty((len(window), 3, 3))
+    ps = np.empty((len(window), 3))
+    for w, kf in enumerate(window):
+        P = values.atPose3(X(kf.id))
+        Rs[w] = P.rotation().matrix()
+        ps[w] = P.translation()
+    return Rs, ps
+
+
+def to_vector_values(dx: np.ndarray, off: dict) -> gtsam.VectorValues:
+    vv = gtsam.VectorValues()
+    for k, (o, d) in off.items():
+        vv.insert(k, dx[o:o + d])
+    return vv
+
+
+def value_of(values: gtsam.Values, key):
+    """A copy of a window variable, whatever its type (Pose3, ConstantBias or vector)."""
+    sym = gtsam.Symbol(key).chr()
+    if sym in (ord("x"), ord("c")):
+        return values.atPose3(key)
+    if sym == ord("b"):
+        return values.atConstantBias(key)
+    return np.asarray(values.atVector(key))
