@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from vio.configs.loader import load_config
 from vio.init import motion_init, preintegrate, make_preint_params, static_init
 from vio.datasets.types import ImuData
 
 G = 9.81
+IMAGE_STILL_PX = load_config(None)["init"]["image_still_px"]   # px, the run's threshold
 G_W = np.array([0.0, 0.0, -G])
 FOCAL = 460.0
 W, H = 752, 480
@@ -426,7 +428,7 @@ def test_static_init_accepts_rotor_vibration_and_a_large_gyro_bias():
     bg = np.array([0.05, -0.06, 0.02])          # |bg| = 0.08 rad/s
     imu, R = _parked_imu(vib_rms=0.3, gyro_vib=0.06, bg=bg)
     res, reason = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True,
-                              feature_motion_px=0.4)
+                              feature_motion_px=0.4, image_still_px=IMAGE_STILL_PX)
     assert res is not None, reason
     r, p = _roll_pitch(res.R_wb)
     r0, p0 = _roll_pitch(R)
@@ -442,7 +444,7 @@ def test_static_init_refuses_slow_motion_under_vibration():
     # and a quiet IMU whose features move is not still either
     imu, _ = _parked_imu(vib_rms=0.0, gyro_vib=0.0)
     res, reason = static_init(imu, 0, imu.t_ns[-1], GYRO_ND, ACCEL_ND, return_reason=True,
-                              feature_motion_px=6.0)
+                              feature_motion_px=6.0, image_still_px=IMAGE_STILL_PX)
     assert res is None and "features move" in reason
 
 

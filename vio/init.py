@@ -203,13 +203,47 @@ ACC_LP_FLOOR = 0.12              # m/s^2, floor of the block-mean threshold (per
 GYRO_LP_FLOOR = 0.01             # rad/s, floor of the block-mean threshold (per axis)
 ACC_NORM_TOL = 0.5               # m/s^2, | |mean accel| - g_norm | above this: not at rest
 GYRO_BIAS_MAX = 0.2              # rad/s, |mean gyro| above this: turning slowly, not a bias
-IMAGE_STILL_PX = 3.0             # px, median feature displacement over the window (noise incl.)
-MIN_STILL_SAMPLES = 20
+MIN_STILL_SAMPLES = 20           # [samples] fewer cannot be cut into blocks (0.1 s at 200 Hz)
+FALLBACK_RATE_HZ = 200.0         # Hz, IMU rate assumed when all stamps are equal (span 0): only
+                                 #   scales the noise threshold of that degenerate case
+# (the image stillness threshold is the caller's: init.image_still_px of configs/default.yaml)
 
 # Motion: the raw (PnP-only) structure is checked before the bundle adjustment, which costs
 # most of the time; only a scale that is plainly unobservable (relative sigma above this in
 # the linear alignment, itself pessimistic) is refused there.
 PRECHECK_REL_SIGMA = 1.5
+PRECHECK_NOISE_PX = 0.5          # px, optimistic position noise of a PnP pose (at the median
+                                 #   depth, over sqrt(points)) in that pre-check
+PRECHECK_G_FACTOR = 3.0          # x max_g_norm_error: the pre-check refuses only a clear failure
+# Frames and points a motion initialisation needs: 4 frames (3 intervals: velocities,
+# gravity and scale are over-determined), 8 points for a pose (PnP, the two-view solver with
+# the gyro's rotation: RANSAC needs a margin over the 3-6 point minimal sets).
+MOTION_MIN_FRAMES = 4
+MIN_POSE_POINTS = 8
+# OpenCV RANSAC (essential matrix, PnP) confidence and PnP iterations
+RANSAC_CONFIDENCE = 0.999
+RANSAC_ITERATIONS = 200
+# the visual rotation of the reference pair may disagree with the gyro's by this much [deg]
+# beyond what an uncorrected gyro bias (up to GYRO_BIAS_MAX) explains: track noise and the
+# extrinsic's error
+GYRO_AGREE_DEG = 5.0
+# a frame-centre covariance from the reprojection RMS, when GTSAM has no marginals, uses at
+# least this RMS [px] (a near-zero RMS of a small window is luck, not precision)
+CENTRE_RMS_FLOOR_PX = 0.3
+# a refined scale known better than this (relative sigma) in seconds of noisy data is a
+# numerically singular posterior, not information (constant velocity: scale unobservable)
+DEGENERATE_REL_SIGMA = 1e-3
+
+# td_scan: the gyro orientation is integrated TD_SCAN_MARGIN_S beyond the searched range on
+# each side (the interpolation at the ends needs samples past them); ranges wider than
+# TD_COARSE_ABOVE_S are first scanned on a TD_COARSE_STEP_S grid, then finely within
+# +-TD_FINE_HALF_S of its minimum (see td_scan); fewer than TD_SCAN_MIN_POINTS finite costs
+# is no scan.
+TD_SCAN_MARGIN_S = 0.02
+TD_COARSE_ABOVE_S = 0.1
+TD_COARSE_STEP_S = 0.01
+TD_FINE_HALF_S = 0.015
+TD_SCAN_MIN_POINTS = 5
 
 
 def lowpass_spread(x: np.ndarray, t_ns: np.ndarray, block_s: float = BLOCK_S):
@@ -235,7 +269,7 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
                 accel_noise_density: float, g_norm: float = G_NORM,
                 ba_along_gravity: bool = False, return_reason: bool = False,
                 feature_motion_px: float | None = None,
-                image_still_px: float = IMAGE_STILL_PX):
+                image_still_px: float | None = None):
     """Static initialisation over the IMU samples with t0_ns <= t <= t1_ns.
 
     Still when, with block means over BLOCK_S (see the comment above) and sigma_d the white
@@ -244,7 +278,8 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
       std(block means of gyro)  < max(STILL_K * sigma_d / sqrt(m), GYRO_LP_FLOOR)
       | |mean accel| - g | < ACC_NORM_TOL,  |mean gyro| < GYRO_BIAS_MAX,
       and feature_motion_px (median feature displacement across the window, when the caller
-      has tracks) < image_still_px.
+      has tracks) < image_still_px (px, required with feature_motion_px: the config's
+      init.image_still_px).
     Returns a StaticInitResult (R_wb with yaw 0 and world z up, bg = mean gyro, ba = 0 or,
     with ba_along_gravity, the residual (|mean a| - g) along the measured gravity direction:
     the accel bias component a still IMU can see; the horizontal components are absorbed by
@@ -253,6 +288,8 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
         log.info("static_init refused: %s", reason)
         return (None, reason) if return_reason else None
 
+    if feature_motion_px is not None and image_still_px is None:
+        raise ValueError("static_init: feature_motion_px needs image_still_px (init.image_still_px)")
     sel = (imu.t_ns >= t0_ns) & (imu.t_ns <= t1_ns)
     n = int(sel.sum())
     if n < MIN_STILL_SAMPLES:
@@ -262,7 +299,7 @@ def static_init(imu: ImuData, t0_ns: int, t1_ns: int, gyro_noise_density: float,
     ts = imu.t_ns[sel]
     # the mean rate over the span: burst-stamped IMUs (equal stamps) have a zero median step
     span = float(ts[-1] - ts[0]) * 1e-9
-    rate = (n - 1) / span if span > 0 else 200.0
+    rate = (n - 1) / span if span > 0 else FALLBACK_RATE_HZ
     a_lp, a_in, m = lowpass_spread(acc, ts)
     g_lp, g_in, _ = lowpass_spread(gyr, ts)
     if not np.all(np.isfinite(a_lp)):
@@ -336,7 +373,7 @@ def _sampson(R, t, x0h, x1h):
                        + 1e-300)
 
 
-def _two_view_gyro(x0, x1, R0, thr, max_rot_rad, iterations=200, seed=0):
+def _two_view_gyro(x0, x1, R0, thr, max_rot_rad, iterations=RANSAC_ITERATIONS, seed=0):
     """Relative pose (R, t unit, inlier mask) of two views whose rotation the gyro gives as R0
     (X_1 = R X_0 + t), for motion that is mostly rotation: a hand-held shake turns 3 rad/s
     and moves 2 cm, and there the essential matrix is degenerate (every point is an inlier of
@@ -346,11 +383,11 @@ def _two_view_gyro(x0, x1, R0, thr, max_rot_rad, iterations=200, seed=0):
     give t (RANSAC on the Sampson distance with gate thr); the rotation is then refined with
     t (robust least squares on the inliers' Sampson distances), by at most max_rot_rad from
     R0 (the gyro bias not yet estimated), and the sign of t is the one that puts most points
-    in front of both cameras. None when no t is supported by 8 points."""
+    in front of both cameras. None when no t is supported by MIN_POSE_POINTS points."""
     x0h = np.hstack([x0, np.ones((len(x0), 1))])
     x1h = np.hstack([x1, np.ones((len(x1), 1))])
     n = len(x0h)
-    if n < 8:
+    if n < MIN_POSE_POINTS:
         return None
     a = np.cross(x0h @ R0.T, x1h)                 # t . a_i = 0 for every inlier
     rng = np.random.default_rng(seed)
@@ -365,7 +402,7 @@ def _two_view_gyro(x0, x1, R0, thr, max_rot_rad, iterations=200, seed=0):
         k = int(np.sum(np.abs(_sampson(R0, t, x0h, x1h)) < thr))
         if k > best_n:
             best, best_n = t, k
-    if best is None or best_n < 8:
+    if best is None or best_n < MIN_POSE_POINTS:
         return None
     inl = np.abs(_sampson(R0, best, x0h, x1h)) < thr
     # refine rotation and translation direction together on the inliers (soft-l1 loss)
@@ -395,7 +432,7 @@ def _two_view_gyro(x0, x1, R0, thr, max_rot_rad, iterations=200, seed=0):
         front = int(np.sum((X_[:, 2] > 0) & ((X_ @ R.T)[:, 2] + s * t[2] > 0)))
         if front > votes:
             votes, sign = front, s
-    if votes < 8:
+    if votes < MIN_POSE_POINTS:
         return None
     return R, sign * t, inl
 
@@ -460,7 +497,7 @@ class _SfM:
     def pnp(self, k, guess_k):
         ids, xy = self.obs[k]
         sel = [i for i, tid in enumerate(ids.tolist()) if tid in self.points]
-        if len(sel) < 8:
+        if len(sel) < MIN_POSE_POINTS:
             return False
         Xw = np.array([self.points[int(ids[i])] for i in sel])
         x = xy[sel]
@@ -468,9 +505,9 @@ class _SfM:
         tvec0 = self.t[guess_k].reshape(3, 1).copy()
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             Xw.reshape(-1, 1, 3), x.reshape(-1, 1, 2), np.eye(3), None, rvec0, tvec0,
-            useExtrinsicGuess=True, iterationsCount=200, reprojectionError=self.thr,
-            confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inl is None or len(inl) < 8:
+            useExtrinsicGuess=True, iterationsCount=RANSAC_ITERATIONS, reprojectionError=self.thr,
+            confidence=RANSAC_CONFIDENCE, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < MIN_POSE_POINTS:
             return False
         inl = inl.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(Xw[inl].reshape(-1, 1, 3), x[inl].reshape(-1, 1, 2),
@@ -637,8 +674,8 @@ def motion_init(imu: ImuData, frame_t_ns: np.ndarray, obs: list, T_BS: np.ndarra
     features, a failed reconstruction or a poorly conditioned alignment."""
     bg0 = np.zeros(3) if bg0 is None else np.asarray(bg0, float).copy()
     m = min(int(n_frames), len(obs), len(frame_t_ns))
-    if m < 4:
-        return MotionInitResult(False, f"need at least 4 frames, got {m}")
+    if m < MOTION_MIN_FRAMES:
+        return MotionInitResult(False, f"need at least {MOTION_MIN_FRAMES} frames, got {m}")
     frame_t_ns = np.asarray(frame_t_ns, np.int64)[:m]
     obs = obs[:m]
     if frame_t_ns[0] < imu.t_ns[0] or frame_t_ns[-1] > imu.t_ns[-1]:
@@ -704,10 +741,10 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     thr = reproj_px / focal_px
     # an uncorrected gyro bias (up to GYRO_BIAS_MAX, estimated only later) turns the gyro's
     # rotation by up to GYRO_BIAS_MAX * dt: that much disagreement is allowed, not more
-    tol = 5.0 + np.rad2deg(GYRO_BIAS_MAX * (frame_t_ns[j] - frame_t_ns[0]) * 1e-9)
+    tol = GYRO_AGREE_DEG + np.rad2deg(GYRO_BIAS_MAX * (frame_t_ns[j] - frame_t_ns[0]) * 1e-9)
     R_gyro = R_bc.T @ R_b0_bk[j].T @ R_bc    # X_cj = R X_c0 + t, rotation from the gyro
     refusal = None
-    E, mask = cv2.findEssentialMat(x0, xj, np.eye(3), method=cv2.RANSAC, prob=0.999,
+    E, mask = cv2.findEssentialMat(x0, xj, np.eye(3), method=cv2.RANSAC, prob=RANSAC_CONFIDENCE,
                                    threshold=thr)
     if E is None or E.shape[0] < 3:
         refusal = "essential matrix estimation failed"
@@ -741,7 +778,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         if sfm.pnp(k, max(p for p in sfm.posed() if p < k)):
             sfm.triangulate_new()
     posed = sfm.posed()
-    if 0 not in posed or len(posed) < 4:
+    if 0 not in posed or len(posed) < MOTION_MIN_FRAMES:
         raise _Refuse(f"reconstruction failed: only {len(posed)} frames posed")
 
     # --- 4. early conditioning check on the raw SfM (PnP poses, isotropic, optimistic
@@ -753,10 +790,10 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     pbar_c = [-sfm.R[k].T @ sfm.t[k] for k in posed]
     bg = _gyro_bias(imu, tk, R_c0_b, bg0)
     depth = float(np.median(np.linalg.norm(np.array(list(sfm.points.values())), axis=1)))
-    sig0 = 0.5 / focal_px * depth / np.sqrt(len(sfm.points))
+    sig0 = PRECHECK_NOISE_PX / focal_px * depth / np.sqrt(len(sfm.points))
     try:
         pre = _align(imu, tk, R_c0_b, pbar_c, np.eye(3 * (len(posed) - 1)) * sig0 ** 2, params,
-                     bg, p_bc, g_norm, ba_prior_sigma, 3.0 * max_g_norm_error)
+                     bg, p_bc, g_norm, ba_prior_sigma, PRECHECK_G_FACTOR * max_g_norm_error)
     except _Refuse:
         pre = None
     if pre is not None and pre["s_sigma"] / pre["s"] > PRECHECK_REL_SIGMA:
@@ -797,7 +834,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
     bg = _gyro_bias(imu, tk, R_c0_b, bg0)
     Cq = sfm.centre_covariance(posed[1:])
     if Cq is None:
-        Cq = np.eye(3 * (n - 1)) * (max(rms_px, 0.3) / focal_px * depth) ** 2
+        Cq = np.eye(3 * (n - 1)) * (max(rms_px, CENTRE_RMS_FLOOR_PX) / focal_px * depth) ** 2
     al = _align(imu, tk, R_c0_b, pbar_c, Cq, params, bg, p_bc, g_norm, ba_prior_sigma,
                 max_g_norm_error)
     s, s_sigma, g_c0, q, v_b = al["s"], al["s_sigma"], al["g_c0"], al["q"], al["v_b"]
@@ -831,7 +868,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
                    g_norm)
         rel = result.scale_sigma / result.scale
-        if np.isfinite(rel) and rel < 1e-3:
+        if np.isfinite(rel) and rel < DEGENERATE_REL_SIGMA:
             # with noisy sensors a scale known to 0.1 % in seconds is not information but a
             # numerically singular posterior (constant velocity: scale unobservable)
             raise _Refuse(f"poor conditioning: the refinement's scale sigma is degenerate "
@@ -926,7 +963,7 @@ def td_scan(imu, tk, R_rel, bg, half_range_s, step_s=0.0025, min_ratio=9.0):
     R_vis = np.asarray(R_rel, float)
     dts = np.diff(tk) * 1e-9
     A = np.vstack([dt * np.eye(3) for dt in dts])
-    reach = int(round((max(half_range_s, 2 * step_s) + 0.02) * 1e9))
+    reach = int(round((max(half_range_s, 2 * step_s) + TD_SCAN_MARGIN_S) * 1e9))
     orient = _GyroOrientation(imu, int(tk[0]) - reach, int(tk[-1]) + reach, bg)
 
     def cost(d):
@@ -948,19 +985,19 @@ def td_scan(imu, tk, R_rel, bg, half_range_s, step_s=0.0025, min_ratio=9.0):
     # (1.2 m/s figure-8: -121 / +74 ms for a true -12 ms, both past the 3 sigma ratio: the
     # best of 50 candidates), so vio run searches +-60 ms (init.td_search_ms) by default.
     centre = 0.0
-    if half_range_s > 0.1 + 1e-9:
-        coarse = np.arange(-half_range_s, half_range_s + 1e-12, 0.01)
+    if half_range_s > TD_COARSE_ABOVE_S + 1e-9:
+        coarse = np.arange(-half_range_s, half_range_s + 1e-12, TD_COARSE_STEP_S)
         cc = np.array([cost(d) for d in coarse])
         if np.any(np.isfinite(cc)):
             centre = float(coarse[int(np.argmin(cc))])
-        half = 0.015
+        half = TD_FINE_HALF_S
     else:
         half = half_range_s
     grid = np.unique(np.round(np.r_[np.arange(centre - half, centre + half + 1e-12, step_s),
                                     np.arange(-2 * step_s, 2 * step_s + 1e-12, step_s)], 6))
     costs = np.array([cost(d) for d in grid])
     ok = np.isfinite(costs)
-    if ok.sum() < 5:
+    if ok.sum() < TD_SCAN_MIN_POINTS:
         return 0.0, float("nan")
     k = int(np.argmin(costs))
     if k == 0 or k == len(grid) - 1 or not np.all(np.isfinite(costs[k - 1:k + 2])):

@@ -29,9 +29,27 @@ from vio.datasets.timefmt import td_words
 
 from vio.calib.camrot import fit_rotation
 
-from .init import motion_init, static_init, td_scan
+from .init import MOTION_MIN_FRAMES, motion_init, static_init, td_scan
 
 log = logging.getLogger(__name__)
+
+# Tracks two frames must share to compare them: fewer, and the feature motion between them
+# is unknown (static init: the scene changed, counted as motion) and their rotation is not
+# fitted (the homography/essential fit of vio.calib.camrot needs a RANSAC margin too).
+MIN_SHARED_TRACKS = 8
+# td from rotations: once a shift is found, motion_init refines it within +- this [s] (the
+# rotation scan's sigma is a few ms; 10 ms also covers its parabola's bias on a broad bowl)
+TD_REFINE_S = 0.01
+# the tracks a motion initialisation needs: init.motion_min_features at least, raised to
+# MOTION_FEATURES_FRACTION of the median tracks per keyframe when tracks are plentiful, but
+# never above MOTION_FEATURES_CAP (a rich scene must not make the initialisation pickier)
+MOTION_FEATURES_FRACTION = 0.5
+MOTION_FEATURES_CAP = 30
+# the long td scan needs this many frames in one unbroken chain (5 frames at 2 m/s pinned a
+# true -150 ms to -177 ms "within 10 ms")
+LONG_SCAN_MIN_FRAMES = 8
+# the failure message names the commonest reason among this many newest refusals
+RECENT_REFUSALS = 8
 
 
 @dataclass
@@ -116,19 +134,19 @@ class Initialiser:
     def _median_motion_px(self, f0: int, f1: int) -> float | None:
         """Feature motion over frames f0..f1: the largest, over the frames after f0, median
         pixel displacement of the tracks they share with f0. A frame with tracks that shares
-        fewer than 8 with f0 counts as motion (inf: the scene changed); None when the frames
-        have no tracks to tell (the IMU decides alone then)."""
+        fewer than MIN_SHARED_TRACKS with f0 counts as motion (inf: the scene changed); None
+        when the frames have no tracks to tell (the IMU decides alone then)."""
         a = self.obs[f0]
-        if len(a[0]) < 8:
+        if len(a[0]) < MIN_SHARED_TRACKS:
             return None
         worst, seen = 0.0, False
         for k in range(f0 + 1, f1 + 1):
             b = self.obs[k]
-            if len(b[0]) < 8:
+            if len(b[0]) < MIN_SHARED_TRACKS:
                 continue
             seen = True
             _, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
-            if ia.size < 8:
+            if ia.size < MIN_SHARED_TRACKS:
                 return float("inf")
             worst = max(worst, float(np.median(np.linalg.norm(a[4][ia] - b[4][ib], axis=1))))
         return worst if seen else None
@@ -206,7 +224,7 @@ class Initialiser:
             return None
         self.last_try = f
         kfs = self._keyframes(self.start, f)
-        if len(kfs) < 4:
+        if len(kfs) < MOTION_MIN_FRAMES:
             self._refuse(f, "motion", f"too few features: only {len(kfs)} frames with tracks")
             return None
         ft = np.array([self._t_ns(k) for k in kfs], np.int64)
@@ -223,7 +241,7 @@ class Initialiser:
                 return None
             if pre:
                 ft = ft + int(round(pre * 1e9))
-                search = min(search, 0.01)       # refined by motion_init within +-10 ms
+                search = min(search, TD_REFINE_S)   # refined by motion_init within +-10 ms
             else:                                # no clear shift: motion_init looks nearby
                 search = min(search, float(ic["td_search_near_ms"]) * 1e-3)
         if ft[0] < self.seq.imu.t_ns[0] or ft[-1] > self.seq.imu.t_ns[-1]:
@@ -236,7 +254,8 @@ class Initialiser:
             self._refuse(f, "motion", f"IMU gap of {gap:.2f} s in the window")
             return None
         n_tracks = float(np.median([len(self.obs[k][0]) for k in kfs]))
-        min_feat = int(max(int(ic["motion_min_features"]), min(30, 0.5 * n_tracks)))
+        min_feat = int(max(int(ic["motion_min_features"]),
+                           min(MOTION_FEATURES_CAP, MOTION_FEATURES_FRACTION * n_tracks)))
         self.attempts["motion"] += 1
         res = motion_init(self.seq.imu, ft, [(self.obs[k][0], self.obs[k][1]) for k in kfs],
                           self.seq.cam.T_BS, bg0=np.zeros(3), g_norm=self.cfg["imu"]["gravity"],
@@ -325,7 +344,7 @@ class Initialiser:
     def _long_scan(self, f: int) -> tuple[float, float] | None:
         """The wide td scan (vio.init.td_scan) on every frame since the first, thinned to one
         per init.td_long_spacing_s, over the last init.td_long_span_s up to frame f: (shift
-        s, sigma s), (0, nan) without clear evidence, None with fewer than 8 such frames
+        s, sigma s), (0, nan) without clear evidence, None with fewer than LONG_SCAN_MIN_FRAMES such frames
         (since the first frame or the last break of the chain). Short intervals carry little: the
         signal of a shift in one interval's rotation is the change of the rate across it
         (measured on a 1.2 m/s figure-8: 0.1 s spacing found nothing, 0.4 s the offset)."""
@@ -347,8 +366,7 @@ class Initialiser:
                 R_rel, start = [], i + 1
             else:
                 R_rel.append(R)
-        if len(frames) - start < 8:
-            # (5 frames at 2 m/s pinned a true -150 ms to -177 ms "within 10 ms")
+        if len(frames) - start < LONG_SCAN_MIN_FRAMES:
             return None
         frames = frames[start:]
         tk = np.array([self._t_ns(k) for k in frames], np.int64)
@@ -371,7 +389,8 @@ class Initialiser:
         if (a, b) not in self._pairs:
             oa, ob = self.obs[a], self.obs[b]
             _, ia, ib = np.intersect1d(oa[0], ob[0], return_indices=True)
-            R, _, _ = fit_rotation(oa[1][ia], ob[1][ib], self.focal) if ia.size >= 8 else (None, 0, 0)
+            R, _, _ = (fit_rotation(oa[1][ia], ob[1][ib], self.focal) if ia.size >= MIN_SHARED_TRACKS
+                       else (None, 0, 0))
             R_bc = self.seq.cam.T_BS[:3, :3]
             self._pairs[(a, b)] = None if R is None else R_bc @ R.T @ R_bc.T
         return self._pairs[(a, b)]
@@ -407,7 +426,7 @@ class Initialiser:
         span = float(self.ic["give_up_after_s"])
         motion = [r for _, k, r in self.refusals if k == "motion"]
         last = (motion or [r for _, _, r in self.refusals] or ["no attempt was possible"])
-        recent = last[-8:]
+        recent = last[-RECENT_REFUSALS:]
         cat = Counter(_category(r) for r in recent).most_common(1)[0][0]
         reason = next(r for r in reversed(recent) if _category(r) == cat)
         return (f"could not initialise in the first {span:g} s "
