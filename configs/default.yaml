@@ -111,24 +111,24 @@ init:
   bias_accel_sigma: 0.2   # [m/s^2] prior sigma of the initial accel bias
   velocity_sigma: 0.05    # [m/s] prior sigma of the initial velocity (motion init: x10)
 
-frontend:                 # image front end (used when there is no tracks.csv or --frontend klt)
+frontend:                 # image front end (used when there is no tracks.csv or --frontend klt); vio.frontend has no defaults of its own
   max_features: 150       # [count] features per frame (tracked + new)
-  min_distance_px: 15     # [px] minimum distance between features
-  klt_win_px: 15          # [px] KLT window side (odd)
-  klt_levels: 3           # [count] pyramid levels above the base image
+  min_distance_px: 15     # [px] minimum distance between features (detection + mask)
+  klt_win_px: 15          # [px] KLT window side (odd): smaller drifts less on small features, larger copes better with blur and large motion
+  klt_levels: 3           # [count] pyramid levels above the base image (0 = no pyramid)
   fb_max_err_px: 1.0      # [px] forward-backward KLT round-trip limit
   ransac_thresh_px: 1.0   # [px] RANSAC epipolar distance (virtual pinhole, camera focal)
-  normalize: true         # global gain normalisation against auto-exposure swings
-  clahe: false            # CLAHE: amplifies noise in texture-poor images; off by default
+  normalize: true         # global gain normalisation against auto-exposure swings (before CLAHE)
+  clahe: false            # CLAHE: amplifies sensor noise in texture-poor regions into spurious corners (measured: 2x pixel error on the simulator); off by default, the gain normalisation handles auto-exposure
   clahe_clip: 3.0         # [-] CLAHE clip limit
   clahe_tiles: 8          # [count] CLAHE tiles per image side
   highpass_px: 0          # [px] subtract the local mean over this box (0 = off)
   quality_level: 0.01     # [-] Shi-Tomasi threshold relative to the frame's strongest corner
-  noise_snr: 2.0          # [-] corners must exceed this x the sensor-noise corner floor (0 = off)
+  noise_snr: 2.0          # [-] corners must exceed this x the strongest corner pure sensor noise makes (99.9th percentile) at the image's noise level (0 = off)
   border_px: 3            # [px] tracks closer to the image edge are dropped
-  subpix: true            # sub-pixel refinement (corner or blob centre)
-  refine_tracks: true     # re-locate tracked point-like features each frame (stops drift)
-  detect_scale: 2         # [-] 1 = detect at full resolution, 2 = half resolution
+  subpix: true            # sub-pixel refinement of new features (Foerstner: corner or blob centre, whichever fits the gradients)
+  refine_tracks: true     # re-locate tracked point-like features each frame (Foerstner, <= 1 px): stops KLT drift from accumulating
+  detect_scale: 2         # [-] 1 = detect at full resolution, 2 = half resolution (3x faster; corners refined at full resolution)
   predict: true           # constant-velocity prediction as KLT initial flow
   ransac_min_tracks: 12   # [count] RANSAC is skipped below this many tracked pairs
 

@@ -122,6 +122,9 @@ def compare(seq, out_dir, *, td_init_ms: float = 0.0, config=None, gt=None, mode
             segment_s: float = 2.0, run_fn=None, plots: bool = True) -> dict:
     """Run fixed and online, evaluate both, write compare.json (+ compare.png); returns it
     with the printed table under 'table'."""
+    if config is not None:               # refused before the first run, not after it
+        from vio.configs.loader import load_config
+        load_config(config)
     run_fn = run_fn or _default_run_fn()
     seq, out_dir = Path(seq), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

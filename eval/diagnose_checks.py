@@ -22,7 +22,10 @@ import math
 import numpy as np
 from scipy import stats
 
+from vio.configs.loader import load_config
 from vio.datasets.timefmt import td_words
+
+_DEFAULTS = load_config(None)
 
 Z0 = 4.0            # [sigma] z at which the statistical factor is 0.5
 Z_WIDTH = 0.7       # [sigma] logistic width of the statistical factor
@@ -36,8 +39,11 @@ RELEVANCE = {
     "lever_m": 0.05,               # lever-arm correction alone: 5 cm (weakly observable)
 }
 BURST_FRACTION_HALF = 0.05   # fraction of near-equal IMU stamps at which imu_batch is 0.5
-BURST_GAP_RATIO = 0.2        # stamps closer than this x nominal period are one burst (as vio.preprocess)
-DROP_GAP_RATIO = 1.5         # camera stamp gaps above this x period are visible drops
+# stamps closer than BURST_GAP_RATIO x nominal period are one burst, camera stamp gaps above
+# DROP_GAP_RATIO x period are visible drops: the run's models.imu_batch_gap_ratio and
+# models.frame_drops_gap_ratio (configs/default.yaml), so the diagnosis sees what the models do
+BURST_GAP_RATIO = float(_DEFAULTS["models"]["imu_batch_gap_ratio"])
+DROP_GAP_RATIO = float(_DEFAULTS["models"]["frame_drops_gap_ratio"])
 EXPOSURE_VARIES_S = 1.0e-4  # exposure spread below which td = td0 + k * exposure is not a separate parameter
 STAMP_JUMP_PERIODS = 0.25    # a stamp interval off the counter's by more than this x period is a clock jump
 

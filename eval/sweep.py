@@ -168,7 +168,12 @@ def run_sweep(cells: list[dict], out_dir, *, client=None, scheduler: str | None 
     """Run every cell not yet recorded ok in out_dir/results.jsonl, streaming each finished
     row to it; then aggregate everything recorded into sweep.json / sweep.png.
     simulate / run_sequence replace the simulator and the estimator (tests); they must be
-    importable module-level callables when the workers are processes."""
+    importable module-level callables when the workers are processes. config (a YAML path or
+    a dict) is checked here, before any worker starts: an unknown key is refused once, not
+    in every cell."""
+    if config is not None:
+        from vio.configs.loader import load_config
+        load_config(config)
     from dask.distributed import as_completed
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)

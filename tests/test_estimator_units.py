@@ -7,6 +7,7 @@ import pytest
 from gtsam.symbol_shorthand import T, X
 
 from vio import preprocess
+from vio.configs.loader import load_config
 from vio.estimator import Estimator, Prior, _inv3, _segment_sum
 from vio.datasets.types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
 
@@ -60,7 +61,7 @@ def test_imu_bursts_backdated_by_index_at_the_nominal_rate():
     for b in range(3):
         stamped[32 * b:32 * (b + 1)] = true[32 * b + 31]      # all stamped at arrival
     seq = _seq(stamped, [true[0]])
-    rep = preprocess.backdate_imu_bursts(seq)
+    rep = preprocess.backdate_imu_bursts(seq, load_config(None)["models"]["imu_batch_gap_ratio"])
     np.testing.assert_array_equal(seq.imu.t_ns, true)
     assert rep["bursts"] == 3 and rep["samples_backdated"] == 96
 
@@ -71,7 +72,7 @@ def test_frames_restamped_from_the_sensor_counter():
     n_local = np.arange(len(counter))
     written = 10**18 + n_local * period                        # driver's local counter
     seq = _seq(np.arange(10) * 10**8, written, counter)
-    rep = preprocess.restamp_frames(seq)
+    rep = preprocess.restamp_frames(seq, load_config(None)["models"]["frame_drops_gap_ratio"])
     np.testing.assert_array_equal(seq.frames.t_ns, 10**18 + counter * period)
     assert rep["dropped_frames"] == 3
 

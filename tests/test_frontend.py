@@ -14,9 +14,12 @@ import pytest
 from vio.errors import VioError
 from vio.datasets.types import CameraFrames, ImuCalib, ImuData, Sequence
 from vio.factors.camera import CameraModel
-from vio.frontend import (DEFAULTS, FrameTracks, KltFrontend, frontend_config, track_sequence,
+from vio.configs.loader import load_config
+from vio.frontend import (FrameTracks, KltFrontend, frontend_config, track_sequence,
                           velocities_from_tracks, write_tracks_csv)
 from vio.datasets.sim.plane import PlaneScene, default_calib
+
+DEFAULTS = load_config(None)["frontend"]      # configs/default.yaml: the front end has no defaults of its own
 
 RATE_HZ = 20.0
 
@@ -194,7 +197,7 @@ def test_config_is_checked():
     with pytest.raises(VioError, match="max_feature"):
         frontend_config({"max_feature": 100})
     assert frontend_config({"frontend": {"max_features": 80}})["max_features"] == 80
-    assert frontend_config(None) == DEFAULTS
+    assert frontend_config(None) == load_config(None)["frontend"]
 
 
 def test_bad_input_is_an_error(radtan_scene):

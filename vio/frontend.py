@@ -14,8 +14,9 @@ Pipeline per frame (the heavy lifting is OpenCV):
   absolute, noise-aware threshold, minimum distance, mask around existing tracks, Foerstner
   sub-pixel refinement that locates both corners and blob centres).
 
-This module does not estimate anything (no poses, no td), does not read configuration files
-(it takes a dict) and does not parse command-line flags (the lead's CLI wires them).
+This module does not estimate anything (no poses, no td), takes its options as a dict (the
+``frontend`` section of configs/default.yaml, whose defaults it reads: it has none of its
+own) and does not parse command-line flags (the lead's CLI wires them).
 """
 from __future__ import annotations
 
@@ -29,55 +30,52 @@ import numpy as np
 from vio.errors import SequenceError, VioError
 from vio.datasets.types import Tracks
 
-# Configuration (the ``frontend:`` section of configs/default.yaml). Units in the comments.
-DEFAULTS: dict = {
-    "max_features": 150,       # [count] features kept per frame (tracked + newly detected)
-    "min_distance_px": 15,     # [px] minimum distance between features (detection + mask)
-    "klt_win_px": 15,          # [px] KLT window side (odd); smaller drifts less on small
-                               #     features, larger copes better with blur and large motion
-    "klt_levels": 3,           # [count] pyramid levels above the base image (0 = no pyramid)
-    "fb_max_err_px": 1.0,      # [px] max forward-backward KLT round-trip error
-    "ransac_thresh_px": 1.0,   # [px] RANSAC epipolar distance threshold (virtual pinhole, focal = camera mean focal)
-    "clahe": False,            # [bool] CLAHE (local contrast equalisation) before tracking. Off by
-                               #     default: it amplifies sensor noise in texture-poor regions into
-                               #     spurious corners (measured: 2x pixel error on the simulator);
-                               #     the gain normalisation already handles auto-exposure
-    "clahe_clip": 3.0,         # [-] CLAHE clip limit
-    "clahe_tiles": 8,          # [count] CLAHE tiles per image side
-    "normalize": True,         # [bool] global gain normalisation (undoes exposure/gain changes) before CLAHE
-    "highpass_px": 0,          # [px] subtract the local mean over this box (0 = off)
-    "quality_level": 0.01,     # [-] Shi-Tomasi quality, relative to the best corner of the frame
-    "noise_snr": 2.0,          # [-] corners must also be this many times stronger than the
-                               #     strongest corner pure sensor noise makes (99.9th percentile)
-                               #     at the image's estimated noise level; 0 disables
-    "border_px": 3,            # [px] tracks closer than this to the image edge are dropped
-    "subpix": True,            # [bool] sub-pixel refinement of new features (Foerstner: corner
-                               #     or blob centre, whichever model fits the gradients)
-    "refine_tracks": True,     # [bool] also re-locate tracked point-like features every frame
-                               #     (Foerstner, <= 1 px): stops KLT drift from accumulating
-    "detect_scale": 2,         # [-] 1: detect corners at full resolution, 2: at half resolution
-                               #     (3x faster; corners are then refined at full resolution)
-    "predict": True,           # [bool] constant-velocity prediction as KLT initial flow
-    "ransac_min_tracks": 12,   # [count] below this many tracked pairs RANSAC is skipped
-}
+# Configuration: the ``frontend:`` section of configs/default.yaml, where every option is
+# documented with its unit; this module has no defaults of its own (one place to change).
+def _defaults() -> dict:
+    from vio.configs.loader import load_config
+    return load_config(None)["frontend"]
+
 
 # Gain normalisation: the image is scaled so that its mean is _NORM_MEAN grey levels, or less if
-# that would push more than 0.5 % of the pixels above _NORM_TOP (no new saturation).
+# that would push more than 0.5 % of the pixels (1 - _NORM_TOP_QUANTILE) above _NORM_TOP (no new
+# saturation); the statistics are taken on every _NORM_STRIDE-th pixel of every _NORM_STRIDE-th
+# row (1/16 of the pixels: the mean and a percentile do not need more).
 _NORM_MEAN, _NORM_TOP = 110.0, 245.0
+_NORM_TOP_QUANTILE = 0.995
+_NORM_STRIDE = 4
+# KLT (cv2.calcOpticalFlowPyrLK) stops after _LK_MAX_ITER iterations or a step below
+# _LK_EPS_PX [px] per pyramid level (OpenCV's usual criteria: sub-pixel steps are noise).
+_LK_MAX_ITER, _LK_EPS_PX = 30, 0.01
+# a predicted flow that loses more than max(_RETRY_MIN_LOST, _RETRY_FRACTION x tracks) is
+# retried from zero flow (each KLT call costs ~1 ms: not worth it for a few lost tracks)
+_RETRY_MIN_LOST, _RETRY_FRACTION = 3, 0.1
+# Foerstner sub-pixel refinement: gradients within _REFINE_RADIUS_PX [px]; a tracked feature
+# may move by at most _TRACK_REFINE_MAX_SHIFT_PX [px] (KLT drift is sub-pixel: a larger
+# shift is a different feature), a new one by _DETECT_REFINE_MAX_SHIFT x detect_scale [px]
+# (the detector's own localisation error at that scale)
+_REFINE_RADIUS_PX = 4
+_TRACK_REFINE_MAX_SHIFT_PX = 1.0
+_DETECT_REFINE_MAX_SHIFT = 1.5
+# the fundamental-matrix RANSAC needs at least 8 pairs (the eight-point algorithm) and is
+# run to this confidence that an outlier-free sample was drawn
+_FUNDAMENTAL_MIN_PAIRS = 8
+_RANSAC_CONFIDENCE = 0.99
 
 
 def frontend_config(config: dict | None) -> dict:
-    """DEFAULTS updated by ``config`` (the ``frontend`` section, or a whole config holding one).
-    Unknown keys are an error (a typo must not silently fall back to a default)."""
-    cfg = dict(DEFAULTS)
+    """configs/default.yaml's ``frontend`` section updated by ``config`` (that section, or a
+    whole config holding one). Unknown keys are an error (a typo must not silently fall back
+    to a default)."""
+    cfg = _defaults()
     if not config:
         return cfg
     if isinstance(config.get("frontend"), dict):
         config = config["frontend"]
-    unknown = sorted(set(config) - set(DEFAULTS))
+    unknown = sorted(set(config) - set(cfg))
     if unknown:
         raise VioError(f"unknown frontend option(s) {', '.join(unknown)} "
-                       f"(known: {', '.join(sorted(DEFAULTS))})")
+                       f"(known: {', '.join(sorted(cfg))})")
     cfg.update(config)
     if int(cfg["max_features"]) < 1:
         raise VioError("frontend max_features must be at least 1")
@@ -191,7 +189,7 @@ class KltFrontend:
         w = int(c["klt_win_px"]) | 1
         self._win = (w, w)
         self._levels = int(c["klt_levels"])
-        self._lk_crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+        self._lk_crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, _LK_MAX_ITER, _LK_EPS_PX)
         self._clahe = (cv2.createCLAHE(float(c["clahe_clip"]), (int(c["clahe_tiles"]),) * 2)
                        if c["clahe"] else None)
         self.width, self.height = int(camera.width), int(camera.height)
@@ -224,10 +222,10 @@ class KltFrontend:
             # computed from statistics that scale with g themselves (mean, 99.5th percentile),
             # undoes it exactly up to saturation and quantisation. An affine mean/std map would
             # also stretch texture-poor images until their features clip.
-            sub = img[::4, ::4]                       # statistics from 1/16 of the pixels
+            sub = img[::_NORM_STRIDE, ::_NORM_STRIDE]   # statistics from 1/16 of the pixels
             alpha = _NORM_MEAN / max(float(cv2.mean(sub)[0]), 1.0)
             hist = np.bincount(sub.ravel(), minlength=256)
-            p995 = float(np.searchsorted(np.cumsum(hist), 0.995 * sub.size)) + 1.0
+            p995 = float(np.searchsorted(np.cumsum(hist), _NORM_TOP_QUANTILE * sub.size)) + 1.0
             alpha = min(alpha, _NORM_TOP / p995)
             img = cv2.convertScaleAbs(img, alpha=alpha, beta=0.0)
         if self._clahe is not None:
@@ -267,7 +265,7 @@ class KltFrontend:
             # a wrong prediction (sudden stop or turn) must not lose the tracks: when many fail,
             # retry those from zero flow. (Each KLT call costs ~1 ms, so not for a few.)
             bad = ~ok
-            if bad.sum() > max(3, 0.1 * n):
+            if bad.sum() > max(_RETRY_MIN_LOST, _RETRY_FRACTION * n):
                 p1b, okb = self._klt(self._prev_img, img, p0[bad], None)
                 p1[bad], ok[bad] = p1b, okb
         self.counters["lost_klt"] += int((~ok).sum())
@@ -288,18 +286,20 @@ class KltFrontend:
             # KLT drifts a little every frame; a point-like feature (corner or blob centre)
             # is re-located on its own gradients instead, so the drift cannot accumulate
             idx = np.flatnonzero(ok)
-            ref, fit = refine_subpixel(img, p1[idx], radius=4, max_shift=1.0)
+            ref, fit = refine_subpixel(img, p1[idx], radius=_REFINE_RADIUS_PX,
+                                       max_shift=_TRACK_REFINE_MAX_SHIFT_PX)
             good = fit <= _MAX_FIT_PX
             p1[idx[good]] = ref[good]
         return p1, ok
 
     def _ransac(self, xy0: np.ndarray, xy1: np.ndarray) -> np.ndarray:
         n = xy0.shape[0]
-        if n < max(8, int(self.cfg["ransac_min_tracks"])):
+        if n < max(_FUNDAMENTAL_MIN_PAIRS, int(self.cfg["ransac_min_tracks"])):
             return np.ones(n, bool)
         a = (xy0 * self._f_virtual + self._c_virtual).astype(np.float32)
         b = (xy1 * self._f_virtual + self._c_virtual).astype(np.float32)
-        _, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, float(self.cfg["ransac_thresh_px"]), 0.99)
+        _, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, float(self.cfg["ransac_thresh_px"]),
+                                        _RANSAC_CONFIDENCE)
         if inl is None:  # degenerate configuration: keep everything rather than lose all tracks
             return np.ones(n, bool)
         return inl.reshape(-1).astype(bool)
@@ -346,7 +346,8 @@ class KltFrontend:
         if s == 2:
             uv = uv * 2.0 + 0.5      # pyrDown pixel centres -> full-resolution pixels
         if self.cfg["subpix"]:
-            ref, fit = refine_subpixel(img, uv, radius=4, max_shift=1.5 * s)
+            ref, fit = refine_subpixel(img, uv, radius=_REFINE_RADIUS_PX,
+                                       max_shift=_DETECT_REFINE_MAX_SHIFT * s)
             # a point-like feature (corner or blob centre) gets its refined position; others
             # (edges of texture, flanks of wide blobs) keep the detector's: KLT tracks the patch
             good = fit <= _MAX_FIT_PX

@@ -38,6 +38,26 @@ COV_PART = "cov.part.f64"               # streamed (t, 6x6 pose covariance) rows
 MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
                "frame_drops", "extrinsics", "clock_step")
 THETA_MODELS = ("exposure", "clock_drift", "rolling_shutter")
+FRONTENDS = ("tracks", "klt")
+# the image part of the zero-velocity test needs this many tracks common to both frames
+# (a median of fewer is no evidence of standstill)
+STATIC_MIN_COMMON_TRACKS = 10
+# [s] frames whose state instant is within this of the first or last IMU sample are skipped:
+# the preintegration to them needs a sample on each side
+IMU_EDGE_S = 1e-3
+# a re-initialisation is carried by the IMU when its velocity matches within
+# failure.propagation_tolerance_m_s + this x the new initialisation's velocity sigma
+REANCHOR_SIGMAS = 3.0
+# [s] the good states kept for a rewind span failure.rewind_s and this much more
+HISTORY_EXTRA_S = 1.0
+# keyframes marginalised per frame at most: the start window shrinks by one a frame, so a
+# frame can end it with two too many
+MAX_MARGINALISE_PER_FRAME = 2
+# [s] a clock step's size is td this long after its detection (or at the end of the run)
+CLOCK_STEP_SETTLE_S = 5.0
+# [s] a retracted step is the td.csv step row nearest it within this (steps are two windows
+# apart at least)
+STEP_ROW_MATCH_S = 0.5
 
 
 def load_source(source, repair: bool = True, recording: dict | None = None,
@@ -125,7 +145,7 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     if np.linalg.norm(est.values.atVector(V(kf.id))) > sc["max_velocity_m_s"]:
         return False
     common, ia, ib = np.intersect1d(obs_cur[0], obs_prev[0], return_indices=True)
-    if common.size < 10:
+    if common.size < STATIC_MIN_COMMON_TRACKS:
         return False
     disp = np.linalg.norm(obs_cur[4][ia] - obs_prev[4][ib], axis=1)
     return bool(np.median(disp) < sc["image_max_px"])
@@ -137,7 +157,8 @@ def _write_summary(out: Path, summary: dict):
 
 def run_sequence(source, out_dir, config=None, progress: bool | None = None, **overrides) -> dict:
     """Run VIO on `source` and write the run directory. overrides: td_mode, td_init_ms,
-    models (list of effect names), frontend ('tracks'|'klt'), window, any config section."""
+    models (list of effect names), frontend ('tracks'|'klt', or a dict: the config's frontend
+    section), window, any config section (a dict, merged with its keys checked)."""
     t_wall0 = time.perf_counter()
     t_cpu0 = time.process_time()
     cfg = load_config(config)                 # a dict is overlaid on the defaults too
@@ -156,6 +177,11 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     td_init_from = "config" if td_init_ms is None else "argument"
     td_init_ms = cfg["td"]["init_ms"] if td_init_ms is None else td_init_ms
     frontend = overrides.pop("frontend", None) or "tracks"
+    if isinstance(frontend, dict):       # the config section, not the choice of input
+        merge_config(cfg["frontend"], frontend, "override frontend")
+        frontend = "tracks"
+    if frontend not in FRONTENDS:
+        raise VioError(f"frontend must be one of {', '.join(FRONTENDS)}, not {frontend!r}")
     recording = overrides.pop("recording", None)
     write_tracks = bool(overrides.pop("write_tracks", False))
     debug_frames = int(overrides.pop("debug_frames", 0) or 0)
@@ -437,7 +463,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
     prev_obs = None
     fc = cfg["failure"]
     active = initer                  # the initialiser in charge (a fresh one after a failure)
-    history: list = []               # GoodState of the last failure.rewind_s + 1 s
+    history: list = []               # GoodState of the last failure.rewind_s + HISTORY_EXTRA_S
 
     def step_done(res):
         st.frames_used += 1
@@ -451,7 +477,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             bar.update(1)
         tid, xy, vel, row_c, uv = obs[f]
         t_state_guess = cam_t[f] + td_init_ms * 1e-3
-        if t_state_guess <= imu_t[0] + 1e-3 or t_state_guess >= imu_t[-1] - 1e-3:
+        if t_state_guess <= imu_t[0] + IMU_EDGE_S or t_state_guess >= imu_t[-1] - IMU_EDGE_S:
             if init is None or f > init.decided_frame:
                 st.skipped += 1
             st.f += 1
@@ -482,7 +508,8 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             R_wb, p_wb, v_w, lms = init.R_wb, init.p_wb, init.v_w, init.landmarks
             if st.anchor is not None:
                 # a re-initialisation: its own yaw and origin, put onto the old trajectory
-                tol = float(fc["propagation_tolerance_m_s"]) + 3.0 * float(init.velocity_sigma or 0.0)
+                tol = (float(fc["propagation_tolerance_m_s"])
+                       + REANCHOR_SIGMAS * float(init.velocity_sigma or 0.0))
                 R_a, t_a, how = health.reanchor(st.anchor, imu, est.params, kf.t_state,
                                                 R_wb, p_wb, v_w, tol)
                 R_wb, p_wb, v_w = R_a @ R_wb, R_a @ p_wb + t_a, R_a @ v_w
@@ -544,16 +571,17 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             st.f += 1
             continue
         history.append(now)
-        while history and history[0].t_state < now.t_state - float(fc["rewind_s"]) - 1.0:
+        while history and history[0].t_state < now.t_state - float(fc["rewind_s"]) - HISTORY_EXTRA_S:
             history.pop(0)
-        for _ in range(2):          # two at most: the start window shrinks by one a frame
+        for _ in range(MAX_MARGINALISE_PER_FRAME):
             if est.window_full():
                 est.marginalise_oldest()
         step_done(res)
         st.f += 1
 
 
-def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int, settle_s: float = 5.0) -> list:
+def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int,
+                 settle_s: float = CLOCK_STEP_SETTLE_S) -> list:
     """Detected clock steps for summary.json: time (IMU clock, s), size (td settle_s after
     the detection, or at the end of the run if sooner, minus td before the step's first
     frames) and its sigma."""
@@ -693,7 +721,7 @@ def _unmark_retracted_steps(out: Path, est, t_ref_ns: int):
         for tb in t_bad:
             # the row's stamp is t_cam + td after the step, the step's before it: the nearest
             # step row (steps are 2 windows apart at least)
-            if len(rows) and np.min(np.abs(t_row - tb)) < 0.5:
+            if len(rows) and np.min(np.abs(t_row - tb)) < STEP_ROW_MATCH_S:
                 i = rows[int(np.argmin(np.abs(t_row - tb)))]
                 lines[i] = lines[i].rstrip()[:-len("step")] + "estimating\n"
         tmp = path.with_suffix(".tmp")

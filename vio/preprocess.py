@@ -14,8 +14,9 @@ from vio.errors import VioError
 from vio.datasets.types import Sequence
 
 
-def find_bursts(t_ns: np.ndarray, period_ns: float, gap_ratio: float = 0.2):
-    """Runs of samples whose stamp differences are below gap_ratio x nominal period.
+def find_bursts(t_ns: np.ndarray, period_ns: float, gap_ratio: float):
+    """Runs of samples whose stamp differences are below gap_ratio x nominal period
+    (models.imu_batch_gap_ratio of configs/default.yaml).
     Returns (start, length) arrays of the runs with length >= 2."""
     d = np.diff(t_ns.astype(np.int64))
     same = d < gap_ratio * period_ns
@@ -35,7 +36,9 @@ def find_bursts(t_ns: np.ndarray, period_ns: float, gap_ratio: float = 0.2):
     return np.array(starts, np.int64), np.array(lengths, np.int64)
 
 
-def backdate_imu_bursts(seq: Sequence, gap_ratio: float = 0.2) -> dict:
+def backdate_imu_bursts(seq: Sequence, gap_ratio: float) -> dict:
+    """imu_batch: back-date each burst (find_bursts with gap_ratio, the config's
+    models.imu_batch_gap_ratio) at the nominal rate; returns what it did."""
     rate = float(seq.imu_calib.rate_hz or 0)
     if rate <= 0:
         raise VioError("imu_batch needs imu0/sensor.yaml rate_hz (the nominal IMU rate)")
@@ -60,10 +63,12 @@ def backdate_imu_bursts(seq: Sequence, gap_ratio: float = 0.2) -> dict:
             "samples_backdated": int(lengths.sum())}
 
 
-def restamp_frames(seq: Sequence, gap_ratio: float = 1.5) -> dict:
+def restamp_frames(seq: Sequence, gap_ratio: float) -> dict:
+    """frame_drops: re-stamp the frames from the sensor's frame counter; without one, count
+    the stamp gaps above gap_ratio x the period (the config's models.frame_drops_gap_ratio)."""
     fr = seq.frames
     t = fr.t_ns.astype(np.int64)
-    if t.shape[0] < 3:
+    if t.shape[0] < RESTAMP_MIN_FRAMES:
         return {"restamped": 0}
     if fr.counter is None:
         period = float(np.median(np.diff(t)))
@@ -88,13 +93,17 @@ def restamp_frames(seq: Sequence, gap_ratio: float = 1.5) -> dict:
     return {"restamped": changed, "counter": True, "dropped_frames": drops, "period_ns": period}
 
 
+# a median frame period needs a few stamp differences: below this many frames nothing is re-stamped
+RESTAMP_MIN_FRAMES = 3
+
+
 # A clipped MEMS axis reads its full scale, the same value sample after sample. Runs of at
 # least SAT_RUN identical samples at the axis' extreme over the sequence are saturation, if
 # that extreme is at least a plausible full scale (a noise-free simulated axis sitting at 0 or
 # at gravity is not): 2 g and 2 rad/s are below every MEMS range in use (+-2..16 g,
 # +-125..2000 deg/s).
-SAT_RUN = 3
-SAT_MIN_ACCEL = 2.0 * 9.81     # m/s^2
+SAT_RUN = 3                    # [samples]
+SAT_MIN_ACCEL = 2.0 * 9.81     # m/s^2 (2 g: standard gravity, not the config's imu.gravity)
 SAT_MIN_GYRO = 2.0             # rad/s
 
 
@@ -123,9 +132,9 @@ def _saturated(x: np.ndarray, floor: float) -> np.ndarray:
 # +-SPIKE_SPREAD) the whole neighbourhood is (between the junk, the values that happen to be
 # near the median are junk too). Rotor vibration is far below the limits (EuRoC V1_01 in
 # flight: a few m/s^2, a few tenths of rad/s around the local median).
-SPIKE_WIN = 7
-SPIKE_SPREAD = 10
-SPIKE_DENSITY = 0.2
+SPIKE_WIN = 7                  # [samples] median window (the sample and 3 on each side)
+SPIKE_SPREAD = 10              # [samples] half-width of the density window
+SPIKE_DENSITY = 0.2            # [-] fraction of junk within +-SPIKE_SPREAD that condemns the neighbourhood
 
 
 def _spikes(x: np.ndarray, limit: float) -> np.ndarray:
