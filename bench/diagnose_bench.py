@@ -137,7 +137,7 @@ def run_case(name, out: Path, seed: int, rerun_fixes: bool = False) -> dict:
     steps = []
     cur = run
     for _ in range(MAX_ROUNDS):
-        d = diagnose_run(cur)
+        d = diagnose_run(cur, run_sequence=run_sequence)
         missing = [f for f in d["findings"] if f["fix"] and f["confidence"] > 0.5]
         steps.append({"run": str(cur), "clean": d["clean"],
                       "findings": [(f["effect"], f["status"], f["confidence"]) for f in d["findings"]],

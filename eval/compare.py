@@ -21,14 +21,6 @@ from vio.eval.tdreport import read_td_csv, td_words
 MODES = ("fixed", "online")
 
 
-def _default_run_fn():
-    try:
-        from vio.pipeline import run_sequence
-    except ImportError as err:
-        raise VioError(f"the estimator (vio.pipeline.run_sequence) is not available: {err}") from None
-    return run_sequence
-
-
 def read_truth(seq) -> dict | None:
     """The simulator's <SEQ>.truth.json next to the folder, when there is one."""
     p = Path(seq)
@@ -125,7 +117,8 @@ def compare(seq, out_dir, *, td_init_ms: float = 0.0, config=None, gt=None, mode
     if config is not None:               # refused before the first run, not after it
         from vio.configs.loader import load_config
         load_config(config)
-    run_fn = run_fn or _default_run_fn()
+    if run_fn is None:
+        raise VioError("compare needs the estimator's runner: pass run_fn=vio.pipeline.run_sequence")
     seq, out_dir = Path(seq), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = load_reference(gt or seq)
@@ -177,13 +170,16 @@ def add_arguments(p) -> None:
     p.add_argument("--segment-s", type=float, default=2.0, help="segment duration for error vs speed [s]")
 
 
-def main(args) -> int:
+NEEDS_RUNNER = True      # vio.cli passes run_sequence
+
+
+def main(args, run_sequence=None) -> int:
     seq = Path(args.seq)
     if not seq.exists():
         raise VioError(f"{seq}: no such sequence")
     out = Path(args.out) if args.out else Path(f"compare_{seq.resolve().name}")
     res = compare(seq, out, td_init_ms=args.td_init_ms, config=args.config, gt=args.gt, models=args.models,
-                  alignment=args.align, segment_s=args.segment_s)
+                  alignment=args.align, segment_s=args.segment_s, run_fn=run_sequence)
     print(res["table"])
     print(f"wrote {out / 'compare.json'} and {out / 'compare.png'}")
     return 0

@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vio import mcap_out
+from vio.datasets.source import load_source
 from vio.errors import VioError
 from vio.datasets.jsonout import jsonable
 from vio.datasets.timefmt import td_words
@@ -159,8 +161,10 @@ def _probe_with_fix_config(probes: dict, models: list, effect: str) -> str | Non
 
 
 def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: float, reuse: bool,
-              progress: bool) -> dict:
-    """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir'} or {'error'}."""
+              progress: bool, run_sequence=None) -> dict:
+    """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir'} or {'error'}.
+    run_sequence: the estimator's runner (vio.pipeline.run_sequence, passed down by the CLI:
+    evaluation sits above the estimator and never imports it)."""
     from vio.eval.tdreport import read_td_csv
     pdir = run_dir / DIAG_DIR / f"{PROBE_PREFIX}{key}"
     ps = pdir / "summary.json"
@@ -171,7 +175,9 @@ def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: 
         if old and sorted(old.get("models", [])) == sorted(models) and old.get("sequence") == str(Path(sequence).resolve()):
             summ = old
     if summ is None:
-        from vio.pipeline import run_sequence
+        if run_sequence is None:
+            raise VioError("the diagnosis needs probe runs and was given no runner: pass "
+                           "run_sequence=vio.pipeline.run_sequence (or probe=False)")
         try:
             summ = run_sequence(sequence, pdir, td_mode="online", td_init_ms=td_init_ms, models=models,
                                 progress=progress, output={"mcap": False, "progress": progress})
@@ -211,11 +217,11 @@ def _structure(run_dir: Path, seq, baseline) -> dict | None:
 
 
 def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: bool = True, plots: bool = True,
-                 progress: bool = False, baseline=None) -> dict:
+                 progress: bool = False, baseline=None, run_sequence=None) -> dict:
     """Diagnose RUN (see the module docstring); writes RUN/diagnosis.json, the figures and
     RUN/report.html, returns the diagnosis dict. ``baseline``: the run before the fix that
-    made RUN (default: found from RUN's name, see baseline_of), for the error structure."""
-    from vio.pipeline import load_source
+    made RUN (default: found from RUN's name, see baseline_of), for the error structure.
+    ``run_sequence``: the estimator's runner for the probe runs (see run_probe)."""
     from vio.eval.tdreport import exposure_rows, read_td_csv
 
     run_dir = Path(run_dir).resolve()
@@ -271,7 +277,8 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
     if probe:
         td_init_ms = float(summary.get("td_init_s") or 0.0) * 1e3
         for key, pmodels in plan.items():
-            probes[key] = run_probe(seq_path, run_dir, key, pmodels, td_init_ms, reuse_probe, progress)
+            probes[key] = run_probe(seq_path, run_dir, key, pmodels, td_init_ms, reuse_probe, progress,
+                                    run_sequence)
 
     def probe_of(name):   # the run with td online that estimates this effect's parameter
         if name in models:
@@ -441,14 +448,7 @@ def _append_mcap(run_dir: Path, diag: dict) -> None:
     if not (run_dir / "vio.mcap").is_file():
         return
     try:
-        from vio import mcap_out
-    except ImportError:
-        return
-    fn = getattr(mcap_out, "append_diagnostics", None)
-    if fn is None:
-        return
-    try:
-        fn(run_dir, jsonable(diag))
+        mcap_out.append_diagnostics(run_dir, jsonable(diag))
     except Exception as err:   # the MCAP copy is a convenience; the JSON is the result
         diag["mcap_error"] = f"{type(err).__name__}: {err}"
 
@@ -523,7 +523,10 @@ def add_arguments(p) -> None:
         pass
 
 
-def main(args) -> int:
+NEEDS_RUNNER = True      # vio.cli passes run_sequence (the probe runs)
+
+
+def main(args, run_sequence=None) -> int:
     from vio.eval import diagnose_seq
     if not (Path(args.run) / "summary.json").is_file():
         if diagnose_seq.is_sequence(args.run):
@@ -533,7 +536,8 @@ def main(args) -> int:
     if args.out:
         raise VioError(f"--out is for a sequence; the diagnosis of run {args.run} is written into it")
     d = diagnose_run(args.run, sequence=args.sequence, probe=not args.no_probe, reuse_probe=not args.rerun_probe,
-                     plots=not args.no_plots, progress=args.progress, baseline=args.baseline)
+                     plots=not args.no_plots, progress=args.progress, baseline=args.baseline,
+                     run_sequence=run_sequence)
     if args.json:
         print(json.dumps(d, indent=2))
     else:

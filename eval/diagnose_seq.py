@@ -38,11 +38,15 @@ from pathlib import Path
 import numpy as np
 
 from vio.calib.xcorr import GateThresholds
+from vio.configs.loader import load_config
 from vio.errors import VioError
 from vio.datasets.jsonout import jsonable
+from vio.datasets.source import load_source
 from vio.datasets.types import ImuData
 from vio.eval import diagnose_checks as C
 from vio.eval.diagnose import CLEAN_THRESHOLD
+from vio.init import static_init
+from vio.preprocess import find_bursts
 
 EFFECTS = ("imu_batch", "frame_drops", "time_offset", "exposure", "clock_drift", "rolling_shutter",
            "extrinsics", "clock_step")
@@ -82,7 +86,7 @@ PLOT_NAME = "excitation.png"
 # ------------------------------------------------------------------ what PATH is
 def is_sequence(path) -> bool:
     """A sequence folder (mav0/), a TUM-VI export, or a ROS1/ROS2 bag / MCAP file that
-    vio.pipeline.load_source reads."""
+    vio.datasets.source.load_source reads."""
     from vio.datasets.io import find_mav0
     from vio.datasets.kalibr import is_tumvi
     from vio.datasets.rosbag import is_recording
@@ -231,7 +235,6 @@ def still_periods(seq, cfg: dict) -> dict:
     and the features' displacement against init.image_still_px) slid over the camera span in
     steps of STILL_STEP_S: the union of the passing spans, and whether it passes at the first
     frame (where the run tries static initialisation first)."""
-    from vio.init import static_init
     from vio.datasets.types import Tracks
     still_s = float(cfg["init"]["still_s"])
     imu, imc = seq.imu, seq.imu_calib
@@ -374,14 +377,11 @@ def _input_finding(name: str, check: dict, extra: dict) -> tuple[str, float, str
 def diagnose_sequence(seq_path, *, seq=None, config=None, run_dir=None, models=(), extra_args=(),
                       recording=None) -> dict:
     """The input-side diagnosis of a sequence (see the module docstring); writes nothing.
-    seq: an already loaded Sequence (else loaded with vio.pipeline.load_source, with the
+    seq: an already loaded Sequence (else loaded with vio.datasets.source.load_source, with the
     recording options of `vio run`); config: the run's config (default configs/default.yaml);
     run_dir, models, extra_args: the `vio run --out`, the models and other options the fix
     commands build on (default SEQ_run next to the sequence, none, none). A present effect
     whose model is among ``models`` is marked modelled and gets no fix."""
-    from vio.pipeline import load_source
-    from vio.preprocess import find_bursts
-    from vio.configs.loader import load_config
 
     cfg = load_config(config)
     if seq is None:

@@ -94,8 +94,10 @@ def run_task(cell: dict, seq_dir: str, run_dir: str, config=None, run_sequence=N
              segment_s: float = 2.0) -> dict:
     """Run the estimator on the cell's sequence and evaluate it; returns the results row."""
     from vio.eval.cli_eval import evaluate_run
-    from vio.eval.compare import _default_run_fn, read_truth, row_from_eval
-    run = run_sequence or _default_run_fn()
+    from vio.eval.compare import read_truth, row_from_eval
+    if run_sequence is None:
+        raise VioError("a sweep cell needs the estimator's runner (run_sequence)")
+    run = run_sequence
     t0 = time.time()
     # no per-frame progress bars from the workers (the sweep has its own)
     summary = run(str(seq_dir), str(run_dir), config=config, td_mode=cell["mode"], td_init_ms=cell["td_init_ms"],
@@ -167,8 +169,9 @@ def run_sweep(cells: list[dict], out_dir, *, client=None, scheduler: str | None 
               progress: bool = True, echo=print) -> dict:
     """Run every cell not yet recorded ok in out_dir/results.jsonl, streaming each finished
     row to it; then aggregate everything recorded into sweep.json / sweep.png.
-    simulate / run_sequence replace the simulator and the estimator (tests); they must be
-    importable module-level callables when the workers are processes. config (a YAML path or
+    run_sequence is the estimator's runner (vio.pipeline.run_sequence, passed down by the
+    CLI: evaluation never imports the estimator); simulate replaces the simulator (tests).
+    Both must be importable module-level callables when the workers are processes. config (a YAML path or
     a dict) is checked here, before any worker starts: an unknown key is refused once, not
     in every cell."""
     if config is not None:
@@ -183,6 +186,8 @@ def run_sweep(cells: list[dict], out_dir, *, client=None, scheduler: str | None 
     todo = [c for c in cells if c["cell"] not in done]
     if len(todo) < len(cells):
         echo(f"sweep: {len(cells) - len(todo)} of {len(cells)} cells already done in {res_path}; running {len(todo)}")
+    if todo and run_sequence is None:
+        raise VioError("the sweep needs the estimator's runner: pass run_sequence=vio.pipeline.run_sequence")
     own = None
     if todo:
         if client is None:
@@ -316,11 +321,14 @@ def add_arguments(p) -> None:
     p.add_argument("--no-run-plots", action="store_true", help="skip the per-run figures (the sweep figure is kept)")
 
 
-def main(args) -> int:
+NEEDS_RUNNER = True      # vio.cli passes run_sequence
+
+
+def main(args, run_sequence=None) -> int:
     cells = make_grid(_list(args.routes, str, "name"), _list(args.speeds), _list(args.td_ms), _list(args.modes, str, "mode"),
                       _list(args.seeds, int, "integer"), args.duration, args.td_init_ms, args.effects)
     agg = run_sweep(cells, args.out, scheduler=args.scheduler, workers=args.workers, config=args.config,
-                    run_plots=not args.no_run_plots)
+                    run_plots=not args.no_run_plots, run_sequence=run_sequence)
     print(agg["table"])
     if agg["n_failed"]:
         print(f"{agg['n_failed']} cells failed (see {Path(args.out) / 'results.jsonl'}); rerun to retry them")

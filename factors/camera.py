@@ -5,14 +5,22 @@ image coordinates and works there, so distortion never enters its hot path.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import cv2
 import numpy as np
 
 from vio.errors import VioError
-if TYPE_CHECKING:   # annotations only: factors sit below datasets and never import it
-    from vio.datasets.types import CameraCalib
+
+
+class CameraCalib(Protocol):
+    """What a camera model needs of a calibration (vio.datasets.types.CameraCalib has it):
+    factors sit below the data readers and never import them."""
+    K: np.ndarray
+    distortion: np.ndarray
+    distortion_model: str
+    resolution: tuple
+
 
 _RADTAN = {"radial-tangential", "radtan", "plumb_bob", "pinhole-radtan"}
 _EQUI = {"equidistant", "equi", "fisheye", "kannala-brandt"}

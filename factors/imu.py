@@ -3,13 +3,19 @@
 intervals whenever the keyframe instants move with td. No I/O, no state."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import gtsam
 import numpy as np
 
-if TYPE_CHECKING:   # annotations only: factors sit below datasets and never import it
-    from vio.datasets.types import ImuCalib
+
+class ImuCalib(Protocol):
+    """What the preintegration needs of an IMU calibration (vio.datasets.types.ImuCalib has
+    it): factors sit below the data readers and never import them."""
+    gyroscope_noise_density: float
+    accelerometer_noise_density: float
+    gyroscope_random_walk: float
+    accelerometer_random_walk: float
 
 
 def make_params(imu_calib: ImuCalib, gravity: float = 9.81, noise_scale: float = 1.0,

@@ -76,7 +76,7 @@ def _case(work: Path, name: str) -> dict:
     c["run"] = run
     # every case here is one the pipeline must run: a failure is a failure, not an xfail
     _run(seq, run, td_mode="fixed" if name == "time_offset" else "online", td_init_ms=0.0, models=[])
-    c["diag"] = diagnose_run(run, probe=name not in NO_PROBE)
+    c["diag"] = diagnose_run(run, probe=name not in NO_PROBE, run_sequence=run_sequence)
     if name in CASES:
         top = c["diag"]["findings"][0]
         c["ate_before"] = _ate(run)

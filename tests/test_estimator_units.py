@@ -92,7 +92,8 @@ def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
     est.tm = TimeModel.__new__(TimeModel)
     est.tm.recut = 0.001
     est.counters, est.times = Counters(), StageTimes()
-    est.factors = []
+    from vio.estimator.factor_set import FactorSet
+    est.factors = FactorSet()
     vals, lin = gtsam.Values(), gtsam.Values()
     est.window = []
     rng = np.random.default_rng(3)

@@ -93,8 +93,7 @@ def test_compare_fixed_vs_online(fake_seq, tmp_path):
 
 
 def test_compare_cli_dispatch(fake_seq, tmp_path, monkeypatch, capsys):
-    import vio.eval.compare as C
-    monkeypatch.setattr(C, "_default_run_fn", lambda: fake_run_sequence)
+    monkeypatch.setattr("vio.pipeline.run_sequence", fake_run_sequence)
     assert vio_main(["compare", str(fake_seq), "--td-init-ms", "-5", "--out", str(tmp_path / "c2")]) == 0
     out = capsys.readouterr().out
     assert "td fixed at -5.00 ms" in out and "camera stamps are 5.00 ms late" in out

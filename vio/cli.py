@@ -64,7 +64,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vio {args.command}: not available in this build", file=sys.stderr)
         return 1
     try:
-        rc = mod.main(args)
+        if getattr(mod, "NEEDS_RUNNER", False):
+            # evaluation (compare, sweep, diagnose) sits above the estimator and never imports
+            # it: the command line, the top floor, hands it the runner
+            import vio.pipeline
+            rc = mod.main(args, run_sequence=vio.pipeline.run_sequence)
+        else:
+            rc = mod.main(args)
     except VioError as err:
         print(f"vio {args.command}: error: {err}", file=sys.stderr)
         return 1

@@ -38,7 +38,6 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
 
 
 @dataclass
@@ -52,10 +51,8 @@ class GoodState:
 
 
 def newest_state(est) -> GoodState:
-    kf = est.window[-1]
-    return GoodState(kf.t_state, est.values.atPose3(X(kf.id)),
-                     np.asarray(est.values.atVector(V(kf.id)), float),
-                     est.values.atConstantBias(B(kf.id)), float(est.theta()[0]))
+    kf, pose, vel, bias = est.newest_state()
+    return GoodState(kf.t_state, pose, vel, bias, float(est.theta()[0]))
 
 
 def failure_reason(now: GoodState, prev: GoodState | None, td_start: float, fc: dict,

@@ -22,11 +22,11 @@ from vio.configs.loader import load_config, merge as merge_config
 from vio.errors import VioError
 from vio.datasets.jsonout import jsonable
 from vio.datasets.timefmt import td_words
+from vio.datasets.source import load_source  # noqa: F401  (vio.pipeline.load_source, as before)
 from vio.datasets.types import Sequence
 from vio.factors.camera import CameraModel
 from vio.factors.imu import ImuBuffer
 
-from gtsam.symbol_shorthand import B, V, X
 
 from .estimator import Estimator
 from .initializer import Initialiser
@@ -58,22 +58,6 @@ CLOCK_STEP_SETTLE_S = 5.0
 # [s] a retracted step is the td.csv step row nearest it within this (steps are two windows
 # apart at least)
 STEP_ROW_MATCH_S = 0.5
-
-
-def load_source(source, repair: bool = True, recording: dict | None = None,
-                progress: bool = False) -> Sequence:
-    p = Path(source)
-    if not p.exists():
-        raise VioError(f"{p} does not exist")
-    from vio.datasets.kalibr import is_tumvi, load_tumvi
-    from vio.datasets.rosbag import is_recording, load_recording
-    if is_tumvi(p):
-        return load_tumvi(p)
-    if is_recording(p):
-        kw = {k: v for k, v in (recording or {}).items() if v is not None}
-        return load_recording(p, progress=progress, **kw)
-    from vio.datasets.io import load_sequence
-    return load_sequence(p, repair=repair)
 
 
 def _frame_observations(seq: Sequence, cam: CameraModel, frontend: str, cfg: dict, progress: bool,
@@ -133,16 +117,14 @@ def _is_static(est, imu: ImuBuffer, t0: float, t1: float, obs_prev, obs_cur, cfg
     n = gy.shape[0]
     if n < 2:
         return False
-    kf = est.window[-1]
-    pose = est.values.atPose3(X(kf.id))
-    bias = est.values.atConstantBias(B(kf.id))
+    _, pose, vel, bias = est.newest_state()
     f_expected = pose.rotation().unrotate(-est.gravity)
     acc_res = np.linalg.norm(ac.mean(0) - bias.accelerometer() - f_expected)
     gyr_res = np.linalg.norm(gy.mean(0) - bias.gyroscope())
     if acc_res > sc["accel_max_m_s2"] or gyr_res > sc["gyro_max_rad_s"]:
         return False
     # constant-velocity motion reads like standstill on an IMU: also require a slow estimate
-    if np.linalg.norm(est.values.atVector(V(kf.id))) > sc["max_velocity_m_s"]:
+    if np.linalg.norm(vel) > sc["max_velocity_m_s"]:
         return False
     common, ia, ib = np.intersect1d(obs_cur[0], obs_prev[0], return_indices=True)
     if common.size < STATIC_MIN_COMMON_TRACKS:
@@ -529,7 +511,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
         if f > init.decided_frame:
             bar.update(1)
         kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
-        static = _is_static(est, imu, est.window[-1].t_state, kf.t_state, prev_obs, obs[f], cfg)
+        static = _is_static(est, imu, est.newest_state()[0].t_state, kf.t_state, prev_obs, obs[f], cfg)
         est.add_keyframe(kf, static)
         est.select_keyframe()
         prev_obs = obs[f]

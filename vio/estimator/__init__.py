@@ -26,13 +26,15 @@ Why our own window instead of gtsam.*FixedLagSmoother
 The parts, one module each (each says what it owns and what it must not touch):
   core.py       the Estimator: values, factors, the frame's add / optimise / marginalise
   window.py     Keyframe and the layout of the dense system (keys -> rows)
+  factor_set.py the window's GTSAM factors (IMU, priors, stillness) and their normal equations
   imu_term.py   IMU factors between keyframes, gaps, body rates, shifts along the motion
   vision.py     observations, td-aware reprojection linearised in batch, landmark Schur
   landmarks.py  the chunk table and triangulation
   prior.py      the marginalisation prior and every operation on it
-  timemodel.py  theta, its prior, random walk, excitation gate, clock-step test
+  timemodel.py  theta, its prior, random walk, excitation gate, window-alone td sigma
+  steps.py      the clock-step test: the newest frames' own td, the decision, the freeze
   stillness.py  zero-velocity and park-anchor factors
-  keyframes.py  the keyframe policy
+  keyframes.py  the keyframe policy and the start window (how many keyframes are kept)
   solver.py     the damped Gauss-Newton step and marginal covariances
   linalg.py     batched 3x3 inverses, segment sums, the Schur complement
 
@@ -41,4 +43,5 @@ This package does no file I/O and no argument parsing (see vio.pipeline).
 from .core import Counters, Estimator, StageTimes, StepResult  # noqa: F401
 from .prior import Prior  # noqa: F401
 from .timemodel import THETA_NAMES  # noqa: F401
+from .steps import ClockSteps  # noqa: F401
 from .window import Keyframe  # noqa: F401

@@ -22,13 +22,15 @@ from vio.factors.imu import ImuBuffer
 
 from . import window as win
 from .imu_term import ImuTerm, shift_along_motion
-from .keyframes import keep_as_keyframe
+from .factor_set import FactorSet
+from .keyframes import StartWindow, keep_as_keyframe
 from .landmarks import PENDING, Landmarks
 from .linalg import schur_eliminate
 from .prior import Prior
 from .solver import LM_LAMBDA_MAX, LM_LAMBDA_MIN, LM_TRIES, damped_step, marginal_cov
 from .stillness import Stillness
-from .timemodel import ClockSteps, TimeModel, freeze_before, split_offset, window_td_sigma
+from .steps import ClockSteps, freeze_before, split_td
+from .timemodel import TimeModel, window_td_sigma
 from .vision import VisionTerm, measured_image_velocities, predicted_image_velocity
 from .window import STATE_DIM, Keyframe
 
@@ -106,15 +108,14 @@ class Estimator:
         self.still = Stillness(cfg["static"])
         self.focal = focal
         self.W = int(cfg["window"]["size"])
-        self.t_start = None              # first state of this initialisation (window_size)
-        self.start_window_s = None       # how long the last start window lasted (summary)
+        self.start = StartWindow(cfg["window"])
 
         self.values = gtsam.Values()
         self.values.insert(T(0), self.tm.initial(td_init_s))
         if self.ext:
             self.values.insert(C(0), self.T_bc0)
         self.window: list[Keyframe] = []
-        self.factors: list = []      # (gtsam factor, set of keyframe ids, tag)
+        self.factors = FactorSet()
         self.prior: Prior | None = None
         self.next_id = 0
         self.counters = Counters()
@@ -181,25 +182,24 @@ class Estimator:
         ic = self.cfg["init"]
         # the start window (window_size) after a motion start only: a static start knows
         # its velocity (zero) and so its scale from the first IMU samples
-        self.t_start = kf.t_state if moving else None
-        self.start_window_s = None
+        self.start.begin(kf.t_state, moving)
         pose = gtsam.Pose3(gtsam.Rot3(R_wb), np.asarray(p_wb, float))
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
         self._insert_kf(kf, pose, np.asarray(v_w, float), bias)
         # gauge: position and yaw fixed; roll/pitch from gravity (static) or alignment
         rp = GAUGE_SIGMA_ROLL_PITCH_MOTION if moving else GAUGE_SIGMA_ROLL_PITCH_STATIC
         pose_sig = np.r_[rp, rp, [GAUGE_SIGMA_POS_YAW] * 4]
-        self._add_factor(gtsam.PriorFactorPose3(X(kf.id), pose, gtsam.noiseModel.Diagonal.Sigmas(pose_sig)), {kf.id}, "init")
+        self.factors.add(gtsam.PriorFactorPose3(X(kf.id), pose, gtsam.noiseModel.Diagonal.Sigmas(pose_sig)), {kf.id}, "init")
         vs = (ic["velocity_sigma"] * (MOTION_VELOCITY_SIGMA_FACTOR if moving else 1)
               if velocity_sigma is None else velocity_sigma)
-        self._add_factor(gtsam.PriorFactorVector(V(kf.id), np.asarray(v_w, float), gtsam.noiseModel.Isotropic.Sigma(3, vs)), {kf.id}, "init")
+        self.factors.add(gtsam.PriorFactorVector(V(kf.id), np.asarray(v_w, float), gtsam.noiseModel.Isotropic.Sigma(3, vs)), {kf.id}, "init")
         bsig = np.r_[[ic["bias_accel_sigma"]] * 3, [ic["bias_gyro_sigma"]] * 3]
-        self._add_factor(gtsam.PriorFactorConstantBias(B(kf.id), bias, gtsam.noiseModel.Diagonal.Sigmas(bsig)), {kf.id}, "init")
-        self._add_factor(gtsam.PriorFactorVector(T(0), self.theta(), gtsam.noiseModel.Diagonal.Sigmas(self.tm.prior_sigmas())), set(), "theta_prior")
+        self.factors.add(gtsam.PriorFactorConstantBias(B(kf.id), bias, gtsam.noiseModel.Diagonal.Sigmas(bsig)), {kf.id}, "init")
+        self.factors.add(gtsam.PriorFactorVector(T(0), self.theta(), gtsam.noiseModel.Diagonal.Sigmas(self.tm.prior_sigmas())), set(), "theta_prior")
         if self.ext:
             mc = self.cfg["models"]
             es = np.r_[[np.deg2rad(mc["extrinsics_prior_sigma_deg"])] * 3, [mc["extrinsics_prior_sigma_cm"] * 0.01] * 3]
-            self._add_factor(gtsam.PriorFactorPose3(C(0), self.T_bc0, gtsam.noiseModel.Diagonal.Sigmas(es)), set(), "ext_prior")
+            self.factors.add(gtsam.PriorFactorPose3(C(0), self.T_bc0, gtsam.noiseModel.Diagonal.Sigmas(es)), set(), "ext_prior")
         self._attach_observations(kf)
 
     def restart(self, td_s: float):
@@ -238,9 +238,6 @@ class Estimator:
         self.values.insert(B(kf.id), bias)
         self.window.append(kf)
 
-    def _add_factor(self, f, kf_ids: set, tag: str):
-        self.factors.append((f, set(kf_ids), tag))
-
     def make_keyframe(self, t_cam, exposure_s, track_ids, xy, vel, row_c) -> Keyframe:
         coeff = self.tm.coeff(t_cam, exposure_s)
         s = float(coeff @ self.theta())
@@ -260,11 +257,11 @@ class Estimator:
         pred = pim.predict(state, bias)
         kf.static = static
         self._insert_kf(kf, pred.pose(), pred.velocity(), bias)
-        self._add_factor(f, {prev.id, kf.id}, "imu")
+        self.factors.add(f, {prev.id, kf.id}, "imu")
         if static:
             self.counters.static_intervals += 1
         for fs, tag in self.still.factors(kf.id, prev_pose, static):
-            self._add_factor(fs, {kf.id}, tag)
+            self.factors.add(fs, {kf.id}, tag)
         # td random walk between frames, applied to the prior's td entry (covariance form)
         dt = kf.t_cam - prev.t_cam
         if self.prior is not None and self.td_mode == "online" and dt > 0:
@@ -302,13 +299,13 @@ class Estimator:
         self.counters.frames_dropped_not_keyframe += 1
         rel = self.values.atPose3(X(a.id)).between(self.values.atPose3(X(b.id)))
         self._dropped_rel.setdefault(a.id, []).append((b.t_cam, b.coeff, rel))
-        self.factors = [(f, k, t) for f, k, t in self.factors if b.id not in k]
+        self.factors.drop_touching(b.id)
         if self.prior is not None and X(b.id) in self.prior.keys:
             self.prior.marginalise([X(b.id), V(b.id), B(b.id)])
         for key in (X(b.id), V(b.id), B(b.id)):
             self.values.erase(key)
         self.window.remove(b)
-        self._add_factor(self.imu_term.factor(self.values, a, c)[0], {a.id, c.id}, "imu")
+        self.factors.add(self.imu_term.factor(self.values, a, c)[0], {a.id, c.id}, "imu")
         # its observations are dropped; chunks that started there start at c (or end)
         self.lmk.frame_dropped(self.window, b, c)
 
@@ -346,33 +343,7 @@ class Estimator:
     def _drop_observations(self, ob, bad):
         self.lmk.drop_observations(self.window, ob, bad)
 
-    # ------------------------------------------------------------------ the GTSAM factors
-    def _factor_system(self, values, off, N, factor_sel=None, split_tag=None):
-        """Normal equations of the GTSAM factors (linearised in C++). With split_tag, the
-        Hessian of the factors with that tag is also returned on its own."""
-        H = np.zeros((N, N))
-        g = np.zeros(N)
-        Hs = np.zeros((N, N)) if split_tag else None
-        cost = 0.0
-        for i, (f, _, tag) in enumerate(self.factors):
-            if factor_sel is not None and not factor_sel[i]:
-                continue
-            jf = f.linearize(values)
-            A, b = jf.jacobian()
-            idx = win.rows(off, list(jf.keys()))
-            AtA = A.T @ A
-            H[np.ix_(idx, idx)] += AtA
-            if split_tag and tag == split_tag:
-                Hs[np.ix_(idx, idx)] += AtA
-            g[idx] += A.T @ b
-            cost += 0.5 * float(b @ b)
-        if split_tag:
-            return H, g, cost, Hs
-        return H, g, cost
-
-    def _factor_cost(self, values):
-        return sum(float(f.error(values)) for f, _, _ in self.factors)
-
+    # ------------------------------------------------------------------ the prior
     def _prior_system(self, values, off, N, drop_theta=False):
         if self.prior is None:
             return np.zeros((N, N)), np.zeros(N), 0.0
@@ -403,7 +374,7 @@ class Estimator:
           last solve. Only gross ones (vision.presolve_gate_factor x the chi-square gate):
           the full gate at a predicted pose rejected 10 % of a clean slalom's observations.
           The gate scales with the frame's own residual spread, as the clock-step test's
-          does (_step_inliers), so a frame whose observations are ALL shifted (a clock
+          does (VisionTerm.frame_inliers), so a frame whose observations are ALL shifted (a clock
           step, a poor prediction) keeps them."""
         e2, depth = self._whitened_errors(ob, P)
         near = depth < self.cfg["vision"]["min_depth_m"]
@@ -447,7 +418,7 @@ class Estimator:
             self.counters.lm_iterations += 1
             cost_v, vis = self._vision(ob, values, P, theta_free=True)
             Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
-            Hf, gf, cost_f, Hth = self._factor_system(values, off, N, split_tag="theta_prior")
+            Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior")
             Hp, gp, cost_p = self._prior_system(values, off, N)
             H = Hf + Hp
             g = gf + gp
@@ -476,7 +447,7 @@ class Estimator:
                 new_values = values.retract(win.to_vector_values(dx, off))
                 new_P = P + dP
                 cost1 = (self._vision(ob, new_values, new_P, want_jac=False)[0]
-                         + self._factor_cost(new_values) + self._prior_cost(new_values))
+                         + self.factors.cost(new_values) + self._prior_cost(new_values))
                 if cost1 <= cost0:
                     values, P = new_values, new_P
                     lam = max(lam / 10, LM_LAMBDA_MIN)
@@ -491,7 +462,7 @@ class Estimator:
         self.lmk.P[ob["uniq"]] = P
         e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
         if status == "estimating" and self.cfg["td"]["detect_steps"]:
-            ob_in, P_in = self._step_inliers(ob, P, e2)
+            ob_in, P_in = self.vision.frame_inliers(ob, P, e2)
             if self._clock_step(ob_in, values, P_in, last_nonvis):
                 status = "step"
         bad = self.vision.outliers(e2, depth)
@@ -522,7 +493,7 @@ class Estimator:
         # in the start window: the newest velocity's marginal (its sigma along the motion,
         # relative to the speed, says how well the scale is known now)
         vel_idx = list(range(th0 - 9, th0 - 6))
-        watch_v = self.t_start is not None and all(free[i] for i in vel_idx)
+        watch_v = self.start.open and all(free[i] for i in vel_idx)
         if watch_v:
             want += vel_idx
         Hinv = marginal_cov(H, free, want)
@@ -531,7 +502,8 @@ class Estimator:
             e = slice(6 + n_th, 6 + n_th + n_ext)
             self.ext_sigma = np.sqrt(np.clip(np.diag(Hinv[e, e]), 0, None))
         if watch_v and Hinv is not None:
-            self._maybe_end_start_window(Hinv[-3:, -3:])
+            self.start.maybe_end(np.asarray(self.values.atVector(V(self.window[-1].id)), float),
+                                 Hinv[-3:, -3:], self.window[-1].t_state)
         if est_theta and Hinv is not None:
             Sig = Hinv[6:6 + n_th, 6:6 + n_th]
             self.tm.last_good_td = float(th[0])
@@ -549,61 +521,16 @@ class Estimator:
                           pose_cov, v_rms)
 
     # ------------------------------------------------------------------ clock steps
-    def _step_inliers(self, ob, P, e2):
-        """The observations the clock-step test uses: in each frame, those within the outlier
-        gate of that frame's own residual spread. A step shifts every observation of the
-        newest frames together (their spread grows, they stay in); a bad match stands out
-        from its frame. Why: with 30 % bad matches (an id switch stays on the wrong feature
-        for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
-        false step; the window-wide gate of the outlier rejection would instead drop the very
-        observations that carry a real step."""
-        keep = e2 <= self.vision.frame_gates(ob, e2)
-        if keep.all():
-            return ob, P
-        return VisionTerm.subset(ob, keep, P)
-
-    def _split_td(self, ob, values, P, k: int, nonvis):
-        """Test of a td change inside the window: the newest k frames get a td of their own,
-        td + delta, and delta is estimated with everything else (poses, landmarks, td, the
-        prior) free: the vision at the converged state, the IMU/static factors and the prior
-        as linearised in the last iteration (nonvis = (H, g); one step away, and re-building
-        them costs a GTSAM linearisation per frame). Returns (delta, sigma) in seconds.
-        (The window-alone td step is no test for this: a single td for a window that
-        straddles a step explains neither side, and the poses absorb the step instead.)"""
-        nW = len(self.window)
-        if nW < k + 3:
-            return 0.0, np.inf
-        newest = np.zeros(nW, bool)
-        newest[-k:] = True
-        ob2 = dict(ob)
-        ob2["coeff"] = np.column_stack([ob["coeff"], ob["coeff"][:, 0] * newest[ob["w"]]])
-        th = np.asarray(values.atVector(T(0)), float)
-        vals2 = gtsam.Values(values)
-        vals2.update(T(0), np.r_[th, 0.0])
-        _, vis = self._vision(ob2, vals2, P, n_glob=self.n_glob + 1)
-        Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
-        off, N = win.layout(self.window, self.tm.n, self.ext)
-        vidx = win.vision_rows(nW, self.n_glob)
-        # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
-        nv = Hv.shape[0]
-        d_pos = 6 * nW + self.tm.n
-        idx = np.empty(nv, np.int64)
-        base = [i for i in range(nv) if i != d_pos]
-        idx[base] = vidx
-        idx[d_pos] = N
-        H = np.zeros((N + 1, N + 1))
-        g = np.zeros(N + 1)
-        H[:N, :N] = nonvis[0]
-        g[:N] = nonvis[1]
-        H[np.ix_(idx, idx)] += Hv
-        g[idx] += gv
-        return split_offset(H, g, N)
-
     def _clock_step(self, ob, values, P, nonvis) -> bool:
         """Run the clock-step test (vio.estimator.timemodel.ClockSteps); on a step, the frames
         before its onset keep the offset from before the step's first frames entered, and td
         is re-opened in the prior."""
-        found = self.clock.detect(lambda k: self._split_td(ob, values, P, k, nonvis),
+        off, N = win.layout(self.window, self.tm.n, self.ext)
+        vidx = win.vision_rows(len(self.window), self.n_glob)
+        # the vision with one more global dim: the newest frames' own td change
+        lin = lambda ob2, vals2: self._vision(ob2, vals2, P, n_glob=self.n_glob + 1)[1]  # noqa: E731
+        found = self.clock.detect(lambda k: split_td(lin, ob, values, k, nonvis, len(self.window),
+                                                     N, vidx, self.tm.n),
                                   self.window, self.W)
         if found is None:
             return False
@@ -654,47 +581,19 @@ class Estimator:
             kf.s_lin = s_new
         # rebuild the IMU factors between window keyframes
         ids = {kf.id: kf for kf in self.window}
-        new = []
-        for f, kids, tag in self.factors:
-            if tag == "imu":
-                a, b = sorted(kids)
-                f = self.imu_term.factor(self.values, ids[a], ids[b])[0]
-            new.append((f, kids, tag))
-        self.factors = new
+        self.factors.replace_tagged("imu", lambda f, kids: self.imu_term.factor(
+            self.values, *(ids[k] for k in sorted(kids)))[0])
         self.times.preintegration += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ marginalisation
     def window_size(self) -> int:
-        """Keyframes the window keeps now: window.size, or up to window.start_size while the
-        newest state is less than window.start_span_s after the first state of an
-        initialisation from motion. There the estimate knows least: the scale is known to
-        10-25 %, and on gentle motion only seconds later is it known better; a fixed-lag
-        window writes those poses as it marginalises them, so the first seconds are kept
-        until the data has pinned them (measured on a 1.2 m/s figure-8 started in motion:
-        0.5 m of error over the first 4 s with a 10-keyframe window). A static start knows
-        its velocity, zero, and so its scale: no start window."""
-        wc = self.cfg["window"]
-        if self.t_start is not None and self.window:
-            if self.window[-1].t_state - self.t_start < float(wc["start_span_s"]):
-                return max(self.W, int(wc["start_size"]))
-            self.start_window_s = float(wc["start_span_s"])
-            self.t_start = None
-        return self.W
+        """Keyframes the window keeps now (vio.estimator.keyframes.StartWindow)."""
+        return self.start.size(self.window[-1].t_state if self.window else None)
 
-    def _maybe_end_start_window(self, cov_v: np.ndarray):
-        """End the start window early once the newest velocity's sigma along the motion is
-        below window.start_exit_rel_sigma of the speed: the scale is pinned, and a longer
-        window only costs time (a 2 m/s figure-8 or a shake knows it within a second or two)."""
-        wc = self.cfg["window"]
-        v = np.asarray(self.values.atVector(V(self.window[-1].id)), float)
-        sp = float(np.linalg.norm(v))
-        if sp < float(wc["start_exit_min_speed_m_s"]):
-            return
-        u = v / sp
-        rel = float(np.sqrt(max(u @ cov_v @ u, 0.0))) / sp
-        if rel < float(wc["start_exit_rel_sigma"]):
-            self.start_window_s = float(self.window[-1].t_state - self.t_start)
-            self.t_start = None
+    @property
+    def start_window_s(self):
+        """How long the last start window lasted (None: none, or still open)."""
+        return self.start.lasted_s
 
     def window_full(self) -> bool:
         return len(self.window) > self.window_size()
@@ -709,8 +608,8 @@ class Estimator:
         var_before = float(self._prior_theta_cov()[0, 0]) if holding else None
         off, N = win.layout(self.window, self.tm.n, self.ext)
         vidx = win.vision_rows(len(self.window), self.n_glob)
-        sel = [(kf0.id in kids) or (len(kids) == 0) for _, kids, _ in self.factors]
-        Hf, gf, _ = self._factor_system(self.values, off, N, factor_sel=sel)
+        sel = self.factors.marginal_selection(kf0.id)
+        Hf, gf, _ = self.factors.system(self.values, off, N, sel=sel)
         Hp, gp, _ = self._prior_system(self.values, off, N)
         H = Hf + Hp
         g = gf + gp
@@ -755,7 +654,7 @@ class Estimator:
             var_after = float(self._prior_theta_cov()[0, 0])
             if var_after < var_before:
                 self.prior.inflate_td(var_before - var_after)
-        self.factors = [f for f, s in zip(self.factors, sel) if not s]
+        self.factors.remove(sel)
         self._finish(kf0)
         for key in (X(kf0.id), V(kf0.id), B(kf0.id)):
             self.values.erase(key)

@@ -24,3 +24,51 @@ def keep_as_keyframe(a, b, cfg_window: dict, focal: float) -> bool:
     return bool(b.static or par >= cfg_window["kf_parallax_px"]
                 or b.t_cam - a.t_cam >= cfg_window["kf_max_interval_s"]
                 or common.size < KEEP_WHEN_TRACKS_BELOW * max(1, a.track_ids.size))
+
+
+class StartWindow:
+    """How many keyframes the window keeps: window.size, or up to window.start_size while the
+    newest state is less than window.start_span_s after the first state of an initialisation
+    from motion. There the estimate knows least: the scale is known to 10-25 %, and on gentle
+    motion only seconds later is it known better; a fixed-lag window writes those poses as it
+    marginalises them, so the first seconds are kept until the data has pinned them (measured
+    on a 1.2 m/s figure-8 started in motion: 0.5 m of error over the first 4 s with a
+    10-keyframe window). A static start knows its velocity, zero, and so its scale: no start
+    window. It ends early once the newest velocity's sigma along the motion is below
+    window.start_exit_rel_sigma of the speed: the scale is pinned, and a longer window only
+    costs time (a 2 m/s figure-8 or a shake knows it within a second or two)."""
+
+    def __init__(self, cfg_window: dict):
+        self.wc = cfg_window
+        self.W = int(cfg_window["size"])
+        self.t_start = None              # first state of this initialisation
+        self.lasted_s = None             # how long the last start window lasted (summary)
+
+    def begin(self, t_state: float, moving: bool):
+        self.t_start = t_state if moving else None
+        self.lasted_s = None
+
+    @property
+    def open(self) -> bool:
+        return self.t_start is not None
+
+    def size(self, t_newest: float | None) -> int:
+        wc = self.wc
+        if self.t_start is not None and t_newest is not None:
+            if t_newest - self.t_start < float(wc["start_span_s"]):
+                return max(self.W, int(wc["start_size"]))
+            self.lasted_s = float(wc["start_span_s"])
+            self.t_start = None
+        return self.W
+
+    def maybe_end(self, v: np.ndarray, cov_v: np.ndarray, t_newest: float):
+        """End it if the newest velocity v (covariance cov_v) is pinned along the motion."""
+        wc = self.wc
+        sp = float(np.linalg.norm(v))
+        if sp < float(wc["start_exit_min_speed_m_s"]):
+            return
+        u = v / sp
+        rel = float(np.sqrt(max(u @ cov_v @ u, 0.0))) / sp
+        if rel < float(wc["start_exit_rel_sigma"]):
+            self.lasted_s = float(t_newest - self.t_start)
+            self.t_start = None

@@ -69,6 +69,19 @@ class VisionTerm:
                     row=row, t_cam=tcam, track_id=tids,
                     kf_obs=[(w, js) for w, js, _ in L])
 
+    def frame_inliers(self, ob: dict, P: np.ndarray, e2: np.ndarray):
+        """The observations the clock-step test uses: in each frame, those within the outlier
+        gate of that frame's own residual spread. A step shifts every observation of the
+        newest frames together (their spread grows, they stay in); a bad match stands out
+        from its frame. Why: with 30 % bad matches (an id switch stays on the wrong feature
+        for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
+        false step; the window-wide gate of the outlier rejection would instead drop the very
+        observations that carry a real step."""
+        keep = e2 <= self.frame_gates(ob, e2)
+        if keep.all():
+            return ob, P
+        return self.subset(ob, keep, P)
+
     @staticmethod
     def subset(ob: dict, keep: np.ndarray, P: np.ndarray):
         """The observations `keep` of ob (landmarks renumbered) and their points."""

@@ -1,0 +1,217 @@
+"""Each part of vio/estimator/ on its own, against analytic truth: the prior's operations
+(Schur marginalisation = the marginal of the Gaussian, re-opened td independent of the
+states), the window-alone td sigma and the clock-step split (= dense inverses), the
+clock-step decision rule, the keyframe policy and the start window, the park anchor, the
+window layout and two-ray triangulation."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import B, T, V, X
+
+from vio.configs.loader import load_config
+from vio.estimator.factor_set import FactorSet
+from vio.estimator.keyframes import StartWindow, keep_as_keyframe
+from vio.estimator.landmarks import ACTIVE, PENDING, Landmarks
+from vio.estimator.prior import Prior
+from vio.estimator.stillness import Stillness
+from vio.estimator.steps import ClockSteps, freeze_before, split_offset
+from vio.estimator.timemodel import TimeModel, window_td_sigma
+from vio.estimator.window import Keyframe, layout, rows, vision_rows
+
+CFG = load_config()
+
+
+def _spd(n, seed):
+    A = np.random.default_rng(seed).normal(size=(n, n))
+    return A @ A.T + n * np.eye(n)
+
+
+def _kf(i, t, tracks=(), xy=None):
+    tracks = np.asarray(tracks, np.int64)
+    xy = np.zeros((tracks.size, 2)) if xy is None else np.asarray(xy, float)
+    return Keyframe(i, t, np.ones(1), 0.0, tracks, xy, np.zeros_like(xy), np.zeros(tracks.size),
+                    -np.ones(tracks.size, np.int64))
+
+
+def test_layout_rows_of_keyframes_and_globals():
+    win = [_kf(4, 0.0), _kf(7, 0.1)]
+    off, N = layout(win, 2, ext=True)
+    assert N == 2 * 15 + 2 + 6
+    assert off[X(7)] == (15, 6) and off[V(7)] == (21, 3) and off[B(7)] == (24, 6) and off[T(0)] == (30, 2)
+    np.testing.assert_array_equal(rows(off, [V(4), T(0)]), [6, 7, 8, 30, 31])
+    np.testing.assert_array_equal(vision_rows(2, 8), list(range(6)) + list(range(15, 21)) + list(range(30, 38)))
+
+
+def test_prior_marginalise_is_the_marginal_of_the_gaussian():
+    H, g = _spd(15 + 15 + 1, 0), np.random.default_rng(1).normal(size=31)
+    pr = Prior([X(0), V(0), B(0), X(1), V(1), B(1), T(0)], [6, 3, 6, 6, 3, 6, 1], H.copy(), g.copy(),
+               gtsam.Values())
+    for k, v in ((X(0), gtsam.Pose3()), (V(0), np.zeros(3)), (B(0), gtsam.imuBias.ConstantBias())):
+        pr.lin.insert(k, v)
+    pr.marginalise([X(0), V(0), B(0)])
+    assert pr.keys == [X(1), V(1), B(1), T(0)] and pr.H.shape == (16, 16)
+    C = np.linalg.inv(H)
+    mean = C @ g
+    # the covariance and mean of the kept variables are unchanged (to the 1e-9 ridge)
+    np.testing.assert_allclose(np.linalg.inv(pr.H), C[15:, 15:], rtol=1e-7)
+    np.testing.assert_allclose(np.linalg.solve(pr.H, pr.g), mean[15:], rtol=1e-7, atol=1e-12)
+
+
+def test_prior_reopen_td_leaves_td_independent_with_the_given_variance():
+    n = 16
+    H, g = _spd(n, 2), np.random.default_rng(3).normal(size=n)
+    lin = gtsam.Values()
+    lin.insert(T(0), np.array([0.004]))
+    pr = Prior([X(1), V(1), B(1), T(0)], [6, 3, 6, 1], H.copy(), g.copy(), lin)
+    pr.reopen_td(1e-4, td_now=-0.012)
+    C = np.linalg.inv(pr.H)
+    assert C[15, 15] == pytest.approx(1e-4)
+    np.testing.assert_allclose(C[15, :15], 0.0, atol=1e-15)          # no coupling left
+    # the states' marginal is the old one with td marginalised out
+    np.testing.assert_allclose(C[:15, :15], np.linalg.inv(H)[:15, :15], rtol=1e-9)
+    assert pr.g[15] == 0.0 and float(pr.lin.atVector(T(0))[0]) == -0.012
+    np.testing.assert_allclose(pr.theta_cov(1), [[1e-4]], rtol=1e-6)
+
+
+def test_window_td_sigma_is_the_dense_marginal_with_the_other_time_parameters_fixed():
+    H = _spd(20, 4)
+    th0 = 15                                # td, then 2 more time parameters, then 3 extrinsic dims
+    keep = [i for i in range(20) if i not in (16, 17)]
+    ref = np.sqrt(np.linalg.inv(H[np.ix_(keep, keep)])[keep.index(th0), keep.index(th0)])
+    assert window_td_sigma(H, th0, 3) == pytest.approx(ref, rel=1e-8)
+
+
+def test_split_offset_is_the_conditional_estimate_of_the_extra_variable():
+    N = 12
+    H, g = _spd(N + 1, 5), np.random.default_rng(6).normal(size=N + 1)
+    x = np.linalg.solve(H, g)
+    d, s = split_offset(H, g, N)
+    assert d == pytest.approx(x[N], rel=1e-7)
+    assert s == pytest.approx(np.sqrt(np.linalg.inv(H)[N, N]), rel=1e-7)
+
+
+def test_clock_step_rule_needs_consecutive_same_sign_evidence_and_finds_the_change_point():
+    tc = dict(CFG["td"], step_frames=3, step_count=2, step_k=6.0, step_min_ms=5.0, step_max_ms=250.0)
+    win = [_kf(i, 0.05 * i) for i in range(10)]
+    cs = ClockSteps(tc, gate_sigma=0.012)
+    # a 40 ms step in the newest 2 frames: the split that isolates exactly them explains most
+    truth = {1: 0.030, 2: 0.040, 3: 0.027}
+    split = lambda k: (truth.get(k, 0.02), 0.002)                       # noqa: E731
+    assert cs.detect(split, win, 10) is None                            # first sighting only
+    onset, step = cs.detect(split, win, 10)
+    assert onset == pytest.approx(win[-2].t_cam) and step["innovation_s"] == pytest.approx(0.027)
+    assert cs.detect(split, win, 10) is None                            # cooldown
+    # below k sigma, or flipping sign, never accumulates
+    cs2 = ClockSteps(tc, gate_sigma=0.012)
+    assert cs2.detect(lambda k: (0.010, 0.002), win, 10) is None
+    assert cs2.detect(lambda k: (-0.030, 0.002), win, 10) is None
+    assert cs2.detect(lambda k: (0.030, 0.002), win, 10) is None        # sign changed: restarts
+    assert cs2.detect(lambda k: (0.030, 0.02), win, 10) is None         # not pinned (> gate)
+    assert cs2.steps == []
+
+
+def test_freeze_before_bakes_the_old_offset_into_the_pre_step_frames():
+    a, b = _kf(0, 1.00), _kf(1, 1.05)
+    a.coeff = b.coeff = np.array([1.0, 0.02])                           # td, exposure 20 ms
+    a.s_lin = b.s_lin = -0.012
+    dropped = {0: [(1.02, np.array([1.0, 0.02]), gtsam.Pose3())]}
+    th = np.array([-0.012, 0.5])
+    freeze_before([a, b], dropped, 1.03, th)
+    assert a.t_cam == pytest.approx(1.00 - 0.012 + 0.01) and not a.coeff.any()
+    assert a.t_state == pytest.approx(1.00 - 0.012)                     # unchanged until the re-cut
+    assert b.t_cam == 1.05 and b.coeff.any()                            # after the onset: free
+    assert dropped[0][0][0] == pytest.approx(1.02 - 0.002) and not dropped[0][0][1].any()
+
+
+def test_time_model_coefficients_and_gate():
+    tm = TimeModel(CFG, ["exposure", "clock_drift"], "online", -0.012, t_drift_ref=100.0)
+    assert tm.models == ["td", "exposure", "clock_drift"]
+    np.testing.assert_allclose(tm.coeff(130.0, 0.004), [1.0, 0.004, 30.0])
+    assert tm.gate(0.5 * tm.gate_sigma) == "estimating" and tm.gate(2 * tm.gate_sigma) == "held"
+    assert tm.excitation(tm.gate_sigma / 2) == pytest.approx(4.0) and tm.excitation(np.inf) == 0.0
+
+
+def test_keyframe_policy_parallax_interval_and_thinning():
+    wc = dict(CFG["window"], kf_parallax_px=20.0, kf_max_interval_s=0.5)
+    f = 400.0
+    a = _kf(0, 0.0, [1, 2, 3, 4], np.zeros((4, 2)))
+    small = _kf(1, 0.05, [1, 2, 3, 4], np.full((4, 2), 5.0 / f / np.sqrt(2)))      # 5 px
+    big = _kf(1, 0.05, [1, 2, 3, 4], np.full((4, 2), 25.0 / f / np.sqrt(2)))       # 25 px
+    late = _kf(1, 0.6, [1, 2, 3, 4], np.zeros((4, 2)))
+    thin = _kf(1, 0.05, [1, 9], np.zeros((2, 2)))
+    assert not keep_as_keyframe(a, small, wc, f)
+    assert keep_as_keyframe(a, big, wc, f) and keep_as_keyframe(a, late, wc, f)
+    assert keep_as_keyframe(a, thin, wc, f)
+    small.static = True
+    assert keep_as_keyframe(a, small, wc, f)
+
+
+def test_start_window_only_after_a_motion_start_and_ends_when_the_speed_is_pinned():
+    wc = dict(CFG["window"], size=10, start_size=30, start_span_s=8.0, start_exit_rel_sigma=0.015,
+              start_exit_min_speed_m_s=0.3)
+    sw = StartWindow(wc)
+    sw.begin(0.0, moving=False)
+    assert sw.size(1.0) == 10 and not sw.open
+    sw.begin(0.0, moving=True)
+    assert sw.size(1.0) == 30
+    v = np.array([2.0, 0.0, 0.0])
+    sw.maybe_end(v, np.eye(3) * (0.05 ** 2), 2.0)       # sigma 2.5 % of the speed: stays
+    assert sw.open
+    sw.maybe_end(v, np.eye(3) * (0.02 ** 2), 2.5)       # 1 %: ends
+    assert not sw.open and sw.lasted_s == 2.5 and sw.size(2.6) == 10
+    sw.begin(0.0, moving=True)
+    assert sw.size(8.5) == 10 and sw.lasted_s == 8.0    # the span ran out
+
+
+def test_park_anchor_is_one_pose_for_the_whole_park():
+    st = Stillness(CFG["static"])
+    p1, p2 = gtsam.Pose3(), gtsam.Pose3(gtsam.Rot3(), np.array([0.3, 0.0, 0.0]))
+    f1 = st.factors(1, p1, True)
+    f2 = st.factors(2, p2, True)                          # still the first pose
+    assert [t for _, t in f1] == ["zupt", "still"]
+    assert f2[1][0].prior().equals(p1, 1e-12)
+    assert st.factors(3, p2, False) == [] and st.anchor is None
+    assert st.factors(4, p2, True)[1][0].prior().equals(p2, 1e-12)   # a new park, a new anchor
+
+
+def test_factor_set_selection_for_marginalisation():
+    fs = FactorSet()
+    for kids, tag in (({0, 1}, "imu"), ({1, 2}, "imu"), ({0}, "init"), (set(), "theta_prior")):
+        fs.add(object(), kids, tag)
+    sel = fs.marginal_selection(0)
+    assert sel == [True, False, True, True]
+    fs.remove(sel)
+    assert [(k, t) for _, k, t in fs.items] == [({1, 2}, "imu")]
+    fs.drop_touching(2)
+    assert fs.items == []
+
+
+def test_two_ray_triangulation_and_depth_gate():
+    lm = Landmarks(CFG["vision"])
+    P = np.array([0.3, -0.2, 4.0])
+    # three cameras along x, looking along z (world = camera axes)
+    centres = np.array([[0.0, 0, 0], [0.5, 0, 0], [1.0, 0, 0]])
+    Rwc = np.repeat(np.eye(3)[None], 3, 0)
+    win = []
+    for i, c in enumerate(centres):
+        q = P - c
+        win.append(_kf(i, 0.1 * i, [7], [q[:2] / q[2]]))
+        lm.attach(win[-1])
+    assert lm.state[win[0].chunk[0]] == PENDING
+
+    class Cnt:
+        chunks_rejected_depth = 0
+    lm.triangulate_pending(win, Rwc, centres, sigma_n=1.0 / 400, residual_scale=1.0, counters=Cnt)
+    c = win[0].chunk[0]
+    assert lm.state[c] == ACTIVE
+    np.testing.assert_allclose(lm.P[c], P, atol=1e-9)
+    # parallel rays (a point at infinity seen by a translating camera) cannot be triangulated
+    lm2 = Landmarks(CFG["vision"])
+    win2 = [_kf(i, 0.1 * i, [7], [[0.0, 0.0]]) for i in range(3)]
+    for kf in win2:
+        lm2.attach(kf)
+    lm2.triangulate_pending(win2, Rwc, centres, sigma_n=1.0 / 400,
+                            residual_scale=1.0, counters=Cnt)
+    assert lm2.state[win2[0].chunk[0]] == PENDING       # parallel rays: no parallax, stays pending
