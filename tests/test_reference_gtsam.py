@@ -205,7 +205,7 @@ def solved():
     values0 = gtsam.Values(est.values)
     chunk = {j: est.lmk.track_chunk[j] for j in range(N_LMK)}
     P0 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
-    factors0 = [(f, tag) for f, _, tag in est.factors]
+    factors0 = [(f, tag) for f, _, tag in est.factors.items]
     calls = []
     orig = core.damped_step
 
@@ -345,7 +345,7 @@ def test_marginalisation_prior_equals_gtsam_elimination():
     # the factors marginalise_oldest takes, from its definition: those on keyframe 0 (its
     # IMU factor, its priors) and the global ones (theta prior), plus the vision of the
     # chunks keyframe 0 anchors (every observation of them, in every keyframe)
-    sel = [f for f, kids, _ in est.factors if kf0 in kids or not kids]
+    sel = [f for f, kids, _ in est.factors.items if kf0 in kids or not kids]
     assert len(sel) == 5
     P1 = {j: est.lmk.P[chunk[j]].copy() for j in anchored}
     graph, vals = reference(est, run["obs"], P1.__getitem__, sel, anchored, values1)
