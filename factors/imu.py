@@ -1,12 +1,16 @@
-"""IMU preintegration between two arbitrary instants with GTSAM's combined preintegration
-(PreintegratedCombinedMeasurements / CombinedImuFactor), so the estimator can re-cut the
-intervals whenever the keyframe instants move with td. No I/O, no state."""
+"""IMU preintegration between two arbitrary instants, the project's one scheme (used by the
+estimator's CombinedImuFactors and by the initialiser): the samples are read as a
+piecewise-linear signal, cut exactly at the interval's ends, and each piece is fed to GTSAM
+with its midpoint value and the specific force pre-rotated by half the piece's rotation
+(second order; see integrate_pieces). The estimator can re-cut the intervals whenever the
+keyframe instants move with td. No I/O, no state."""
 from __future__ import annotations
 
 from typing import Protocol
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 class ImuCalib(Protocol):
@@ -35,10 +39,50 @@ def make_params(imu_calib: ImuCalib, gravity: float = 9.81, noise_scale: float =
     return p
 
 
+# pieces shorter than this are skipped (two samples with the same stamp, or an interval end
+# on a sample)
+MIN_PIECE_S = 1e-9
+
+
+def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: float):
+    """(dt, gyro, accel) pieces covering [t0, t1] of the piecewise-linear signal through the
+    samples (t, gyro, accel): cut at every sample inside and at t0, t1, each with its value at
+    the piece's midpoint (= the mean of its two end values)."""
+    if t1 <= t0:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    i0 = np.searchsorted(t, t0, side="right")
+    i1 = np.searchsorted(t, t1, side="left")
+    cuts = np.concatenate([[t0], t[i0:i1], [t1]])
+    dt = np.diff(cuts)
+    mid = 0.5 * (cuts[:-1] + cuts[1:])
+    g = np.column_stack([np.interp(mid, t, gyro[:, k]) for k in range(3)])
+    a = np.column_stack([np.interp(mid, t, accel[:, k]) for k in range(3)])
+    keep = dt > MIN_PIECE_S
+    return dt[keep], g[keep], a[keep]
+
+
+def integrate_pieces(pim, dt: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias_gyro, bias_accel):
+    """Feed the pieces to a GTSAM preintegration. GTSAM rotates a step's specific force by the
+    rotation at the START of the step; the mean of R(tau) a over the step is
+    R_start Exp(w dt/2) a (to second order), so the midpoint specific force is pre-rotated
+    by half the step's rotation (bias removed first; GTSAM subtracts its biasHat from what it
+    is given, so the bias is added back after rotating). Without it the velocity integrates a
+    specific force that lags the rotation by half a sample period (2.5 ms at 200 Hz)."""
+    bg = np.asarray(bias_gyro, float)
+    ba = np.asarray(bias_accel, float)
+    if not dt.shape[0]:
+        return pim
+    half = Rotation.from_rotvec((gyro - bg) * (0.5 * dt)[:, None])
+    a_rot = half.apply(accel - ba) + ba
+    for k in range(dt.shape[0]):
+        pim.integrateMeasurement(a_rot[k], gyro[k], float(dt[k]))
+    return pim
+
+
 class ImuBuffer:
     """IMU samples on a float time axis (seconds from a reference) with interval
-    preintegration. Sample k's measurement is held on [t_k, t_k+1) and the interval ends are
-    cut exactly at the requested instants (the partial first piece uses the sample before)."""
+    preintegration (pieces + integrate_pieces): the interval ends are cut exactly at the
+    requested instants, between samples the signal is linear."""
 
     def __init__(self, t_s: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                  gap_periods: float = 5.0):
@@ -62,25 +106,13 @@ class ImuBuffer:
         return float(np.sum(np.clip(hi - lo, 0.0, None)))
 
     def segments(self, t0: float, t1: float):
-        """(dt, gyro, accel) pieces covering [t0, t1]; midpoint-interpolated measurements."""
-        if t1 <= t0:
-            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-        i0 = np.searchsorted(self.t, t0, side="right")
-        i1 = np.searchsorted(self.t, t1, side="left")
-        cuts = np.concatenate([[t0], self.t[i0:i1], [t1]])
-        dt = np.diff(cuts)
-        mid = 0.5 * (cuts[:-1] + cuts[1:])
-        g = np.column_stack([np.interp(mid, self.t, self.gyro[:, k]) for k in range(3)])
-        a = np.column_stack([np.interp(mid, self.t, self.accel[:, k]) for k in range(3)])
-        keep = dt > 1e-9
-        return dt[keep], g[keep], a[keep]
+        """(dt, gyro, accel) pieces covering [t0, t1] (see pieces)."""
+        return pieces(self.t, self.gyro, self.accel, t0, t1)
 
     def preintegrate(self, params, bias: gtsam.imuBias.ConstantBias, t0: float, t1: float):
         pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
         dt, g, a = self.segments(t0, t1)
-        for k in range(dt.shape[0]):
-            pim.integrateMeasurement(a[k], g[k], float(dt[k]))
-        return pim
+        return integrate_pieces(pim, dt, g, a, bias.gyroscope(), bias.accelerometer())
 
     def window(self, t0: float, t1: float):
         i0 = np.searchsorted(self.t, t0, side="left")

@@ -304,8 +304,6 @@ def test_td_marginal_sigma_equals_gtsam_marginals(run):
         assert abs(s_est / s_ref - 1) < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="window_td_sigma's ridge (TD_SIGMA_RIDGE x mean diagonal) is "
-                   "not negligible: the window-alone td sigma (the td gate's) is 1.9 % below gtsam's")
 def test_window_td_sigma_is_the_exact_marginal(run):
     sig_ref, sig_alone, _ = td_sigmas(run)
     res = run["res"]
@@ -313,25 +311,24 @@ def test_window_td_sigma_is_the_exact_marginal(run):
     assert abs(run["est"].tm.gate_sigma / np.sqrt(res.excitation) / sig_alone - 1) < 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="at lambda > 0 damped_step's pose step eliminates UNDAMPED landmark "
-                   "blocks while back_substitute damps them: (dx, dP) solve no single damped system")
 def test_damped_step_solves_one_damped_system(run):
-    # Documents the behaviour at nonzero damping (lambda = LM_LAMBDA_MAX = 1e-2): the step the
-    # estimator's parts say they take is the full system with the pose/global block damped by
-    # lam x diag(reduced H) (damped_step) and each landmark block by lam x diag(Hll)
-    # (back_substitute). Measured: dx off by 5e-4, dP by 2e-3 (relative), 5e-2 and 0.55 at
-    # lambda = 1 (reached after rejected tries); the step still lowers the quadratic model.
+    # At nonzero damping (lambda = LM_LAMBDA_MAX = 1e-2 and 1, reached after rejected tries)
+    # the step (dx, dP) is the exact solution of ONE system: the full Gauss-Newton system with
+    # its pose/global block damped by lam x diag(reduced H) and the landmarks undamped
+    # (before the fix back_substitute damped the landmark blocks the elimination had not:
+    # dx off by 5e-4, dP by 2e-3 relative at 1e-2, 5e-2 and 0.55 at lambda = 1).
     from vio.estimator.solver import LM_DIAG_FLOOR, LM_LAMBDA_MAX, damped_step
-    c, lam, n = run["call"], LM_LAMBDA_MAX, NS
+    c, n = run["call"], NS
     Lam, eta = full_system(run)
     order = np.argsort([run["chunk"][j] for j in range(N_LMK)])
     perm = np.r_[np.arange(n), n + (3 * order[:, None] + np.arange(3)).ravel()]
     Lam, eta = Lam[np.ix_(perm, perm)], eta[perm]
-    D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lam * np.diag(Lam)[n:]]
-    ref = np.linalg.solve(Lam + np.diag(D), eta)
-    dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"])
-    assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
-    assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
+    for lam in (LM_LAMBDA_MAX, 1.0):
+        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), np.zeros(Lam.shape[0] - n)]
+        ref = np.linalg.solve(Lam + np.diag(D), eta)
+        dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"])
+        assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
+        assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
 
 
 def test_marginalisation_prior_equals_gtsam_elimination():

@@ -42,6 +42,7 @@ from gtsam.symbol_shorthand import B, L, V, X
 from scipy.spatial.transform import Rotation
 
 from vio.datasets.types import ImuData
+from vio.factors.imu import integrate_pieces, pieces as imu_pieces
 
 log = logging.getLogger(__name__)
 
@@ -145,12 +146,9 @@ def make_preint_params(g_norm: float = G_NORM, gyro_noise_density: float = 1.7e-
 def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, params: gtsam.PreintegrationParams,
                  bg: np.ndarray, ba: np.ndarray | None = None
                  ) -> gtsam.PreintegratedImuMeasurements:
-    """GTSAM preintegration of the IMU over [t0_ns, t1_ns] with bias (ba, bg) removed.
-
-    The samples are read as a piecewise-linear signal: the interval ends are interpolated
-    between their neighbouring samples, and each sub-interval is integrated with the mean of
-    its two end values (midpoint rule, second order; GTSAM's integrateMeasurement holds one
-    value constant over dt, so feeding it raw samples would be first order only)."""
+    """GTSAM preintegration of the IMU over [t0_ns, t1_ns] with bias (ba, bg) removed: the
+    project's one scheme (vio.factors.imu.pieces + integrate_pieces, as the estimator's
+    factors), on a time axis in seconds from t0_ns (nanosecond stamps keep their precision)."""
     if ba is None:
         ba = np.zeros(3)
     bias = gtsam.imuBias.ConstantBias(np.asarray(ba, float), np.asarray(bg, float))
@@ -163,24 +161,9 @@ def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, params: gtsam.Preintegrat
     i0 = int(np.searchsorted(t, t0_ns, side="right"))
     i1 = int(np.searchsorted(t, t1_ns, side="left"))
     lo, hi = max(i0 - 1, 0), min(i1 + 1, len(t))
-    ts = np.concatenate(([t0_ns], t[i0:i1], [t1_ns])).astype(np.int64)
-    tw = (t[lo:hi] - t0_ns).astype(np.float64)
-    tq = (ts - t0_ns).astype(np.float64)
-    acc = np.stack([np.interp(tq, tw, imu.accel[lo:hi, k]) for k in range(3)], axis=1)
-    gyr = np.stack([np.interp(tq, tw, imu.gyro[lo:hi, k]) for k in range(3)], axis=1)
-    dts = np.diff(ts) * 1e-9
-    am = 0.5 * (acc[1:] + acc[:-1])
-    wm = 0.5 * (gyr[1:] + gyr[:-1])
-    # GTSAM rotates the specific force of a step by the rotation at the START of the step;
-    # the mean of R(tau) a over the step is R_start Exp(w dt/2) a (to second order), so the
-    # midpoint accel is pre-rotated by half the step's rotation. Bias is removed first
-    # (GTSAM subtracts biasHat from what it is given, so add it back after rotating).
-    half = Rotation.from_rotvec((wm - np.asarray(bg, float)) * (0.5 * dts)[:, None])
-    am = half.apply(am - np.asarray(ba, float)) + np.asarray(ba, float)
-    for k in range(len(dts)):
-        if dts[k] > 0:
-            pim.integrateMeasurement(am[k], wm[k], float(dts[k]))
-    return pim
+    ts = (t[lo:hi] - t0_ns).astype(np.float64) * 1e-9
+    dt, g, a = imu_pieces(ts, imu.gyro[lo:hi], imu.accel[lo:hi], 0.0, (t1_ns - t0_ns) * 1e-9)
+    return integrate_pieces(pim, dt, g, a, bg, ba)
 
 
 # ----------------------------------------------------------------------------- static

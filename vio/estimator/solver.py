@@ -25,8 +25,9 @@ COV_RIDGE = 1e-12
 
 def damped_step(H, g, vis, free, lam, vidx, N):
     """The LM step of the reduced system (H, g) over the free variables, damped by lam times
-    the diagonal, and the landmark steps back-substituted with the same damping. (None, None)
-    when the damped system is not positive definite."""
+    its diagonal, and the landmark steps back-substituted (undamped: the pair solves the full
+    system with only its pose/global block damped). (None, None) when the damped system is not
+    positive definite."""
     Hd = H + lam * np.diag(np.maximum(np.diag(H), LM_DIAG_FLOOR))
     fi = np.nonzero(free)[0]
     try:
@@ -35,7 +36,7 @@ def damped_step(H, g, vis, free, lam, vidx, N):
         return None, None
     dx = np.zeros(N)
     dx[fi] = scipy.linalg.cho_solve(cf, g[fi], check_finite=False)
-    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam)
+    return dx, VisionTerm.back_substitute(vis, dx[vidx])
 
 
 def marginal_cov(H, free, want_rows):

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 THETA_NAMES = ("td", "exposure", "clock_drift", "rolling_shutter")
-# ridge (relative to the mean diagonal) of the window-alone td sigma's solve
-TD_SIGMA_RIDGE = 1e-10
+# ridge of the window-alone td sigma's solve, on the Jacobi-scaled (unit-diagonal) system
+TD_SIGMA_RIDGE = 1e-14
 
 
 class TimeModel:
@@ -99,12 +99,16 @@ def window_td_sigma(H: np.ndarray, th0: int, n_theta: int) -> float:
     keep = np.setdiff1d(np.arange(H.shape[0]), np.arange(th0 + 1, th0 + n_theta))
     H = H[np.ix_(keep, keep)]
     n = H.shape[0]
-    reg = TD_SIGMA_RIDGE * max(1.0, float(np.trace(H)) / n)
+    # Jacobi scaling before the ridge: the diagonal spans ~1e10 (bias random walk) to ~1
+    # (velocity along the motion); a ridge relative to the MEAN diagonal (as before, 1e-10 x
+    # ~8e9) added ~0.8 to every entry and read td's sigma 1.9 % low (tests/test_reference_gtsam.py)
+    d = np.diag(H)
+    s = np.where(d > 0, 1.0 / np.sqrt(np.where(d > 0, d, 1.0)), 1.0)
     e = np.zeros(n)
     e[th0] = 1.0
     try:
-        x = np.linalg.solve(H + reg * np.eye(n), e)
+        x = np.linalg.solve(s[:, None] * H * s[None, :] + TD_SIGMA_RIDGE * np.eye(n), e * s)
     except np.linalg.LinAlgError:
         return np.inf
-    var = float(x[th0])
+    var = float(x[th0] * s[th0])
     return float(np.sqrt(var)) if var > 0 else np.inf

@@ -170,10 +170,13 @@ class VisionTerm:
         return H, g, Hinv
 
     @staticmethod
-    def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float) -> np.ndarray:
-        """Landmark steps for the pose/global step dx_vis, with the same LM damping lam."""
-        Hll = (vis["Hll"] + lam * np.einsum("lii->li", vis["Hll"])[:, :, None] * np.eye(3)[None]
-               + LANDMARK_RIDGE * np.eye(3)[None])
+    def back_substitute(vis: dict, dx_vis: np.ndarray) -> np.ndarray:
+        """Landmark steps for the pose/global step dx_vis: dP = Hll^-1 (gl - B' dx), with the
+        same (undamped) landmark blocks the elimination used, so that (dx, dP) solve one
+        system. The landmarks are not damped: LM damps the reduced pose/global system only
+        (damping them in the back-substitution alone, as before, made dx and dP solve two
+        different systems: dP off by 0.55 relative at lambda = 1; tests/test_reference_gtsam.py)."""
+        Hll = vis["Hll"] + LANDMARK_RIDGE * np.eye(3)[None]
         rhs = vis["gl"] - np.einsum("ldm,d->lm", vis["Bm"], dx_vis)
         return np.einsum("lij,lj->li", inv3(Hll), rhs)
 

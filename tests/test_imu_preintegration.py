@@ -1,0 +1,80 @@
+"""The one IMU preintegration (vio.factors.imu: pieces + integrate_pieces), used by the
+estimator's factors (ImuBuffer) and by the initialiser (vio.init.preintegrate), against the
+closed form of a spinning, accelerating body."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from vio.datasets.types import ImuData
+from vio.factors.imu import ImuBuffer, pieces
+from vio.init import make_preint_params, preintegrate
+
+W, A = 2.0, 3.0          # [rad/s] about body z; [m/s^2] constant along body x
+
+
+def _closed_form(T):
+    """Body frame at t: R(t) = Exp(W t z); specific force f_b = (A, 0, 0): the preintegrated
+    velocity change (no gravity term) is a/w (sin wT, 1 - cos wT, 0)."""
+    return A / W * np.array([np.sin(W * T), 1 - np.cos(W * T), 0.0])
+
+
+def _samples(rate=200.0, dur=1.0):
+    t = np.arange(0, dur + 1e-9, 1 / rate)
+    gyro = np.tile([0.0, 0.0, W], (t.size, 1))
+    accel = np.tile([A, 0.0, 0.0], (t.size, 1))
+    return t, gyro, accel
+
+
+def _params():
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(0.0)
+    for s in (p.setGyroscopeCovariance, p.setAccelerometerCovariance, p.setIntegrationCovariance,
+              p.setBiasOmegaCovariance, p.setBiasAccCovariance):
+        s(1e-8 * np.eye(3))
+    return p
+
+
+def test_second_order_against_the_closed_form_and_both_users_agree():
+    t, gyro, accel = _samples()
+    t0, t1 = 0.1234, 0.8766                 # ends between samples
+    buf = ImuBuffer(t, gyro, accel)
+    pim = buf.preintegrate(_params(), gtsam.imuBias.ConstantBias(), t0, t1)
+    T = t1 - t0
+    ref = _closed_form(T)
+    dv = np.asarray(pim.deltaVij())
+    # second order: the half-step pre-rotation leaves ~(w dt)^2 / 12 of the rotation's effect
+    # (1e-5 relative); without it (the estimator before: a start-of-step rotation, lagging by
+    # w dt / 2 = 5 mrad) the error was 1.0e-2 m/s here, 1000x this bound
+    assert np.linalg.norm(dv - ref) < 2e-5 * np.linalg.norm(ref)
+    np.testing.assert_allclose(np.asarray(pim.deltaRij().matrix()),
+                               gtsam.Rot3.Rz(W * T).matrix(), atol=1e-12)
+    # the initialiser's preintegration (nanosecond stamps, PreintegratedImuMeasurements) is
+    # the same scheme: the same numbers
+    t_ns = (1_000_000_000_000 + np.round(t * 1e9)).astype(np.int64)
+    imu = ImuData(t_ns, gyro, accel)
+    p2 = make_preint_params(0.0, 1e-4, 1e-4)
+    pim2 = preintegrate(imu, int(t_ns[0] + round(t0 * 1e9)), int(t_ns[0] + round(t1 * 1e9)), p2, np.zeros(3))
+    np.testing.assert_allclose(np.asarray(pim2.deltaVij()), dv, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(pim2.deltaPij()), np.asarray(pim.deltaPij()), atol=1e-9)
+
+
+def test_pieces_cut_at_the_ends_with_midpoint_values():
+    t = np.array([0.0, 0.1, 0.2, 0.3])
+    g = np.column_stack([t * 10, np.zeros(4), np.zeros(4)])     # linear: 0, 1, 2, 3
+    dt, gp, _ = pieces(t, g, g, 0.05, 0.25)
+    np.testing.assert_allclose(dt, [0.05, 0.1, 0.05])
+    np.testing.assert_allclose(gp[:, 0], [0.75, 1.5, 2.25])
+    assert pieces(t, g, g, 0.2, 0.2)[0].size == 0
+
+
+def test_bias_is_removed_before_the_pre_rotation():
+    # a gyro bias b: the body turns at W, the gyro reads W + b; with bias b given, the result
+    # is the unbiased closed form (to the same order)
+    t, gyro, accel = _samples()
+    b = np.array([0.0, 0.0, 0.3])
+    ba = np.array([0.2, -0.1, 0.0])
+    buf = ImuBuffer(t, gyro + b, accel + ba)
+    pim = buf.preintegrate(_params(), gtsam.imuBias.ConstantBias(ba, b), 0.1, 0.9)
+    ref = _closed_form(0.8)
+    assert np.linalg.norm(np.asarray(pim.deltaVij()) - ref) == pytest.approx(0, abs=2e-5 * np.linalg.norm(ref))
