@@ -275,3 +275,14 @@ def test_cli_knobs_reach_the_truth_and_the_words(tmp_path, capsys):
     for words in ("preset v101like", "shows at 90 Hz (aliased)", "camera pose not perturbed",
                   "initial gyro bias |b| = 0.08 rad/s", "at most 30 per frame", "id-switch runs"):
         assert words in text, words
+
+
+def test_drive_park_drive_names_the_duration_it_needs():
+    from vio.datasets.sim.routes import make_route
+    from vio.errors import VioError
+    with pytest.raises(VioError) as e:
+        make_route("drive_park_drive", 1.4, 16.0, 2.0)
+    need = float(str(e.value).split(">= ")[1].split(" s")[0])
+    make_route("drive_park_drive", 1.4, need, 2.0)            # the duration it names works
+    with pytest.raises(VioError):
+        make_route("drive_park_drive", 1.4, need - 0.5, 2.0)

@@ -243,7 +243,9 @@ class DriveParkDrive(Weave):
         moving = duration - still_start_s
         self.park_s = float(min(self.PARK_S, 0.5 * moving))
         if self.park_s < self.MIN_PARK_S or (moving - self.park_s) < 4.0 * RAMP_S:
-            need = still_start_s + self.MIN_PARK_S + 4.0 * RAMP_S
+            # the park is half the moving time (up to PARK_S): both halves must hold MIN_PARK_S
+            # and the two drives their four ramps
+            need = still_start_s + max(2.0 * self.MIN_PARK_S, 8.0 * RAMP_S)
             raise VioError(f"drive_park_drive needs duration >= {need:.0f} s "
                            f"(still start + two drives with ramps + a >= 5 s park); got {duration} s")
         half = 0.5 * (moving - self.park_s)
