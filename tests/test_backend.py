@@ -40,15 +40,32 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
     assert s["td_sigma_s"] < 1e-3
     assert s["status_counts"]["estimating"] > 0.6 * s["frames"]
-    # the words carry the same number and the right direction (late, for a negative td)
-    m = re.search(r"camera stamps are ([0-9.]+) ms (late|early)", s["td_final_words"])
-    assert m, s["td_final_words"]
-    assert m.group(2) == "late" and abs(float(m.group(1)) + 1e3 * s["td_final_s"]) < 0.006
+    # the words: the signed td, its sigma, and "late" by the same number (about the 30 ms
+    # injected), exactly as printed
+    td_ms, sig_ms = 1e3 * s["td_final_s"], 1e3 * s["td_sigma_s"]
+    assert s["td_final_words"] == (f"td = -{-td_ms:.2f} ± {sig_ms:.2f} ms "
+                                   f"(camera stamps are {-td_ms:.2f} ms late)"), s["td_final_words"]
+    m = re.fullmatch(r"td = -(\d+\.\d\d) ± \d+\.\d\d ms \(camera stamps are (\d+\.\d\d) ms late\)",
+                     s["td_final_words"])
+    assert m and m.group(1) == m.group(2) and abs(float(m.group(2)) - 30.0) < 1.5, s["td_final_words"]
     t, td, sig, st = _td_csv(tmp_path / "run")
     assert set(st) <= {"estimating", "held"}
     assert len(t) == s["frames"]
     traj = np.loadtxt(tmp_path / "run" / "trajectory.tum")
     assert traj.shape == (s["frames"], 8)
+
+
+@pytest.mark.parametrize("td_s, sigma_s, words", [
+    # t_imu = t_cam + td: a negative td is a camera whose stamps are late, a positive one early
+    (-0.012, None, "td = -12.00 ms (camera stamps are 12.00 ms late)"),
+    (0.008, 0.0001, "td = +8.00 ± 0.10 ms (camera stamps are 8.00 ms early)"),
+    (-0.0123, 0.00024, "td = -12.30 ± 0.24 ms (camera stamps are 12.30 ms late)"),
+    (0.000001, None, "td = +0.00 ms (camera and IMU stamps agree)"),
+    (None, None, "td unknown"),
+])
+def test_td_words_say_late_for_negative_and_early_for_positive(td_s, sigma_s, words):
+    from vio.datasets.timefmt import td_words
+    assert td_words(td_s, sigma_s) == words
 
 
 def test_fixed_mode_leaves_td_at_its_value(slalom_late, tmp_path):

@@ -312,13 +312,15 @@ def test_kalibr_timeshift_sign_on_data():
     """Kalibr's timeshift_cam_imu (-0.0123 s in the fixture: "t_imu = t_cam + shift") read as
     our td must undo what the simulator does to a camera whose stamps are 12.3 ms late
     (its own stamping model, independent of the Kalibr reader): every written camera stamp
-    plus td lands on the simulator's true capture instant in the IMU clock."""
+    plus td lands on the simulator's true capture instant in the IMU clock, i.e. on the
+    stamps the same simulation writes with no offset injected."""
     from vio.datasets.sim.core import simulate
     r = simulate(route="slalom", duration=2.0, seed=5, effects=["time_offset:td_ms=-12.3"])
+    base = simulate(route="slalom", duration=2.0, seed=5)               # true instants
     td = load_calibration(FIXTURES / "camchain-imucam.yaml").td_prior_s
-    t_written = r.seq.frames.t_ns * 1e-9
-    t_capture = t_written + np.array(r.truth["td_true_per_frame_s"])     # simulator's truth
-    np.testing.assert_allclose(t_written + td, t_capture, atol=1e-9)
+    assert td == -0.0123                                                 # the injected value
+    assert np.all(r.seq.frames.t_ns - base.seq.frames.t_ns == 12_300_000)   # 12.3 ms late
+    assert np.array_equal(r.seq.frames.t_ns + round(td * 1e9), base.seq.frames.t_ns)
 
 
 def test_kalibr_write_read_roundtrip_equidistant(tmp_path):

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from vio.datasets.sim import simulate
+from vio.datasets.timefmt import td_words
 from vio.eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
 
 SIM = dict(route="figure8", speed=3.0, duration=12.0, seed=3, still_start_s=1.0)
@@ -163,7 +164,12 @@ def test_cli_prints_the_ranked_report_and_reuses_the_probe(work, capsys):
     assert main(["diagnose", str(c["run"]), "--no-plots"]) == 0
     out = capsys.readouterr().out
     assert "clean: no missing effect above confidence 0.5" in out
-    assert "td = " in out and ("late" in out or "early" in out or "agree" in out)
+    # the td line is the run's own td in words (t_imu = t_cam + td), and that td is the clean
+    # sequence's true 0 within its sigma
+    summ = json.loads((c["run"] / "summary.json").read_text())
+    assert c["truth"]["td_true_s"] == 0.0
+    assert abs(summ["td_final_s"]) < max(0.5e-3, 3 * summ["td_sigma_s"]), summ["td_final_words"]
+    assert f"  td         {td_words(summ['td_final_s'], summ['td_sigma_s'])}\n" in out, out
     assert out.index("extrinsics") > 0 and "rank" in out and "status" in out
     assert probe_summary.stat().st_mtime == before          # current probe reused, not re-run
 

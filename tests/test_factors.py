@@ -60,14 +60,10 @@ def test_reprojection_jacobians_match_numerical():
         np.testing.assert_allclose(lin.J_ext[:, :, k], num, atol=1e-6, rtol=1e-5)
 
 
-def test_td_shift_undoes_a_physically_late_capture():
-    """The sign and size of the td shift from physics, not from the residual's formula: a
-    body moving and turning (pose(t) below), a static point, the camera capturing at the
-    true instant t_cam + td in the IMU clock (t_imu = t_cam + td) while the state sits at
-    t_cam + s_lin. The observation z is the projection at the capture instant, the image
-    velocity the numerical derivative of the projection at the state instant. With theta =
-    the true td the residual vanishes to second order in td - s_lin; with no shift it is
-    the v (td - s_lin) of the motion; with the opposite sign it doubles."""
+def _moving_camera(seed=4, n=6):
+    """A body moving at u (m/s, world) and turning at w (rad/s, body frame), the camera on it
+    at T_bc, static world points in front of the camera at t = 0; proj(t) is the physical
+    projection (normalised coordinates) of every point by the camera at instant t."""
     T_bc = gtsam.Pose3(gtsam.Rot3.Expmap(np.array([-1.2, 0.05, -1.5])), np.array([0.05, -0.02, 0.01]))
     R0 = gtsam.Rot3.Expmap(np.array([0.2, -0.1, 0.4]))
     p0 = np.array([0.3, -0.2, 1.0])
@@ -77,15 +73,59 @@ def test_td_shift_undoes_a_physically_late_capture():
     def body(t):
         return gtsam.Pose3(R0.compose(gtsam.Rot3.Expmap(w * t)), p0 + u * t)
 
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
     cam0 = body(0.0).compose(T_bc)
     P = np.array([cam0.transformFrom(np.array([rng.uniform(-1, 1), rng.uniform(-1, 1),
-                                               rng.uniform(3, 6)])) for _ in range(6)])
+                                               rng.uniform(3, 6)])) for _ in range(n)])
 
     def proj(t):
         c = np.array([body(t).compose(T_bc).transformTo(x) for x in P])
         return c[:, :2] / c[:, 2:]
+    return T_bc, body, u, w, P, proj
 
+
+def test_td_jacobian_is_the_physical_rate_of_the_observation():
+    """d r / d theta from the code (with the image velocity the estimator predicts from the
+    state's velocity and body rate) against finite differences of the PHYSICAL prediction:
+    the image was captured at t_cam + c.theta (t_imu = t_cam + td), so the predicted
+    observation is the projection by the camera posed at that instant; moving theta by +-h
+    means simulating the camera at two instants and projecting. Columns: td (c = 1) and
+    the exposure slope (c = exposure_s)."""
+    from vio.estimator.vision import predicted_image_velocity
+    T_bc, body, u, w, P, proj = _moving_camera()
+    n = len(P)
+    s_lin = 0.004                           # the state instant (t_cam = 0)
+    X = body(s_lin)
+    Rs = np.array([X.rotation().matrix()] * n)
+    ps = np.array([X.translation()] * n)
+    v = predicted_image_velocity(np.arange(n), P, Rs, ps, np.tile(u, (n, 1)), np.tile(w, (n, 1)), T_bc)
+    expo = np.linspace(0.002, 0.02, n)      # s
+    coeff = np.column_stack([np.ones(n), expo])
+    theta = np.array([s_lin, 0.0])          # linearised where the state sits: c.theta = s_lin
+    z = proj(0.013)                         # any observation: it does not enter d r / d theta
+    lin = _eval([X] * n, T_bc, P, z, v, coeff, np.full(n, s_lin), theta)
+    h = 1e-6
+
+    def capture(th):                        # physical prediction at t_cam + c.theta, per point
+        t = coeff @ th
+        return np.array([proj(ti)[i] for i, ti in enumerate(t)])
+    for k in range(2):
+        d = np.zeros(2); d[k] = h
+        num = (capture(theta + d) - capture(theta - d)) / (2 * h)
+        np.testing.assert_allclose(lin.J_theta[:, :, k], num, rtol=1e-5, atol=1e-8)
+    # and the residual's own value there is the physical one: prediction minus observation
+    np.testing.assert_allclose(lin.r, capture(theta) - z, atol=1e-12)
+
+
+def test_td_shift_undoes_a_physically_late_capture():
+    """The sign and size of the td shift from physics, not from the residual's formula: a
+    body moving and turning (_moving_camera), a static point, the camera capturing at the
+    true instant t_cam + td in the IMU clock (t_imu = t_cam + td) while the state sits at
+    t_cam + s_lin. The observation z is the projection at the capture instant, the image
+    velocity the numerical derivative of the projection at the state instant. With theta =
+    the true td the residual vanishes to second order in td - s_lin; with no shift it is
+    the v (td - s_lin) of the motion; with the opposite sign it doubles."""
+    T_bc, body, _, _, P, proj = _moving_camera()
     s_lin, td = 0.004, 0.013                # the state instant and the true capture instant
     z = proj(td)
     h = 1e-6

@@ -55,8 +55,11 @@ def test_motion_start_figure8(tmp_path):
     def refuse(c):
         raise ValueError(f"summary.json has {c}")
     strict = json.loads((tmp_path / "run" / "summary.json").read_text(), parse_constant=refuse)
-    assert strict["init_details"]["td_found_sigma_s"] is None or \
-        np.isfinite(strict["init_details"]["td_found_sigma_s"])
+    # the search is refined on this motion (measured -11.6 +- 1.8 ms): the sigma is a real
+    # number in the file, and the value it goes with is the injected -12 ms within it
+    ini = strict["init_details"]
+    assert isinstance(ini["td_found_sigma_s"], float) and 0 < ini["td_found_sigma_s"] < 3e-3, ini
+    assert abs(ini["td_found_s"] - (-0.012)) < max(1e-3, 3 * ini["td_found_sigma_s"]), ini
     assert s["init_decided_at_s"] <= 3.6, s["init_details"]
     assert s["init_details"]["scale_rel_sigma"] <= 0.1
     # the start window (after a motion start) ends once the velocity, and so the scale, is

@@ -383,11 +383,14 @@ def test_write_load_round_trip(tmp_path):
     truth = json.loads(truth_path(out).read_text())
     # frame drops: the driver stamps frames from its own count, so td is not one number
     # (None): each frame after a drop is stamped earlier by the periods lost (td grows)
+    # expected from what was injected: -12 ms, plus one 50 ms period for every frame lost
+    # before this one (the written frame counter is the true frame index)
     per_frame = np.array(truth["td_true_per_frame_s"])
     assert truth["td_true_s"] is None
-    assert per_frame[0] == pytest.approx(-0.012) and per_frame.max() > 0.1
-    steps = np.diff(per_frame)
-    assert np.all((np.abs(steps) < 1e-12) | (steps > 0.04)), "steps are whole frame periods"
+    counter = load_sequence(out).frames.counter
+    lost = counter - np.arange(len(counter))
+    assert lost[0] == 0 and lost[-1] >= 5, "frame_drops:rate=0.1 drops frames on 5 s"
+    np.testing.assert_allclose(per_frame, -0.012 + 0.050 * lost, rtol=0, atol=1e-9)
     assert simulate("figure8", duration=5.0, effects=["time_offset:td_ms=-12", "extrinsics"]
                     ).truth["td_true_s"] == pytest.approx(-0.012)
     assert truth["effects"][0]["name"] == "frame_drops"
