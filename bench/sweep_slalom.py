@@ -20,6 +20,7 @@ from pathlib import Path
 from vio.datasets.timefmt import td_words
 from vio.eval.compare import compare
 from vio.eval.sweep import make_grid, run_sweep
+from vio.pipeline import run_sequence
 
 
 def geometric_ceiling(out: Path, cells, td_s: float) -> dict:
@@ -56,13 +57,13 @@ def main() -> int:
     speeds = [float(x) for x in a.speeds.split(",")]
     t0 = time.time()
     cells = make_grid(["slalom"], speeds, [a.td_ms], ["fixed", "online"], duration=a.duration, td_init_ms=0.0)
-    agg = run_sweep(cells, out, scheduler=a.scheduler, workers=a.workers)
+    agg = run_sweep(cells, out, scheduler=a.scheduler, workers=a.workers, run_sequence=run_sequence)
     print(agg["table"])
     print(f"sweep wall time {time.time() - t0:.0f} s, figure {out / 'sweep.png'}\n")
 
     # the compare table on one sequence of the sweep (already simulated)
     seq = next(out / "seqs" / c["seq"] for c in cells if abs(c["speed_mps"] - a.compare_speed) < 1e-9)
-    res = compare(seq, out / "compare", td_init_ms=0.0)
+    res = compare(seq, out / "compare", td_init_ms=0.0, run_fn=run_sequence)
     print(res["table"])
     print(f"figure {out / 'compare' / 'compare.png'}\n")
 

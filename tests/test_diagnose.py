@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from vio.datasets.sim import simulate
+from vio.pipeline import run_sequence
 from vio.datasets.timefmt import td_words
 from vio.eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
 
@@ -43,7 +44,6 @@ def work(tmp_path_factory):
 
 
 def _run(seq, out, **kw):
-    from vio.pipeline import run_sequence
     return run_sequence(str(seq), str(out), progress=False, output={"mcap": False, "progress": False}, **kw)
 
 
