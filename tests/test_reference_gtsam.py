@@ -209,10 +209,10 @@ def solved():
     calls = []
     orig = core.damped_step
 
-    def spy(H, g, vis, free, lam, vidx, N):
-        out = orig(H, g, vis, free, lam, vidx, N)
+    def spy(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
+        out = orig(H, g, vis, free, lam, vidx, N, H_nonvis, g_nonvis)
         calls.append(dict(H=H.copy(), g=g.copy(), vis=vis, free=free.copy(), lam=lam, vidx=vidx, N=N,
-                          dx=out[0], dP=out[1]))
+                          H_nonvis=H_nonvis.copy(), g_nonvis=g_nonvis.copy(), dx=out[0], dP=out[1]))
         return out
     core.damped_step = spy
     try:
@@ -314,9 +314,10 @@ def test_window_td_sigma_is_the_exact_marginal(run):
 def test_damped_step_solves_one_damped_system(run):
     # At nonzero damping (lambda = LM_LAMBDA_MAX = 1e-2 and 1, reached after rejected tries)
     # the step (dx, dP) is the exact solution of ONE system: the full Gauss-Newton system with
-    # its pose/global block damped by lam x diag(reduced H) and the landmarks undamped
-    # (before the fix back_substitute damped the landmark blocks the elimination had not:
-    # dx off by 5e-4, dP by 2e-3 relative at 1e-2, 5e-2 and 0.55 at lambda = 1).
+    # its pose/global block damped by lam x diag(reduced H) and every landmark block by
+    # lam x diag(Hll). (Before the fix the elimination used undamped landmark blocks and only
+    # the back-substitution damped them: dx off by 5e-4, dP by 2e-3 relative at 1e-2, 5e-2
+    # and 0.55 at lambda = 1.)
     from vio.estimator.solver import LM_DIAG_FLOOR, LM_LAMBDA_MAX, damped_step
     c, n = run["call"], NS
     Lam, eta = full_system(run)
@@ -324,9 +325,10 @@ def test_damped_step_solves_one_damped_system(run):
     perm = np.r_[np.arange(n), n + (3 * order[:, None] + np.arange(3)).ravel()]
     Lam, eta = Lam[np.ix_(perm, perm)], eta[perm]
     for lam in (LM_LAMBDA_MAX, 1.0):
-        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), np.zeros(Lam.shape[0] - n)]
+        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lam * np.diag(Lam)[n:]]
         ref = np.linalg.solve(Lam + np.diag(D), eta)
-        dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"])
+        dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"],
+                             c["H_nonvis"], c["g_nonvis"])
         assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
         assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
 

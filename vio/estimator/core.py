@@ -440,7 +440,7 @@ class Estimator:
             accepted = False
             converged = False
             for _ in range(LM_TRIES):
-                dx, dP = damped_step(H, g, vis, free, lam, vidx, N)
+                dx, dP = damped_step(H, g, vis, free, lam, vidx, N, *last_nonvis)
                 if dx is None:
                     lam *= 10
                     continue

@@ -23,20 +23,30 @@ LM_TRIES = 6
 COV_RIDGE = 1e-12
 
 
-def damped_step(H, g, vis, free, lam, vidx, N):
-    """The LM step of the reduced system (H, g) over the free variables, damped by lam times
-    its diagonal, and the landmark steps back-substituted (undamped: the pair solves the full
-    system with only its pose/global block damped). (None, None) when the damped system is not
-    positive definite."""
-    Hd = H + lam * np.diag(np.maximum(np.diag(H), LM_DIAG_FLOOR))
+def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
+    """One Levenberg-Marquardt step of the full system (poses, globals and landmarks), every
+    variable damped by lam times its diagonal: the landmark blocks by lam x diag(Hll) in both
+    the elimination and the back-substitution, the pose/global block by lam x the diagonal of
+    the undamped reduced system H (its scale: the information each state has after the
+    landmarks). With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
+    rebuilt with damped landmarks; without, H is taken as it is (lam = 0: H_nonvis not needed).
+    (None, None) when the damped system is not positive definite."""
+    if lam and H_nonvis is not None:
+        Hv, gv, _ = VisionTerm.eliminate_landmarks(vis, lam)
+        Hl, gl = H_nonvis.copy(), g_nonvis.copy()
+        Hl[np.ix_(vidx, vidx)] += Hv
+        gl[vidx] += gv
+    else:
+        Hl, gl = H, g
+    Hd = Hl + lam * np.diag(np.maximum(np.diag(H), LM_DIAG_FLOOR))
     fi = np.nonzero(free)[0]
     try:
         cf = scipy.linalg.cho_factor(Hd[np.ix_(fi, fi)], check_finite=False)
     except np.linalg.LinAlgError:
         return None, None
     dx = np.zeros(N)
-    dx[fi] = scipy.linalg.cho_solve(cf, g[fi], check_finite=False)
-    return dx, VisionTerm.back_substitute(vis, dx[vidx])
+    dx[fi] = scipy.linalg.cho_solve(cf, gl[fi], check_finite=False)
+    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if H_nonvis is not None else 0.0)
 
 
 def marginal_cov(H, free, want_rows):

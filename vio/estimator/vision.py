@@ -155,10 +155,19 @@ class VisionTerm:
         return cost, dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
 
     @staticmethod
-    def eliminate_landmarks(vis: dict, lam_l: float = 0.0):
-        """Schur complement of the landmark blocks: the reduced (H, g) over the pose and
-        global dims, and the landmark blocks' inverses."""
-        Hll = vis["Hll"] + lam_l * np.eye(3)[None] + LANDMARK_RIDGE * np.eye(3)[None]
+    def damped_landmark_blocks(vis: dict, lam: float = 0.0) -> np.ndarray:
+        """The landmark blocks with LM damping lam x their diagonal (and the ridge)."""
+        Hll = vis["Hll"] + LANDMARK_RIDGE * np.eye(3)[None]
+        if lam:
+            Hll = Hll + lam * np.einsum("lii->li", vis["Hll"])[:, :, None] * np.eye(3)[None]
+        return Hll
+
+    @staticmethod
+    def eliminate_landmarks(vis: dict, lam: float = 0.0):
+        """Schur complement of the landmark blocks (damped by lam x their diagonal: the same
+        damping back_substitute uses, so an LM step solves ONE damped system): the reduced
+        (H, g) over the pose and global dims, and the landmark blocks' inverses."""
+        Hll = VisionTerm.damped_landmark_blocks(vis, lam)
         Hinv = inv3(Hll)
         Bm = vis["Bm"]
         C_ = np.einsum("ldk,lkm->ldm", Bm, Hinv)                 # (L,D,3)
@@ -170,15 +179,15 @@ class VisionTerm:
         return H, g, Hinv
 
     @staticmethod
-    def back_substitute(vis: dict, dx_vis: np.ndarray) -> np.ndarray:
-        """Landmark steps for the pose/global step dx_vis: dP = Hll^-1 (gl - B' dx), with the
-        same (undamped) landmark blocks the elimination used, so that (dx, dP) solve one
-        system. The landmarks are not damped: LM damps the reduced pose/global system only
-        (damping them in the back-substitution alone, as before, made dx and dP solve two
-        different systems: dP off by 0.55 relative at lambda = 1; tests/test_reference_gtsam.py)."""
-        Hll = vis["Hll"] + LANDMARK_RIDGE * np.eye(3)[None]
+    def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float = 0.0) -> np.ndarray:
+        """Landmark steps for the pose/global step dx_vis: dP = Hll(lam)^-1 (gl - B' dx), with
+        the landmark blocks damped exactly as the elimination damped them (eliminate_landmarks
+        at the same lam), so that (dx, dP) solve one damped system. (Before, the elimination
+        was undamped and only this was damped: two different systems, dP off by 0.55 relative
+        at lambda = 1, tests/test_reference_gtsam.py. Not damping the landmarks at all instead
+        let weakly observed depths jump: 30x the chi-square rejections on a figure-8.)"""
         rhs = vis["gl"] - np.einsum("ldm,d->lm", vis["Bm"], dx_vis)
-        return np.einsum("lij,lj->li", inv3(Hll), rhs)
+        return np.einsum("lij,lj->li", inv3(VisionTerm.damped_landmark_blocks(vis, lam)), rhs)
 
     # ------------------------------------------------------------------ residuals and gates
     def whitened_errors(self, ob, Rs, ps, Tbc, theta, P):
