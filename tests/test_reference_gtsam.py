@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import B, L, T, V, X
 
-import vio.estimator.core as core
+import vio.estimator.solver as solver_mod
 from vio.configs.loader import load_config
 from vio.datasets.types import ImuCalib
 from vio.estimator import Estimator
@@ -207,18 +207,18 @@ def solved():
     P0 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
     factors0 = [(f, tag) for f, _, tag in est.factors.items]
     calls = []
-    orig = core.damped_step
+    orig = solver_mod.damped_step
 
     def spy(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
         out = orig(H, g, vis, free, lam, vidx, N, H_nonvis, g_nonvis)
         calls.append(dict(H=H.copy(), g=g.copy(), vis=vis, free=free.copy(), lam=lam, vidx=vidx, N=N,
                           H_nonvis=H_nonvis.copy(), g_nonvis=g_nonvis.copy(), dx=out[0], dP=out[1]))
         return out
-    core.damped_step = spy
+    solver_mod.damped_step = spy
     try:
         res = est.optimise()
     finally:
-        core.damped_step = orig
+        solver_mod.damped_step = orig
     graph, vals = reference(est, obs, P0.__getitem__, [f for f, _ in factors0], set(range(N_LMK)), values0)
     alone, _ = reference(est, obs, P0.__getitem__, [f for f, tag in factors0 if tag != "theta_prior"],
                          set(range(N_LMK)), values0)

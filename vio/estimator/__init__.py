@@ -28,6 +28,7 @@ The parts, one module each (each says what it owns and what it must not touch):
   window.py     Keyframe and the layout of the dense system (keys -> rows)
   factor_set.py the window's GTSAM factors (IMU, priors, stillness) and their normal equations
   imu_term.py   IMU factors between keyframes, gaps, body rates, shifts along the motion
+  recut.py      the re-cut: states and IMU intervals moved when td moves
   vision.py     observations, td-aware reprojection linearised in batch, landmark Schur
   landmarks.py  the chunk table and triangulation
   prior.py      the marginalisation prior and every operation on it
@@ -35,7 +36,7 @@ The parts, one module each (each says what it owns and what it must not touch):
   steps.py      the clock-step test: the newest frames' own td, the decision, the freeze
   stillness.py  zero-velocity and park-anchor factors
   keyframes.py  the keyframe policy and the start window (how many keyframes are kept)
-  solver.py     the damped Gauss-Newton step and marginal covariances
+  solver.py     Levenberg-Marquardt: the iterations, the damped step, marginal covariances
   linalg.py     batched 3x3 inverses, segment sums, the Schur complement
 
 This package does no file I/O and no argument parsing (see vio.pipeline).

@@ -21,13 +21,14 @@ from gtsam.symbol_shorthand import B, C, T, V, X
 from vio.factors.imu import ImuBuffer
 
 from . import window as win
-from .imu_term import ImuTerm, shift_along_motion
+from .imu_term import ImuTerm
 from .factor_set import FactorSet
 from .keyframes import StartWindow, keep_as_keyframe
 from .landmarks import PENDING, Landmarks
 from .linalg import schur_eliminate
 from .prior import Prior
-from .solver import LM_LAMBDA_MAX, LM_LAMBDA_MIN, LM_TRIES, damped_step, marginal_cov
+from .recut import recut_window
+from .solver import Linearised, levenberg_marquardt, marginal_cov
 from .stillness import Stillness
 from .steps import ClockSteps, freeze_before, split_td
 from .timemodel import TimeModel, window_td_sigma
@@ -44,10 +45,6 @@ GAUGE_SIGMA_ROLL_PITCH_MOTION = 0.02   # [rad]
 # a motion start knows its velocity less well than a static one: its prior sigma is this x
 # init.velocity_sigma
 MOTION_VELOCITY_SIGMA_FACTOR = 10
-# LM: a step is converged when it lowers the cost by less than this fraction; a step
-# smaller than MIN_STEP in every coordinate ends the iterations
-CONVERGED_REL_COST = 1e-4
-MIN_STEP = 1e-7
 
 
 @dataclass
@@ -400,22 +397,10 @@ class Estimator:
         vidx = win.vision_rows(len(self.window), self.n_glob)
         th0 = STATE_DIM * len(self.window)
         free = np.ones(N, bool)
-        status = "fixed" if self.td_mode != "online" else None
-        excitation = 0.0
-        lam = self.lam
-        values = self.values
-        max_it = int(self.cfg["window"]["max_iterations"])
-        max_it_moving = int(self.cfg["window"]["max_iterations_td_moving"])
-        td_start = float(self.theta()[0])
-        last = None
-        it = -1
-        while True:
-            it += 1
-            # while td is still moving (convergence, re-cuts) the window gets more iterations
-            moving = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) > self.tm.recut
-            if it >= (max_it_moving if moving else max_it):
-                break
-            self.counters.lm_iterations += 1
+        gate = {"status": "fixed" if self.td_mode != "online" else None, "excitation": 0.0}
+
+        def linearise(x, it):
+            values, P = x
             cost_v, vis = self._vision(ob, values, P, theta_free=True)
             Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
             Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior")
@@ -424,60 +409,58 @@ class Estimator:
             g = gf + gp
             H[np.ix_(vidx, vidx)] += Hv
             g[vidx] += gv
-            cost0 = cost_v + cost_f + cost_p
             if it == 0:
                 # the gate: the window's own td information, the prior's td taken out
                 Hw = (Hf - Hth) + self._prior_system(values, off, N, drop_theta=True)[0]
                 Hw[np.ix_(vidx, vidx)] += Hv
                 sigma_win = window_td_sigma(Hw, th0, self.tm.n)
-                excitation = self.tm.excitation(sigma_win)
-                if status is None:
-                    status = self.tm.gate(sigma_win)
-                if status not in ("estimating", "step"):
+                gate["excitation"] = self.tm.excitation(sigma_win)
+                if gate["status"] is None:
+                    gate["status"] = self.tm.gate(sigma_win)
+                if gate["status"] not in ("estimating", "step"):
                     free[th0:th0 + self.tm.n] = False
-            last = (H, g)
-            last_nonvis = (Hf + Hp, gf + gp)    # reused by the clock-step test
-            accepted = False
-            converged = False
-            for _ in range(LM_TRIES):
-                dx, dP = damped_step(H, g, vis, free, lam, vidx, N, *last_nonvis)
-                if dx is None:
-                    lam *= 10
-                    continue
-                new_values = values.retract(win.to_vector_values(dx, off))
-                new_P = P + dP
-                cost1 = (self._vision(ob, new_values, new_P, want_jac=False)[0]
-                         + self.factors.cost(new_values) + self._prior_cost(new_values))
-                if cost1 <= cost0:
-                    values, P = new_values, new_P
-                    lam = max(lam / 10, LM_LAMBDA_MIN)
-                    accepted = True
-                    converged = (cost0 - cost1) < CONVERGED_REL_COST * max(cost0, 1.0)
-                    break
-                lam *= 10
-            if not accepted or converged or np.abs(dx).max() < MIN_STEP:
-                break
+            return Linearised(H, g, vis, Hf + Hp, gf + gp, cost_v + cost_f + cost_p, cost_v)
+
+        def cost(x):
+            values, P = x
+            return (self._vision(ob, values, P, want_jac=False)[0] + self.factors.cost(values)
+                    + self._prior_cost(values))
+
+        def retract(x, dx, dP):
+            return x[0].retract(win.to_vector_values(dx, off)), x[1] + dP
+
+        td_start = float(self.theta()[0])
+        wc = self.cfg["window"]
+
+        def max_iterations(x):
+            # while td is still moving (convergence, re-cuts) the window gets more iterations
+            moving = abs(float(np.asarray(x[0].atVector(T(0)))[0]) - td_start) > self.tm.recut
+            return int(wc["max_iterations_td_moving"] if moving else wc["max_iterations"])
+
+        (values, P), self.lam, last, n_it = levenberg_marquardt(
+            (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N)
+        self.counters.lm_iterations += n_it
         self.values = values
-        self.lam = min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX)
+        status = gate["status"]
         self.lmk.P[ob["uniq"]] = P
         e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
         if status == "estimating" and self.cfg["td"]["detect_steps"]:
             ob_in, P_in = self.vision.frame_inliers(ob, P, e2)
-            if self._clock_step(ob_in, values, P_in, last_nonvis):
+            if self._clock_step(ob_in, values, P_in, (last.H_nonvis, last.g_nonvis)):
                 status = "step"
         bad = self.vision.outliers(e2, depth)
         if bad.any():
             self.counters.obs_rejected_chi2 += int(bad.sum())
             self._drop_observations(ob, bad)
         self.times.linearise_optimise += time.perf_counter() - t0
-        return self._report(last, free, th0, status, excitation, ob, cost_v)
+        return self._report(last, free, th0, status, gate["excitation"], ob)
 
-    def _report(self, last, free, th0, status, excitation, ob, cost_v) -> StepResult:
+    def _report(self, last, free, th0, status, excitation, ob) -> StepResult:
         """Marginal covariances of the newest pose (GTSAM tangent [rot, trans], body frame)
         and, when estimating, of the time parameters (when held they come from the prior
         alone); the extrinsic's sigma when it is a state; the start window's velocity test."""
         th = self.theta()
-        H, _ = last
+        H = last.H
         n_th_all = self.tm.n
         cov_idx = list(range(th0, th0 + n_th_all))
         want = list(range(th0 - STATE_DIM, th0 - STATE_DIM + 6))
@@ -516,7 +499,7 @@ class Estimator:
         self.tm.record(self.window[-1].t_cam, th, 4 * self.W)
         self._maybe_recut()
         n_obs = int(ob["w"].size)
-        v_rms = float(np.sqrt(2.0 * cost_v / n_obs)) if n_obs and last is not None else float("nan")
+        v_rms = float(np.sqrt(2.0 * last.cost_vision / n_obs)) if n_obs and last is not None else float("nan")
         return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
                           pose_cov, v_rms)
 
@@ -550,40 +533,12 @@ class Estimator:
 
     # ------------------------------------------------------------------ re-cutting
     def _maybe_recut(self):
-        """When td moved by more than td.recut_threshold_ms since a keyframe's interval was
-        cut, move every state to its new instant along its own motion and re-cut the IMU
-        factors (VINS-Mono's coarse-to-fine compensation): tens of ms handled, not only small
-        shifts. The prior's linearisation point moves by exactly the state's shift, so the
-        prior's dx is unchanged (with the 1/2 a d^2 term: without it a 50 ms re-cut at
-        5 m/s^2 leaves a fake 6 mm prior residual)."""
-        th = self.theta()
-        moved = [abs(float(kf.coeff @ th) - kf.s_lin) for kf in self.window]
-        if max(moved) <= self.tm.recut:
-            return
-        self.counters.recuts += 1
+        """Re-cut the window when td moved (vio.estimator.recut)."""
         t0 = time.perf_counter()
-        for kf in self.window:
-            s_new = float(kf.coeff @ th)
-            d = s_new - kf.s_lin
-            if d == 0.0:
-                continue
-            pose = self.values.atPose3(X(kf.id))
-            vel = np.asarray(self.values.atVector(V(kf.id)))
-            bias = self.values.atConstantBias(B(kf.id))
-            w_b, acc_w = self.imu_term.motion_at(pose, self.imu_term.body_rates(kf.t_state, bias))
-            new_pose, new_vel = shift_along_motion(pose, vel, w_b, acc_w, d)
-            self.values.update(X(kf.id), new_pose)
-            self.values.update(V(kf.id), new_vel)
-            if self.prior is not None and X(kf.id) in self.prior.keys:
-                lp = self.prior.lin.atPose3(X(kf.id))
-                self.prior.lin.update(X(kf.id), shift_along_motion(lp, vel, w_b, acc_w, d)[0])
-                self.prior.lin.update(V(kf.id), np.asarray(self.prior.lin.atVector(V(kf.id))) + acc_w * d)
-            kf.s_lin = s_new
-        # rebuild the IMU factors between window keyframes
-        ids = {kf.id: kf for kf in self.window}
-        self.factors.replace_tagged("imu", lambda f, kids: self.imu_term.factor(
-            self.values, *(ids[k] for k in sorted(kids)))[0])
-        self.times.preintegration += time.perf_counter() - t0
+        if recut_window(self.window, self.values, self.prior, self.factors, self.imu_term,
+                        self.theta(), self.tm.recut):
+            self.counters.recuts += 1
+            self.times.preintegration += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ marginalisation
     def window_size(self) -> int:

@@ -1,9 +1,13 @@
-"""The solver: one damped Gauss-Newton (Levenberg-Marquardt) step of the window's reduced
-system and the marginal covariance of a few variables.
+"""The solver: Levenberg-Marquardt on the window (the iterations, one damped step of the
+full system through its landmark-reduced form, the acceptance rule) and the marginal
+covariance of a few variables.
 
-Owns: the damping rule and its bounds. Must not touch: anything stateful (pure functions:
-the core runs the iterations, accepts or rejects steps and keeps lambda between frames)."""
+Owns: the damping rule, its bounds and the stopping rules. Must not touch: anything
+stateful (the state is opaque to it: the core passes how to linearise, cost and retract it,
+and keeps lambda between frames)."""
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -19,6 +23,10 @@ LM_LAMBDA_MAX = 1e-2
 LM_DIAG_FLOOR = 1e-6
 # tries per iteration (lambda x 10 after each rejected step)
 LM_TRIES = 6
+# a step is converged when it lowers the cost by less than this fraction; a step smaller
+# than MIN_STEP in every coordinate ends the iterations
+CONVERGED_REL_COST = 1e-4
+MIN_STEP = 1e-7
 # ridge of the marginal-covariance solve (the free block is positive definite in practice)
 COV_RIDGE = 1e-12
 
@@ -63,3 +71,51 @@ def marginal_cov(H, free, want_rows):
         return cols[want]
     except (np.linalg.LinAlgError, ValueError):
         return None
+
+
+@dataclass
+class Linearised:
+    """The window's normal equations at one linearisation point: the landmark-reduced (H, g),
+    the vision blocks (for the landmark back-substitution), the non-vision part (H_nonvis,
+    g_nonvis: GTSAM factors + prior), the cost there and the vision's share of it."""
+    H: np.ndarray
+    g: np.ndarray
+    vis: dict
+    H_nonvis: np.ndarray
+    g_nonvis: np.ndarray
+    cost: float
+    cost_vision: float
+
+
+def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, vidx, N):
+    """Iterate: linearise(x, it) -> Linearised; up to LM_TRIES damped steps (lambda x 10 after
+    each rejected one, / 10 after an accepted one); a step is accepted when cost(retract(x,
+    dx, dP)) does not exceed the linearised cost. Stops when no step is accepted, when the
+    cost decrease is below CONVERGED_REL_COST, when the step is below MIN_STEP, or after
+    max_iterations(x) linearisations (asked before each: more while td still moves).
+    free: the variables the step may move (linearise may change it at iteration 0: the td
+    gate). Returns (x, lambda clamped to [LM_LAMBDA_MIN, LM_LAMBDA_MAX], the last
+    Linearised, the number of linearisations)."""
+    last, it = None, 0
+    while it < max_iterations(x):
+        lin = linearise(x, it)
+        it += 1
+        last = lin
+        accepted = converged = False
+        for _ in range(LM_TRIES):
+            dx, dP = damped_step(lin.H, lin.g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis)
+            if dx is None:
+                lam *= 10
+                continue
+            x_new = retract(x, dx, dP)
+            cost1 = cost(x_new)
+            if cost1 <= lin.cost:
+                x = x_new
+                lam = max(lam / 10, LM_LAMBDA_MIN)
+                accepted = True
+                converged = (lin.cost - cost1) < CONVERGED_REL_COST * max(lin.cost, 1.0)
+                break
+            lam *= 10
+        if not accepted or converged or np.abs(dx).max() < MIN_STEP:
+            break
+    return x, min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX), last, it
