@@ -331,16 +331,6 @@ def test_damped_step_solves_one_damped_system(run):
                              c["H_nonvis"], c["g_nonvis"])
         assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
         assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
-    # at a small lambda the landmarks are not damped (no second elimination per try): still
-    # one system, with only the pose/global block damped
-    from vio.estimator.solver import LM_DAMP_LANDMARKS_ABOVE
-    lam = 0.5 * LM_DAMP_LANDMARKS_ABOVE
-    D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), np.zeros(Lam.shape[0] - n)]
-    ref = np.linalg.solve(Lam + np.diag(D), eta)
-    dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"],
-                         c["H_nonvis"], c["g_nonvis"])
-    assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
-    assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
 
 
 def test_marginalisation_prior_equals_gtsam_elimination():

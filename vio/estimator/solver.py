@@ -21,11 +21,6 @@ LM_LAMBDA_MIN = 1e-8
 LM_LAMBDA_MAX = 1e-2
 # floor of a diagonal entry when it is scaled by lambda (a variable with no information yet)
 LM_DIAG_FLOOR = 1e-6
-# at or below this lambda the landmark blocks are not damped: their damping would change them
-# by at most this relative, and a damped elimination per try cost 20 % of a run's CPU (lambda
-# is 1e-8..1e-4 in 99 % of the steps of a figure-8; after rejected steps it is larger, and
-# there the weakly observed depths need it: undamped they jumped, 30x the chi-square rejections)
-LM_DAMP_LANDMARKS_ABOVE = 1e-4
 # tries per iteration (lambda x 10 after each rejected step)
 LM_TRIES = 6
 # a step is converged when it lowers the cost by less than this fraction; a step smaller
@@ -43,12 +38,8 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
     the undamped reduced system H (its scale: the information each state has after the
     landmarks). With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
     rebuilt with damped landmarks; without, H is taken as it is (lam = 0: H_nonvis not needed).
-    At lam <= LM_DAMP_LANDMARKS_ABOVE the landmarks are not damped (H as it is, an undamped
-    back-substitution): still one system, the exact Gauss-Newton step for the landmarks
-    given a nearly undamped pose step, without a second elimination per try.
     (None, None) when the damped system is not positive definite."""
-    damp_landmarks = lam > LM_DAMP_LANDMARKS_ABOVE and H_nonvis is not None
-    if damp_landmarks:
+    if lam and H_nonvis is not None:
         Hv, gv, _ = VisionTerm.eliminate_landmarks(vis, lam)
         Hl, gl = H_nonvis.copy(), g_nonvis.copy()
         Hl[np.ix_(vidx, vidx)] += Hv
@@ -63,7 +54,7 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
         return None, None
     dx = np.zeros(N)
     dx[fi] = scipy.linalg.cho_solve(cf, gl[fi], check_finite=False)
-    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if damp_landmarks else 0.0)
+    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if H_nonvis is not None else 0.0)
 
 
 def marginal_cov(H, free, want_rows):
