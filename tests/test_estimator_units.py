@@ -3,7 +3,6 @@ on the dense prior (Woodbury), the batched 3x3 inverse and segment sums, IMU-bur
 back-dating and frame re-stamping from the sensor counter."""
 import gtsam
 import numpy as np
-import pytest
 from gtsam.symbol_shorthand import T, X
 
 from vio import preprocess
