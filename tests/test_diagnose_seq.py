@@ -25,7 +25,9 @@ from vio.eval import diagnose_seq as DS
 
 SIMS = {
     # the sequence whose run cannot initialise: burst-stamped IMU and a shaking start
-    "burst": dict(route="shake", speed=2.0, duration=4.0, seed=3, still_start_s=0.0, effects=["imu_batch:size=8"]),
+    # 32-sample FIFO bursts (160 ms at 200 Hz): the run cannot initialise without the model (with
+    # 8-sample bursts it now does, and td absorbs their mean latency, +17 ms)
+    "burst": dict(route="shake", speed=2.0, duration=4.0, seed=3, still_start_s=0.0, effects=["imu_batch:size=32"]),
     "clean_shake": dict(route="shake", speed=2.0, duration=6.0, seed=1, still_start_s=1.0),
     "drops": dict(route="figure8", speed=2.0, duration=8.0, seed=2, still_start_s=1.0,
                   effects=["frame_drops:rate=0.05"], exposure="fixed"),
@@ -67,8 +69,8 @@ def test_imu_bursts_present_on_the_burst_sequence_absent_on_a_clean_one(work):
     f = _finding(d, "imu_batch")
     assert f["status"] == "present" and f["confidence"] > 0.9
     n_samples = len(sim.seq.imu)
-    # bursts of 8 share one stamp: one burst per 8 samples (the last may be cut short)
-    assert re.search(rf"\b{n_samples // 8}\b bursts of ~8 samples", f["summary"]), f["summary"]
+    # bursts of 32 share one stamp: one burst per 32 samples (the last may be cut short)
+    assert re.search(rf"\b{n_samples // 32}\b bursts of ~32 samples", f["summary"]), f["summary"]
     assert f["fix"].endswith("--model imu_batch") and "vio run" in f["fix"]
     clean = _finding(_diag(work, "clean_shake"), "imu_batch")
     assert clean["status"] == "absent" and clean["confidence"] < 0.1 and clean["fix"] is None
@@ -208,7 +210,7 @@ def test_failed_run_names_the_input_finding_and_the_command_that_works(work, cap
     err = capsys.readouterr().err
     assert rc == 1, "the burst-stamped shaking sequence initialised: pick one that does not"
     assert "could not initialise" in err
-    assert "IMU burst stamping (" in err and "bursts of ~8 samples" in err
+    assert "IMU burst stamping (" in err and "bursts of ~32 samples" in err
     assert "starts in motion" in err and "cannot test: clock_drift" in err
     assert len(err.strip().splitlines()) <= 3
     cmd = re.search(r"try `([^`]+)`", err).group(1)
