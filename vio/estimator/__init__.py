@@ -38,10 +38,12 @@ The parts, one module each (each says what it owns and what it must not touch):
   keyframes.py  the keyframe policy and the start window (how many keyframes are kept)
   solver.py     Levenberg-Marquardt: the iterations, the damped step, marginal covariances
   linalg.py     batched 3x3 inverses, segment sums, the Schur complement
+  results.py    the per-frame result, the counters, the stage times
 
 This package does no file I/O and no argument parsing (see vio.pipeline).
 """
-from .core import Counters, Estimator, StageTimes, StepResult  # noqa: F401
+from .core import Estimator  # noqa: F401
+from .results import Counters, StageTimes, StepResult  # noqa: F401
 from .prior import Prior  # noqa: F401
 from .timemodel import THETA_NAMES  # noqa: F401
 from .steps import ClockSteps  # noqa: F401

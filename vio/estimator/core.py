@@ -12,7 +12,6 @@ talks to (the public methods and properties below; nothing starting with an unde
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -25,10 +24,10 @@ from .imu_term import ImuTerm
 from .factor_set import FactorSet
 from .keyframes import StartWindow, keep_as_keyframe
 from .landmarks import PENDING, Landmarks
-from .linalg import schur_eliminate
-from .prior import Prior
+from .prior import Prior, marginal_prior
 from .recut import recut_window
-from .solver import Linearised, levenberg_marquardt, marginal_cov
+from .results import Counters, StageTimes, StepResult
+from .solver import Linearised, levenberg_marquardt, newest_marginals
 from .stillness import Stillness
 from .steps import ClockSteps, freeze_before, split_td
 from .timemodel import TimeModel, window_td_sigma
@@ -45,45 +44,6 @@ GAUGE_SIGMA_ROLL_PITCH_MOTION = 0.02   # [rad]
 # a motion start knows its velocity less well than a static one: its prior sigma is this x
 # init.velocity_sigma
 MOTION_VELOCITY_SIGMA_FACTOR = 10
-
-
-@dataclass
-class StepResult:
-    t_state: float
-    td: float
-    sigma: float
-    excitation: float
-    status: str
-    theta: np.ndarray
-    theta_sigma: np.ndarray
-    pose_cov: np.ndarray | None = None   # (6,6) newest keyframe, [rot, trans], body frame
-    vision_rms: float = float("nan")     # whitened (robust) RMS of the window's reprojection
-                                         # residuals at the last linearisation (~1 when sane)
-
-
-@dataclass
-class Counters:
-    obs_rejected_chi2: int = 0
-    obs_rejected_depth: int = 0     # before the solve: the landmark is at or behind the camera plane
-    obs_unused_pending: int = 0
-    chunks_rejected_depth: int = 0
-    chunks_consumed: int = 0
-    recuts: int = 0
-    frames_dropped_not_keyframe: int = 0
-    static_intervals: int = 0
-    lm_iterations: int = 0
-    clock_steps: int = 0
-
-
-@dataclass
-class StageTimes:
-    preintegration: float = 0.0
-    linearise_optimise: float = 0.0
-    marginalise: float = 0.0
-    bookkeeping: float = 0.0
-
-    def as_dict(self):
-        return {k: round(v, 4) for k, v in self.__dict__.items()}
 
 
 class Estimator:
@@ -358,25 +318,8 @@ class Estimator:
 
     # ------------------------------------------------------------------ optimisation
     def _presolve_gate(self, ob, P):
-        """Observations that cannot be right are rejected before the solve, not only after
-        it (_reject_outliers), because one solve is enough for them to pull td:
-        - a landmark at (or behind) the camera plane of a frame that sees it (a
-          triangulation from a bad match, a step that went too far): its predicted image
-          velocity - the td Jacobian - grows as 1/depth^2; one such observation (476,000
-          px/s at 17 mm behind the camera, measured on a V1_01-like figure-8) gave td a
-          0.1 ms sigma and a 14 ms jump in one frame;
-        - gross mismatches: the newest frame's bad matches at its IMU-predicted pose (with
-          30 % bad matches td jumped 15-25 ms for one frame and back at the next, again and
-          again), and older frames' observations of a landmark re-triangulated since the
-          last solve. Only gross ones (vision.presolve_gate_factor x the chi-square gate):
-          the full gate at a predicted pose rejected 10 % of a clean slalom's observations.
-          The gate scales with the frame's own residual spread, as the clock-step test's
-          does (VisionTerm.frame_inliers), so a frame whose observations are ALL shifted (a clock
-          step, a poor prediction) keeps them."""
-        e2, depth = self._whitened_errors(ob, P)
-        near = depth < self.cfg["vision"]["min_depth_m"]
-        gross = e2 > float(self.cfg["vision"]["presolve_gate_factor"]) * self.vision.frame_gates(ob, e2)
-        bad = near | gross
+        """Reject what cannot be right before the solve (VisionTerm.presolve_rejects)."""
+        bad, near = self.vision.presolve_rejects(ob, *self._whitened_errors(ob, P))
         if not bad.any():
             return ob, P
         self.counters.obs_rejected_depth += int(near.sum())
@@ -460,35 +403,16 @@ class Estimator:
         and, when estimating, of the time parameters (when held they come from the prior
         alone); the extrinsic's sigma when it is a state; the start window's velocity test."""
         th = self.theta()
-        H = last.H
-        n_th_all = self.tm.n
-        cov_idx = list(range(th0, th0 + n_th_all))
-        want = list(range(th0 - STATE_DIM, th0 - STATE_DIM + 6))
         est_theta = status in ("estimating", "step")
-        if est_theta:
-            want += cov_idx
-        n_th = len(want) - 6
-        ext_idx = [th0 + n_th_all + j for j in range(6)] if self.ext else []
-        n_ext = 0
-        if ext_idx and all(free[i] for i in ext_idx):
-            want += ext_idx
-            n_ext = 6
-        # in the start window: the newest velocity's marginal (its sigma along the motion,
-        # relative to the speed, says how well the scale is known now)
-        vel_idx = list(range(th0 - 9, th0 - 6))
-        watch_v = self.start.open and all(free[i] for i in vel_idx)
-        if watch_v:
-            want += vel_idx
-        Hinv = marginal_cov(H, free, want)
-        pose_cov = Hinv[:6, :6] if Hinv is not None else np.full((6, 6), np.nan)
-        if Hinv is not None and n_ext:
-            e = slice(6 + n_th, 6 + n_th + n_ext)
-            self.ext_sigma = np.sqrt(np.clip(np.diag(Hinv[e, e]), 0, None))
-        if watch_v and Hinv is not None:
+        m = newest_marginals(last.H, free, th0, self.tm.n, self.ext, est_theta, self.start.open)
+        pose_cov = m["pose"]
+        if m["ext"] is not None:
+            self.ext_sigma = np.sqrt(np.clip(np.diag(m["ext"]), 0, None))
+        if m["vel"] is not None:
             self.start.maybe_end(np.asarray(self.values.atVector(V(self.window[-1].id)), float),
-                                 Hinv[-3:, -3:], self.window[-1].t_state)
-        if est_theta and Hinv is not None:
-            Sig = Hinv[6:6 + n_th, 6:6 + n_th]
+                                 m["vel"], self.window[-1].t_state)
+        if est_theta and m["theta"] is not None:
+            Sig = m["theta"]
             self.tm.last_good_td = float(th[0])
         else:
             Sig = self._prior_theta_cov()
@@ -591,18 +515,7 @@ class Estimator:
         else:
             R0 = c0 = None
         self.lmk.oldest_leaves(kf0, self.window[1].id, R0, c0, self.counters)
-        Hn, gn, _ = schur_eliminate(H, g, np.arange(0, STATE_DIM))
-        keys, dims = [], []
-        for kf in self.window[1:]:
-            for key, d in ((X(kf.id), 6), (V(kf.id), 3), (B(kf.id), 6)):
-                keys.append(key)
-                dims.append(d)
-        keys.append(T(0))
-        dims.append(self.tm.n)
-        if self.ext:
-            keys.append(C(0))
-            dims.append(6)
-        self.prior = Prior.at(keys, dims, Hn, gn, self.values)
+        self.prior = marginal_prior(H, g, self.window[1:], self.tm.n, self.ext, self.values)
         if holding:
             # While held, td must not be learnt - not even through its correlation with
             # states that the zero-velocity anchor pins: its variance may only grow.

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import T
+from gtsam.symbol_shorthand import B, C, T, V, X
 
 from .linalg import schur_eliminate
-from .window import rows, value_of
+from .window import STATE_DIM, rows, value_of
 
 # Ridges of the small solves on the prior: the theta block when it is marginalised out of
 # the prior for the window-alone td sigma, and the prior's H when its theta covariance is
@@ -143,3 +143,23 @@ class Prior:
         E = np.zeros((n, n_theta))
         E[o:o + n_theta] = np.eye(n_theta)
         return np.linalg.solve(self.H + COV_RIDGE * np.eye(n), E)[o:o + n_theta]
+
+
+def marginal_prior(H: np.ndarray, g: np.ndarray, rest: list, n_theta: int, ext: bool,
+                   values: gtsam.Values) -> Prior:
+    """The prior after marginalising the oldest keyframe: (H, g) are the normal equations of
+    everything touching it, in the window's layout (its 15 dims first); the Schur complement
+    of those dims is the prior on the rest of the window (keyframes `rest`, then theta and the
+    extrinsic), linearised at values."""
+    Hn, gn, _ = schur_eliminate(H, g, np.arange(0, STATE_DIM))
+    keys, dims = [], []
+    for kf in rest:
+        for key, d in ((X(kf.id), 6), (V(kf.id), 3), (B(kf.id), 6)):
+            keys.append(key)
+            dims.append(d)
+    keys.append(T(0))
+    dims.append(n_theta)
+    if ext:
+        keys.append(C(0))
+        dims.append(6)
+    return Prior.at(keys, dims, Hn, gn, values)

@@ -119,3 +119,36 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
         if not accepted or converged or np.abs(dx).max() < MIN_STEP:
             break
     return x, min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX), last, it
+
+
+def newest_marginals(H, free, th0: int, n_theta: int, ext: bool, with_theta: bool, with_velocity: bool):
+    """Marginal covariances from the window's information H (free variables only) of: the
+    newest pose (GTSAM tangent [rot, trans], body frame; rows th0-15 .. th0-9), the time
+    parameters (rows th0.., when with_theta), the extrinsic (when a free state) and the
+    newest velocity (when with_velocity and free). Returns a dict of those blocks (None
+    when not asked or when H cannot be factored; 'pose' is NaN then) and 'cov', the whole
+    block of what was asked."""
+    want = list(range(th0 - 15, th0 - 9))
+    if with_theta:
+        want += list(range(th0, th0 + n_theta))
+    n_th = len(want) - 6
+    ext_idx = [th0 + n_theta + j for j in range(6)] if ext else []
+    n_ext = 6 if ext_idx and all(free[i] for i in ext_idx) else 0
+    if n_ext:
+        want += ext_idx
+    vel_idx = list(range(th0 - 9, th0 - 6))
+    watch_v = with_velocity and all(free[i] for i in vel_idx)
+    if watch_v:
+        want += vel_idx
+    C_ = marginal_cov(H, free, want)
+    out = {"cov": C_, "pose": np.full((6, 6), np.nan), "theta": None, "ext": None, "vel": None}
+    if C_ is None:
+        return out
+    out["pose"] = C_[:6, :6]
+    if with_theta:
+        out["theta"] = C_[6:6 + n_th, 6:6 + n_th]
+    if n_ext:
+        out["ext"] = C_[6 + n_th:6 + n_th + 6, 6 + n_th:6 + n_th + 6]
+    if watch_v:
+        out["vel"] = C_[-3:, -3:]
+    return out

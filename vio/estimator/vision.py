@@ -204,6 +204,27 @@ class VisionTerm:
             gate[m] = self.vc["chi2_gate"] * max(1.0, float(np.median(e2[m])) / CHI2_2DOF_MEDIAN)
         return gate
 
+    def presolve_rejects(self, ob, e2, depth):
+        """(bad, near): the observations rejected before the solve, and those of them at (or
+        behind) the camera plane. Observations that cannot be right are rejected before the
+        solve, not only after it (outliers), because one solve is enough for them to pull td:
+        - a landmark at (or behind) the camera plane of a frame that sees it (a
+          triangulation from a bad match, a step that went too far): its predicted image
+          velocity - the td Jacobian - grows as 1/depth^2; one such observation (476,000
+          px/s at 17 mm behind the camera, measured on a V1_01-like figure-8) gave td a
+          0.1 ms sigma and a 14 ms jump in one frame;
+        - gross mismatches: the newest frame's bad matches at its IMU-predicted pose (with
+          30 % bad matches td jumped 15-25 ms for one frame and back at the next, again and
+          again), and older frames' observations of a landmark re-triangulated since the
+          last solve. Only gross ones (vision.presolve_gate_factor x the chi-square gate):
+          the full gate at a predicted pose rejected 10 % of a clean slalom's observations.
+          The gate scales with the frame's own residual spread, as the clock-step test's
+          does (frame_inliers), so a frame whose observations are ALL shifted (a clock step,
+          a poor prediction) keeps them."""
+        near = depth < self.vc["min_depth_m"]
+        gross = e2 > float(self.vc["presolve_gate_factor"]) * self.frame_gates(ob, e2)
+        return near | gross, near
+
     def outliers(self, e2, depth) -> np.ndarray:
         """The observations to reject after a solve. The gate scales with the window's robust
         residual spread: a systematic model error, e.g. a wrong fixed td at speed, inflates

@@ -1,0 +1,46 @@
+"""What the estimator reports: the per-frame result, the counters of what it rejected and
+did, and the CPU time per stage. Plain records; the core fills them."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class StepResult:
+    t_state: float
+    td: float
+    sigma: float
+    excitation: float
+    status: str
+    theta: np.ndarray
+    theta_sigma: np.ndarray
+    pose_cov: np.ndarray | None = None   # (6,6) newest keyframe, [rot, trans], body frame
+    vision_rms: float = float("nan")     # whitened (robust) RMS of the window's reprojection
+                                         # residuals at the last linearisation (~1 when sane)
+
+
+@dataclass
+class Counters:
+    obs_rejected_chi2: int = 0
+    obs_rejected_depth: int = 0     # before the solve: the landmark is at or behind the camera plane
+    obs_unused_pending: int = 0
+    chunks_rejected_depth: int = 0
+    chunks_consumed: int = 0
+    recuts: int = 0
+    frames_dropped_not_keyframe: int = 0
+    static_intervals: int = 0
+    lm_iterations: int = 0
+    clock_steps: int = 0
+
+
+@dataclass
+class StageTimes:
+    preintegration: float = 0.0
+    linearise_optimise: float = 0.0
+    marginalise: float = 0.0
+    bookkeeping: float = 0.0
+
+    def as_dict(self):
+        return {k: round(v, 4) for k, v in self.__dict__.items()}
