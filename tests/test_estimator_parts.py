@@ -215,3 +215,38 @@ def test_two_ray_triangulation_and_depth_gate():
     lm2.triangulate_pending(win2, Rwc, centres, sigma_n=1.0 / 400,
                             residual_scale=1.0, counters=Cnt)
     assert lm2.state[win2[0].chunk[0]] == PENDING       # parallel rays: no parallax, stays pending
+
+
+def test_newest_marginals_are_blocks_of_the_dense_inverse_of_the_free_variables():
+    from vio.estimator.solver import newest_marginals
+    nW, n_theta = 3, 2
+    th0 = 15 * nW
+    N = th0 + n_theta + 6                                   # with the extrinsic
+    H = _spd(N, 9)
+    free = np.ones(N, bool)
+    free[th0 + 1] = False                                   # one time parameter held
+    fi = np.nonzero(free)[0]
+    C = np.zeros((N, N))
+    C[np.ix_(fi, fi)] = np.linalg.inv(H[np.ix_(fi, fi)])
+    m = newest_marginals(H, free, th0, n_theta, True, with_theta=False, with_velocity=True)
+    np.testing.assert_allclose(m["pose"], C[th0 - 15:th0 - 9, th0 - 15:th0 - 9], rtol=1e-8)
+    np.testing.assert_allclose(m["vel"], C[th0 - 9:th0 - 6, th0 - 9:th0 - 6], rtol=1e-8)
+    np.testing.assert_allclose(m["ext"], C[th0 + 2:, th0 + 2:], rtol=1e-8)
+    assert m["theta"] is None
+    free[th0 + 1] = True
+    m = newest_marginals(H, free, th0, n_theta, False, with_theta=True, with_velocity=False)
+    np.testing.assert_allclose(m["theta"], np.linalg.inv(H)[th0:th0 + 2, th0:th0 + 2], rtol=1e-8)
+    assert m["ext"] is None and m["vel"] is None
+
+
+def test_presolve_rejects_near_points_and_gross_mismatches_of_their_own_frame():
+    from vio.estimator.vision import VisionTerm
+    vt = VisionTerm(CFG["vision"], 400.0, ["td"], False)
+    w = np.repeat([0, 1], 50)
+    e2 = np.ones(100)
+    e2[3] = 4.0 * CFG["vision"]["chi2_gate"] * 1.1         # gross in a quiet frame
+    e2[50:] = 400.0                                        # a frame whose residuals all grew (a step)
+    depth = np.full(100, 5.0)
+    depth[7] = 0.05                                        # at the camera plane
+    bad, near = vt.presolve_rejects({"w": w}, e2, depth)
+    assert set(np.nonzero(bad)[0]) == {3, 7} and set(np.nonzero(near)[0]) == {7}
