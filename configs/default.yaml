@@ -8,6 +8,7 @@ td:
   prior_sigma_ms: 30.0    # [ms] sigma of the initial td prior (>= 30 ms so 30 ms offsets are found)
   random_walk_ms_per_sqrt_s: 0.01  # [ms/sqrt(s)] td random walk: lets a slowly drifting offset be tracked (use --model clock_drift for ppm-level drift)
   gate_sigma_ms: 12.0     # [ms] td is updated only when the window alone pins it to better than this (a straight drive: > 27 ms; 12 ms lets a 25-track V1_01-like figure-8 estimate 78 % of its frames instead of 16 %)
+  gate_hysteresis: 1.5    # [-] ... and, once estimating, goes on until the window's sigma exceeds this x gate_sigma_ms (without it a V1_01-like figure-8 flipped 21 times between held and estimating, 30 % outliers 40 times)
   recut_threshold_ms: 0.1 # [ms] re-cut the preintegration intervals when td moves more than this
   detect_steps: true      # td online: detect clock steps (also `--model clock_step`)
   step_k: 6.0             # [-] clock step: the newest step_frames frames, given a td of their own, differ by more than this x sigma ...

@@ -130,6 +130,14 @@ def test_time_model_coefficients_and_gate():
     assert tm.models == ["td", "exposure", "clock_drift"]
     np.testing.assert_allclose(tm.coeff(130.0, 0.004), [1.0, 0.004, 30.0])
     assert tm.gate(0.5 * tm.gate_sigma) == "estimating" and tm.gate(2 * tm.gate_sigma) == "held"
+    # hysteresis: entering needs sigma < gate, leaving needs sigma > gate x gate_hysteresis
+    h = tm.gate_hysteresis
+    assert h > 1
+    assert tm.gate(1.1 * tm.gate_sigma) == "held"              # held: 1.1 x the gate keeps it held
+    assert tm.gate(0.9 * tm.gate_sigma) == "estimating"
+    assert tm.gate(0.5 * (1 + h) * tm.gate_sigma) == "estimating"   # between the two: stays
+    assert tm.gate(1.01 * h * tm.gate_sigma) == "held"
+    assert tm.gate(0.5 * (1 + h) * tm.gate_sigma) == "held"         # and stays held
     assert tm.excitation(tm.gate_sigma / 2) == pytest.approx(4.0) and tm.excitation(np.inf) == 0.0
 
 

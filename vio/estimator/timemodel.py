@@ -35,6 +35,8 @@ class TimeModel:
             # absorb part of a linear drift and bias the rate low (measured ~10 %)
             self.rw_var_per_s *= float(cfg["models"]["clock_drift_rw_factor"])
         self.gate_sigma = tdc["gate_sigma_ms"] * 1e-3
+        self.gate_hysteresis = float(tdc["gate_hysteresis"])
+        self._estimating = False         # the gate's last decision (hysteresis)
         self.recut = tdc["recut_threshold_ms"] * 1e-3
         self.held = td_mode != "online"
         self.last_good_td = td_init_s
@@ -68,8 +70,13 @@ class TimeModel:
                          for m in self.models])
 
     def gate(self, sigma_window: float) -> str:
-        """Estimated when the window alone pins td to better than td.gate_sigma_ms."""
-        return "estimating" if sigma_window < self.gate_sigma else "held"
+        """Estimated when the window alone pins td to better than td.gate_sigma_ms; once
+        estimating, until its sigma exceeds td.gate_hysteresis x that (a window near the
+        threshold otherwise flips between held and estimating from frame to frame, and every
+        held frame's information on td is lost)."""
+        limit = self.gate_sigma * (self.gate_hysteresis if self._estimating else 1.0)
+        self._estimating = bool(sigma_window < limit)
+        return "estimating" if self._estimating else "held"
 
     def excitation(self, sigma_window: float) -> float:
         return (self.gate_sigma / sigma_window) ** 2 if np.isfinite(sigma_window) else 0.0
