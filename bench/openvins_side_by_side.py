@@ -140,6 +140,8 @@ def plot(path: Path, traces, t0):
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[1].set_xlabel("time since the first ground-truth pose [s]")
+    fig.suptitle("td error = td_est - 20 ms; t_imu = t_cam + td, true td = +20 ms (camera stamps 20 ms "
+                 "early); an error > 0 reads the camera as earlier than it is", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -22,7 +22,7 @@ from vio.configs.loader import load_config, merge as merge_config
 from vio.errors import VioError
 from vio.datasets.jsonout import jsonable
 from vio.datasets.timefmt import td_words
-from vio.datasets.source import load_source  # noqa: F401  (vio.pipeline.load_source, as before)
+from vio.datasets.source import load_source
 from vio.datasets.types import Sequence
 from vio.factors.camera import CameraModel
 from vio.factors.imu import ImuBuffer

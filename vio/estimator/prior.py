@@ -15,7 +15,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, C, T, V, X
 
 from .linalg import schur_eliminate
-from .window import STATE_DIM, rows, value_of
+from .window import STATE_DIM, local_delta, rows, value_of
 
 # Ridges of the small solves on the prior: the theta block when it is marginalised out of
 # the prior for the window-alone td sigma, and the prior's H when its theta covariance is
@@ -51,15 +51,7 @@ class Prior:
         raise KeyError(key)
 
     def dx(self, values: gtsam.Values) -> np.ndarray:
-        out = []
-        for k in self.keys:
-            if gtsam.Symbol(k).chr() in (ord("x"), ord("c")):
-                out.append(self.lin.atPose3(k).localCoordinates(values.atPose3(k)))
-            elif gtsam.Symbol(k).chr() == ord("b"):
-                out.append(values.atConstantBias(k).vector() - self.lin.atConstantBias(k).vector())
-            else:
-                out.append(np.asarray(values.atVector(k)) - np.asarray(self.lin.atVector(k)))
-        return np.concatenate(out)
+        return np.concatenate([local_delta(self.lin, values, k) for k in self.keys])
 
     def cost(self, values: gtsam.Values) -> float:
         dx = self.dx(values)

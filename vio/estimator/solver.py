@@ -13,6 +13,7 @@ import numpy as np
 import scipy.linalg
 
 from .vision import VisionTerm
+from .window import STATE_DIM
 
 # Levenberg-Marquardt damping kept within [LM_LAMBDA_MIN, LM_LAMBDA_MAX] between frames: the
 # next frame starts from the last damping (few iterations a frame), but never so high that a
@@ -128,7 +129,7 @@ def newest_marginals(H, free, th0: int, n_theta: int, ext: bool, with_theta: boo
     newest velocity (when with_velocity and free). Returns a dict of those blocks (None
     when not asked or when H cannot be factored; 'pose' is NaN then) and 'cov', the whole
     block of what was asked."""
-    want = list(range(th0 - 15, th0 - 9))
+    want = list(range(th0 - STATE_DIM, th0 - STATE_DIM + 6))
     if with_theta:
         want += list(range(th0, th0 + n_theta))
     n_th = len(want) - 6

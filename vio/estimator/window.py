@@ -78,11 +78,27 @@ def to_vector_values(dx: np.ndarray, off: dict) -> gtsam.VectorValues:
     return vv
 
 
+def _kind(key) -> str:
+    """The type of a window variable from its symbol: X, C Pose3; B ConstantBias; else vector."""
+    sym = gtsam.Symbol(key).chr()
+    return "pose" if sym in (ord("x"), ord("c")) else "bias" if sym == ord("b") else "vector"
+
+
 def value_of(values: gtsam.Values, key):
     """A copy of a window variable, whatever its type (Pose3, ConstantBias or vector)."""
-    sym = gtsam.Symbol(key).chr()
-    if sym in (ord("x"), ord("c")):
+    kind = _kind(key)
+    if kind == "pose":
         return values.atPose3(key)
-    if sym == ord("b"):
+    if kind == "bias":
         return values.atConstantBias(key)
     return np.asarray(values.atVector(key))
+
+
+def local_delta(lin: gtsam.Values, values: gtsam.Values, key) -> np.ndarray:
+    """values[key] in the local coordinates of lin[key] (the tangent the dense system uses)."""
+    kind = _kind(key)
+    if kind == "pose":
+        return lin.atPose3(key).localCoordinates(values.atPose3(key))
+    if kind == "bias":
+        return values.atConstantBias(key).vector() - lin.atConstantBias(key).vector()
+    return np.asarray(values.atVector(key)) - np.asarray(lin.atVector(key))
