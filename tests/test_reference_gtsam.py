@@ -95,10 +95,10 @@ def simulate():
     return ImuBuffer(ti, gyro, accel), pts, frames, rng
 
 
-def build():
+def build(kept_landmarks=0):
     """The estimator's window, through its public construction path (as vio.pipeline)."""
     imu, pts, frames, rng = simulate()
-    cfg = load_config(CFG)
+    cfg = load_config(CFG, {"window": {"kept_landmarks": kept_landmarks}})
     est = Estimator(cfg, imu, ImuCalib(), T_BC.matrix(), FOCAL, [], False, TD_INIT, "online")
     kfs = []
     for k, (tc, ids, z, v) in enumerate(frames):
@@ -198,14 +198,8 @@ def vec_err(x, xr, R, power=-0.5):
     return float(np.abs(s * (x - xr)).max() / np.abs(s * xr).max())
 
 
-def solved():
-    """The window built, and optimise() run once (one Gauss-Newton iteration, see CFG) with
-    its reduced system captured at the damped_step call."""
-    est, obs = build()
-    values0 = gtsam.Values(est.values)
-    chunk = {j: est.lmk.track_chunk[j] for j in range(N_LMK)}
-    P0 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
-    factors0 = [(f, tag) for f, _, tag in est.factors.items]
+def optimise_spied(est):
+    """est.optimise(), and the arguments and result of each damped_step call in it."""
     calls = []
     orig = solver_mod.damped_step
 
@@ -219,11 +213,23 @@ def solved():
         res = est.optimise()
     finally:
         solver_mod.damped_step = orig
+    return res, calls
+
+
+def solved(kept_landmarks=0):
+    """The window built, and optimise() run once (one Gauss-Newton iteration, see CFG) with
+    its reduced system captured at the damped_step call."""
+    est, obs = build(kept_landmarks)
+    values0 = gtsam.Values(est.values)
+    chunk = {j: est.lmk.track_chunk[j] for j in range(N_LMK)}
+    P0 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
+    factors0 = [(f, tag) for f, _, tag in est.factors.items]
+    res, calls = optimise_spied(est)
     graph, vals = reference(est, obs, P0.__getitem__, [f for f, _ in factors0], set(range(N_LMK)), values0)
     alone, _ = reference(est, obs, P0.__getitem__, [f for f, tag in factors0 if tag != "theta_prior"],
                          set(range(N_LMK)), values0)
     return dict(est=est, obs=obs, chunk=chunk, res=res, call=calls[0], graph=graph, vals=vals,
-                alone=alone)
+                alone=alone, factors0=[f for f, _ in factors0])
 
 
 @pytest.fixture(scope="module")
@@ -366,3 +372,108 @@ def test_marginalisation_prior_equals_gtsam_elimination():
     print(f"prior H err {eh:.2e}, g err {eg:.2e} over {len(present)} keys")
     assert eh < 1e-6 and eg < 1e-6
     assert set(present) == {X(1), V(1), B(1), X(2), X(3), T(0)}
+
+
+# ---------------------------------------------------------------- kept landmarks
+N_KEPT = 3
+
+
+def kept_marginalised():
+    """A window with window.kept_landmarks = N_KEPT, optimised once and marginalised once:
+    the tracks keyframe 0 anchors that the newest keyframe still sees are candidates, the
+    N_KEPT most observed are kept (their points become variables of the prior)."""
+    run = solved(N_KEPT)
+    est = run["est"]
+    kf0 = est.window[0].id
+    values1 = gtsam.Values(est.values)
+    chunk = run["chunk"]
+    anchored = {j for j, c in chunk.items() if est.lmk.first[c] == kf0}
+    P1 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
+    sel = [f for f, kids, _ in est.factors.items if kf0 in kids or not kids]
+    est.marginalise_oldest()
+    kept = {int(est.lmk.kept_key[c]): j for j, c in chunk.items() if est.lmk.kept_key[c] >= 0}
+    return dict(run=run, est=est, kf0=kf0, values1=values1, anchored=anchored, P1=P1, sel=sel, kept=kept)
+
+
+@pytest.fixture(scope="module")
+def kept_run():
+    # without the 1e-9 ridge on the landmark blocks (see the batch-step test below)
+    import vio.estimator.vision as vision_mod
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(vision_mod, "LANDMARK_RIDGE", 0.0)
+        return kept_marginalised()
+
+
+def test_kept_landmarks_are_the_most_observed_continuing_tracks(kept_run):
+    est, kept, anchored = kept_run["est"], kept_run["kept"], kept_run["anchored"]
+    assert len(kept) == N_KEPT and est.counters.landmarks_kept == N_KEPT
+    assert set(kept.values()) <= anchored
+    # keyframe 2 misses every 5th landmark: those have 3 observations, the others 4
+    assert all(j % 5 != 0 for j in kept.values())
+    assert est.kept == sorted(kept) and all(est.lmk.state[kept_run["run"]["chunk"][j]] == ACTIVE
+                                            for j in kept.values())
+    assert est.counters.chunks_consumed == len(anchored) - N_KEPT
+
+
+def test_kept_landmark_prior_equals_gtsam_elimination(kept_run):
+    """The prior after marginalising keyframe 0 with kept landmarks, against GTSAM: the
+    factors on keyframe 0 and the global ones, the vision of the consumed chunks (every
+    observation) and keyframe 0's own observations of the kept landmarks; keyframe 0 and
+    the consumed landmarks eliminated. The kept points stay, as variables of the prior."""
+    k, est, run = kept_run, kept_run["est"], kept_run["run"]
+    kept_j = [k["kept"][key] for key in est.kept]
+    consumed = k["anchored"] - set(kept_j)
+    obs = [o for o in run["obs"] if o[1] in consumed or (o[1] in kept_j and o[0] == k["kf0"])]
+    graph, vals = reference(est, obs, k["P1"].__getitem__, k["sel"], consumed | set(kept_j), k["values1"])
+    pr = est.prior
+    keep = state_keys([1, 2, 3])
+    assert list(pr.keys) == keep + [L(key) for key in est.kept]
+    assert list(pr.dims) == [6, 3, 6] * 3 + [1] + [3] * N_KEPT
+    elim = ordering([X(k["kf0"]), V(k["kf0"]), B(k["kf0"])] + [L(j) for j in sorted(consumed)])
+    _, rest = graph.linearize(vals).eliminatePartialSequential(elim)
+    ref_keys = keep + [L(j) for j in kept_j]
+    present = [i for i, key in enumerate(ref_keys) if rest.keys().count(key)]
+    dims = list(pr.dims)
+    Hs, gs = dense(rest, [ref_keys[i] for i in present], [dims[i] for i in present])
+    idx = np.concatenate([np.arange(pr.offset(pr.keys[i]), pr.offset(pr.keys[i]) + dims[i]) for i in present])
+    Hr = np.zeros_like(pr.H)
+    gr = np.zeros_like(pr.g)
+    Hr[np.ix_(idx, idx)] = Hs
+    gr[idx] = gs
+    eh, eg = mat_err(pr.H, Hr), vec_err(pr.g, gr, Hr)
+    print(f"kept-landmark prior H err {eh:.2e}, g err {eg:.2e} over {len(present)} keys")
+    assert eh < 1e-6 and eg < 1e-6
+    assert all(rest.keys().count(L(j)) for j in kept_j)      # the kept points are in it
+
+
+def test_step_after_marginalising_with_kept_landmarks_equals_the_batch_step(kept_run, monkeypatch):
+    """Marginalisation is exact at its linearisation point, so the first Gauss-Newton step of
+    the window after it (prior, kept points as dense variables, the other landmarks
+    eliminated) is the step of the whole batch - every factor, keyframe 0 and every landmark
+    in it - on the variables the window still has. A kept point whose later observations were
+    dropped, or counted twice, or whose prior rows were misplaced, fails this.
+    The window converged in its first step, so this one is second-order small: the 1e-9
+    ridge on each eliminated landmark block (in the first solve and the marginalisation) alone
+    is 1.5e-6 of it (measured, with and without kept points alike), so it is 0 for this
+    window (then 2e-7)."""
+    import vio.estimator.vision as vision_mod
+    monkeypatch.setattr(vision_mod, "LANDMARK_RIDGE", 0.0)
+    k, est, run = kept_run, kept_run["est"], kept_run["run"]
+    est.lam = 0.0                          # Gauss-Newton (optimise clamps it at the end of a frame)
+    res, calls = optimise_spied(est)
+    c = calls[0]
+    assert c["lam"] == 0.0 and c["free"].all() and res.status == "estimating"
+    graph, vals = reference(est, run["obs"], k["P1"].__getitem__, run["factors0"], set(range(N_LMK)), k["values1"])
+    keys = state_keys([0, 1, 2, 3]) + [L(j) for j in range(N_LMK)]
+    Lam, eta = dense(graph.linearize(vals), keys, [6, 3, 6] * 4 + [1] + [3] * N_LMK)
+    sol = np.linalg.solve(Lam, eta)
+    pos = {key: i for i, key in enumerate(keys)}
+    starts = np.cumsum([0] + [6, 3, 6] * 4 + [1] + [3] * N_LMK)
+    want = state_keys([1, 2, 3]) + [L(k["kept"][key]) for key in est.kept]
+    ref = np.concatenate([sol[starts[pos[key]]:starts[pos[key] + 1]] for key in want])
+    n = 15 * 3 + 1 + 3 * N_KEPT
+    assert c["dx"].shape == (n,)
+    sub = np.concatenate([np.arange(starts[pos[key]], starts[pos[key] + 1]) for key in want])
+    ex = vec_err(c["dx"], ref, Lam[np.ix_(sub, sub)], power=0.5)
+    print(f"step after marginalisation with kept points: err {ex:.2e} (D^1/2 units)")
+    assert ex < 1e-6

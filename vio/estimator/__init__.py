@@ -9,7 +9,9 @@ What it does
 - T(0): the time parameters theta = [td, (k_exposure), (clock drift rate), (line time)],
   shared by the window, with a random walk applied between frames (drift tracking).
   C(0): the camera extrinsic T_bc when the `extrinsics` model is on.
-- Landmarks are explicit world points, one variable per track chunk (landmarks.py).
+- Landmarks are explicit world points, one variable per track chunk (landmarks.py). Up to
+  window.kept_landmarks of them outlive their chunk's first keyframe as points L(k) of the
+  dense system and the prior (OpenVINS's SLAM features): a long track stays one point.
 
 Why our own window instead of gtsam.*FixedLagSmoother
 - Per-observation Python factors cost ~45 us each to linearise (measured with gtsam 4.3.0),

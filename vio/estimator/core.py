@@ -15,7 +15,7 @@ import time
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, C, T, V, X
+from gtsam.symbol_shorthand import B, C, L, T, V, X
 
 from vio.factors.imu import ImuBuffer
 
@@ -72,6 +72,10 @@ class Estimator:
         if self.ext:
             self.values.insert(C(0), self.T_bc0)
         self.window: list[Keyframe] = []
+        # kept landmarks (window.kept_landmarks): the keys k of the points L(k) in the values
+        # and the prior, in layout order (vio.estimator.landmarks)
+        self.kept: list[int] = []
+        self.max_kept = int(cfg["window"]["kept_landmarks"])
         self.factors = FactorSet()
         self.prior: Prior | None = None
         self.next_id = 0
@@ -276,6 +280,17 @@ class Estimator:
     def _build_obs(self):
         return self.vision.build(self.window, self.lmk, self._predicted_velocity)
 
+    def _layout(self):
+        return win.layout(self.window, self.tm.n, self.ext, self.kept)
+
+    def _kept_rows(self, ob, off):
+        """(which of ob's landmarks are kept ones, their rows (K, 3) in the layout off)."""
+        keys = self.lmk.kept_key[ob["uniq"]]
+        km = keys >= 0
+        lrows = np.array([np.arange(off[L(int(k))][0], off[L(int(k))][0] + 3) for k in keys[km]],
+                         np.int64).reshape(-1, 3)
+        return km, lrows
+
     def _predicted_velocity(self, ws, P_w):
         Rs, ps = win.pose_arrays(self.values, self.window)
         vw = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window])
@@ -286,12 +301,13 @@ class Estimator:
                 om[w] = rates[0]
         return predicted_image_velocity(ws, P_w, Rs, ps, vw, om, self.T_bc())
 
-    def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None):
+    def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None,
+                mask_obs=None):
         Rs, ps = win.pose_arrays(values, self.window)
         Tbc = values.atPose3(C(0)) if self.ext else self.T_bc0
         return self.vision.linearise(ob, Rs, ps, Tbc, np.asarray(values.atVector(T(0)), float), P,
                                      self.n_glob if n_glob is None else n_glob, want_jac=want_jac,
-                                     mask_lm=mask_lm, theta_free=theta_free)
+                                     mask_lm=mask_lm, theta_free=theta_free, mask_obs=mask_obs)
 
     def _whitened_errors(self, ob, P):
         Rs, ps = win.pose_arrays(self.values, self.window)
@@ -336,25 +352,35 @@ class Estimator:
         P = self.lmk.P[ob["uniq"]].copy()
         if ob["w"].size:
             ob, P = self._presolve_gate(ob, P)
-        off, N = win.layout(self.window, self.tm.n, self.ext)
+        off, N = self._layout()
         vidx = win.vision_rows(len(self.window), self.n_glob)
         th0 = STATE_DIM * len(self.window)
         free = np.ones(N, bool)
         gate = {"status": "fixed" if self.td_mode != "online" else None, "excitation": 0.0}
+        km, lrows = self._kept_rows(ob, off)
+        kept_at = np.nonzero(km)[0]
+        kept_keys = [L(int(k)) for k in self.lmk.kept_key[ob["uniq"][kept_at]]]
 
         def linearise(x, it):
             values, P = x
             cost_v, vis = self._vision(ob, values, P, theta_free=True)
+            vis, kept_blocks = VisionTerm.split_kept(vis, km)
             Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
             Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior")
             Hp, gp, cost_p = self._prior_system(values, off, N)
-            H = Hf + Hp
-            g = gf + gp
+            # the non-vision part (H_nonvis) holds the kept landmarks' vision too: they are
+            # dense variables, not eliminated; the clock-step test gets it without them
+            Hn, gn = Hf + Hp, gf + gp
+            Hfp, gfp = (Hn.copy(), gn.copy()) if kept_at.size else (Hn, gn)
+            VisionTerm.add_kept(Hn, gn, kept_blocks, vidx, lrows)
+            H = Hn.copy()
+            g = gn.copy()
             H[np.ix_(vidx, vidx)] += Hv
             g[vidx] += gv
             if it == 0:
                 # the gate: the window's own td information, the prior's td taken out
                 Hw = (Hf - Hth) + self._prior_system(values, off, N, drop_theta=True)[0]
+                VisionTerm.add_kept(Hw, np.zeros(N), kept_blocks, vidx, lrows)
                 Hw[np.ix_(vidx, vidx)] += Hv
                 sigma_win = window_td_sigma(Hw, th0, self.tm.n)
                 gate["excitation"] = self.tm.excitation(sigma_win)
@@ -362,7 +388,7 @@ class Estimator:
                     gate["status"] = self.tm.gate(sigma_win)
                 if gate["status"] not in ("estimating", "step"):
                     free[th0:th0 + self.tm.n] = False
-            return Linearised(H, g, vis, Hf + Hp, gf + gp, cost_v + cost_f + cost_p, cost_v)
+            return Linearised(H, g, vis, Hn, gn, cost_v + cost_f + cost_p, cost_v, Hfp, gfp)
 
         def cost(x):
             values, P = x
@@ -370,7 +396,12 @@ class Estimator:
                     + self._prior_cost(values))
 
         def retract(x, dx, dP):
-            return x[0].retract(win.to_vector_values(dx, off)), x[1] + dP
+            vals = x[0].retract(win.to_vector_values(dx, off))
+            P = x[1].copy()
+            P[~km] += dP
+            for i, key in zip(kept_at, kept_keys):     # kept points: their step is in dx
+                P[i] = vals.atVector(key)
+            return vals, P
 
         td_start = float(self.theta()[0])
         wc = self.cfg["window"]
@@ -386,10 +417,12 @@ class Estimator:
         self.values = values
         status = gate["status"]
         self.lmk.P[ob["uniq"]] = P
+        for k in self.kept:          # kept points the window no longer sees moved with the prior
+            self.lmk.P[self.lmk.chunk_of_key(k)] = values.atVector(L(k))
         e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
         if status == "estimating" and self.cfg["td"]["detect_steps"]:
             ob_in, P_in = self.vision.frame_inliers(ob, P, e2)
-            if self._clock_step(ob_in, values, P_in, (last.H_nonvis, last.g_nonvis)):
+            if self._clock_step(ob_in, values, P_in, (last.H_factors, last.g_factors)):
                 status = "step"
         bad = self.vision.outliers(e2, depth)
         if bad.any():
@@ -432,9 +465,10 @@ class Estimator:
         """Run the clock-step test (vio.estimator.timemodel.ClockSteps); on a step, the frames
         before its onset keep the offset from before the step's first frames entered, and td
         is re-opened in the prior."""
-        off, N = win.layout(self.window, self.tm.n, self.ext)
+        off, N = self._layout()
         vidx = win.vision_rows(len(self.window), self.n_glob)
-        # the vision with one more global dim: the newest frames' own td change
+        # the vision with one more global dim: the newest frames' own td change (every
+        # landmark eliminated, kept ones too: nonvis holds only their prior information)
         lin = lambda ob2, vals2: self._vision(ob2, vals2, P, n_glob=self.n_glob + 1)[1]  # noqa: E731
         found = self.clock.detect(lambda k: split_td(lin, ob, values, k, nonvis, len(self.window),
                                                      N, vidx, self.tm.n),
@@ -485,29 +519,40 @@ class Estimator:
         kf0 = self.window[0]
         holding = self.td_mode == "online" and self.status != "estimating" and self.prior is not None
         var_before = float(self._prior_theta_cov()[0, 0]) if holding else None
-        off, N = win.layout(self.window, self.tm.n, self.ext)
+        ob = self._build_obs()
+        self._keep_landmarks(ob, kf0)
+        off, N = self._layout()
         vidx = win.vision_rows(len(self.window), self.n_glob)
         sel = self.factors.marginal_selection(kf0.id)
         Hf, gf, _ = self.factors.system(self.values, off, N, sel=sel)
         Hp, gp, _ = self._prior_system(self.values, off, N)
         H = Hf + Hp
         g = gf + gp
-        # vision: chunks whose first keyframe is kf0 (active ones are consumed)
-        ob = self._build_obs()
+        # vision: chunks whose first keyframe is kf0 (active ones are consumed, every
+        # observation of them), and kf0's own observations of kept landmarks
         if ob["uniq"].size:
-            consumed = (self.lmk.first[ob["uniq"]] == kf0.id)
+            P = self.lmk.P[ob["uniq"]]
+            theta_free = self.status == "estimating"
+            kept = self.lmk.kept_key[ob["uniq"]] >= 0
+            consumed = (self.lmk.first[ob["uniq"]] == kf0.id) & ~kept
             if consumed.any():
-                P = self.lmk.P[ob["uniq"]]
-                _, vis = self._vision(ob, self.values, P, mask_lm=consumed,
-                                      theta_free=(self.status == "estimating"))
+                _, vis = self._vision(ob, self.values, P, mask_lm=consumed, theta_free=theta_free)
                 keep_l = vis["lm_used"]
                 for k in ("Hll", "gl", "Bm"):
                     vis[k] = vis[k][keep_l]
                 Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
                 H[np.ix_(vidx, vidx)] += Hv
                 g[vidx] += gv
-                self._record_residuals(ob, P, consumed)
+                self._record_residuals(ob, P, consumed[ob["lm"]])
                 self.lmk.consume(ob["uniq"][consumed], self.counters)
+            at0 = (ob["w"] == 0) & kept[ob["lm"]]
+            if at0.any():
+                km, lrows = self._kept_rows(ob, off)
+                _, vis = self._vision(ob, self.values, P, mask_obs=at0, theta_free=theta_free)
+                H[np.ix_(vidx, vidx)] += vis["Hxx"]
+                g[vidx] += vis["gx"]
+                VisionTerm.add_kept(H, g, VisionTerm.split_kept(vis, km)[1], vidx, lrows)
+                self._record_residuals(ob, P, at0)
         # pending chunks anchored at kf0 lose that observation and stay pending
         if ((kf0.chunk >= 0) & (self.lmk.state[kf0.chunk] == PENDING)).any():
             pose0 = self.values.atPose3(X(kf0.id)).compose(self.T_bc())
@@ -515,7 +560,9 @@ class Estimator:
         else:
             R0 = c0 = None
         self.lmk.oldest_leaves(kf0, self.window[1].id, R0, c0, self.counters)
-        self.prior = marginal_prior(H, g, self.window[1:], self.tm.n, self.ext, self.values)
+        self.prior = marginal_prior(H, g, self.window[1:], self.tm.n, self.ext, self.values,
+                                    [L(k) for k in self.kept])
+        self._retire_landmarks(self.window[1:])
         if holding:
             # While held, td must not be learnt - not even through its correlation with
             # states that the zero-velocity anchor pins: its variance may only grow.
@@ -530,9 +577,45 @@ class Estimator:
         self.lmk.forget_gone_tracks(self.window)
         self.times.marginalise += time.perf_counter() - t0
 
-    def _record_residuals(self, ob, P, lm_mask):
-        """Final residuals of observations leaving the window, for `vio diagnose`."""
-        sel = lm_mask[ob["lm"]]
+    def _keep_landmarks(self, ob, kf0):
+        """Of the chunks kf0 anchors, those whose track the newest frame still sees become
+        kept landmarks (most observed first, up to window.kept_landmarks in all): their
+        points enter the values now and the prior at this marginalisation."""
+        room = self.max_kept - len(self.kept)
+        if room <= 0 or not ob["uniq"].size:
+            return
+        u = ob["uniq"]
+        newest = self.window[-1].chunk
+        cand = ((self.lmk.first[u] == kf0.id) & (self.lmk.kept_key[u] < 0)
+                & np.isin(u, newest[newest >= 0]))
+        if not cand.any():
+            return
+        n_obs = np.bincount(ob["lm"], minlength=u.size)
+        pick = np.nonzero(cand)[0]
+        pick = pick[np.argsort(-n_obs[pick], kind="stable")][:room]
+        for i in pick:
+            c = int(u[i])
+            k = self.lmk.keep(c)
+            self.values.insert(L(k), self.lmk.P[c].copy())
+            self.kept.append(k)
+            self.counters.landmarks_kept += 1
+
+    def _retire_landmarks(self, window: list):
+        """Kept landmarks no frame of `window` observes leave the prior (marginalised out)."""
+        if not self.kept:
+            return
+        seen = set(np.concatenate([kf.chunk for kf in window]).tolist()) if window else set()
+        for k in list(self.kept):
+            c = self.lmk.chunk_of_key(k)
+            if c in seen:
+                continue
+            self.prior.marginalise([L(k)])
+            self.values.erase(L(k))
+            self.kept.remove(k)
+            self.lmk.retire(c, self.counters)
+
+    def _record_residuals(self, ob, P, sel):
+        """Final residuals of the observations sel of ob leaving the window, for `vio diagnose`."""
         if not sel.any():
             return
         Rs, ps = win.pose_arrays(self.values, self.window)

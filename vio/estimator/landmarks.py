@@ -9,7 +9,14 @@ anchor observation is treated as exact).
 Owns: the chunk table (point, state, first keyframe, track, whether it has an initial
 point), the per-track memory (current chunk, last point, the seed ray from before the
 window) and triangulation. Must not touch: values, factors, the prior; poses come in as
-arrays. Chunk states: 0 free slot / dead, 1 pending (not triangulated), 2 active."""
+arrays. Chunk states: 0 free slot / dead, 1 pending (not triangulated), 2 active.
+
+A *kept* chunk (window.kept_landmarks) is not consumed with its first keyframe: its point
+becomes a variable of the prior (key L(kept_key), OpenVINS's SLAM features) and the track
+goes on adding observations to it, so a point seen for longer than the window is still
+one point - the information a long track carries about td and scale (measured: a track
+cut per window loses ~80 % of a 1.4 m/s slalom's td information). It is retired (its
+point marginalised out of the prior) once no window frame observes it."""
 from __future__ import annotations
 
 import numpy as np
@@ -28,7 +35,9 @@ class Landmarks:
         self.first = np.zeros(0, np.int64)
         self.track = np.zeros(0, np.int64)
         self.has_init = np.zeros(0, bool)
+        self.kept_key = np.zeros(0, np.int64)   # -1, or the id of the chunk's prior variable L(id)
         self.n = 0
+        self.next_key = 0
         self.track_chunk: dict[int, int] = {}
         self.track_point: dict[int, np.ndarray] = {}
         self.track_seed: dict[int, tuple] = {}   # track -> (camera centre, world ray) before the window
@@ -38,7 +47,7 @@ class Landmarks:
             cap = max(1024, 2 * self._cap)
             for name, dt, shape in (("P", float, (cap, 3)), ("state", np.int8, (cap,)),
                                     ("first", np.int64, (cap,)), ("track", np.int64, (cap,)),
-                                    ("has_init", bool, (cap,))):
+                                    ("has_init", bool, (cap,)), ("kept_key", np.int64, (cap,))):
                 old = getattr(self, name)
                 new = np.zeros(shape, dt)
                 new[: old.shape[0]] = old
@@ -52,6 +61,7 @@ class Landmarks:
         # (a slot can be a reused one after compact: everything is set here)
         self.P[c] = 0.0 if P is None else P
         self.has_init[c] = P is not None
+        self.kept_key[c] = -1
         return c
 
     def attach(self, kf):
@@ -141,7 +151,8 @@ class Landmarks:
             kf.chunk[j] = -1
         cnt = np.bincount(ob["lm"][~bad], minlength=len(ob["uniq"]))
         for li in np.nonzero(cnt < 2)[0]:
-            self.state[ob["uniq"][li]] = PENDING
+            if self.kept_key[ob["uniq"][li]] < 0:      # a kept point has its prior
+                self.state[ob["uniq"][li]] = PENDING
 
     def frame_dropped(self, window: list, b, c):
         """Frame b left the window without its observations (no keyframe, c is the frame
@@ -160,9 +171,28 @@ class Landmarks:
             for ch in kf.chunk[kf.chunk >= 0].tolist():
                 cnt[ch] = cnt.get(ch, 0) + 1
         for ch in set(b.chunk[b.chunk >= 0].tolist()):
-            if self.state[ch] == ACTIVE and cnt.get(ch, 0) < 2:
+            if self.state[ch] == ACTIVE and cnt.get(ch, 0) < 2 and self.kept_key[ch] < 0:
                 self.state[ch] = PENDING
                 self.has_init[ch] = True
+
+    def keep(self, c: int) -> int:
+        """Chunk c outlives its first keyframe: its point becomes the prior variable
+        L(returned key) and it anchors no keyframe any more."""
+        k = self.next_key
+        self.next_key += 1
+        self.kept_key[c] = k
+        self.first[c] = -1
+        return k
+
+    def chunk_of_key(self, key: int) -> int:
+        return int(np.nonzero(self.kept_key[: self.n] == key)[0][0])
+
+    def retire(self, c: int, counters):
+        """Kept chunk c leaves the prior (no window frame observes it any more)."""
+        self.track_point[int(self.track[c])] = self.P[c].copy()
+        self.kept_key[c] = -1
+        self.state[c] = 0
+        counters.landmarks_retired += 1
 
     def consume(self, chunks: np.ndarray, counters):
         """Chunks marginalised with their first keyframe: their tracks keep the point."""
@@ -217,7 +247,7 @@ class Landmarks:
             return
         remap = np.full(n, -1, np.int64)
         remap[live] = np.arange(live.size)
-        for name in ("P", "state", "first", "track", "has_init"):
+        for name in ("P", "state", "first", "track", "has_init", "kept_key"):
             a = getattr(self, name)
             a[:live.size] = a[live]
         for kf in window:

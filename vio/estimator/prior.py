@@ -138,11 +138,11 @@ class Prior:
 
 
 def marginal_prior(H: np.ndarray, g: np.ndarray, rest: list, n_theta: int, ext: bool,
-                   values: gtsam.Values) -> Prior:
+                   values: gtsam.Values, kept: list = ()) -> Prior:
     """The prior after marginalising the oldest keyframe: (H, g) are the normal equations of
     everything touching it, in the window's layout (its 15 dims first); the Schur complement
-    of those dims is the prior on the rest of the window (keyframes `rest`, then theta and the
-    extrinsic), linearised at values."""
+    of those dims is the prior on the rest of the window (keyframes `rest`, then theta, the
+    extrinsic and the kept landmarks' points, keys `kept`), linearised at values."""
     Hn, gn, _ = schur_eliminate(H, g, np.arange(0, STATE_DIM))
     keys, dims = [], []
     for kf in rest:
@@ -154,4 +154,6 @@ def marginal_prior(H: np.ndarray, g: np.ndarray, rest: list, n_theta: int, ext: 
     if ext:
         keys.append(C(0))
         dims.append(6)
+    keys += list(kept)
+    dims += [3] * len(kept)
     return Prior.at(keys, dims, Hn, gn, values)

@@ -28,6 +28,8 @@ class Counters:
     obs_unused_pending: int = 0
     chunks_rejected_depth: int = 0
     chunks_consumed: int = 0
+    landmarks_kept: int = 0         # chunks that outlived their first keyframe (window.kept_landmarks)
+    landmarks_retired: int = 0      # ... and left the prior once no window frame saw them
     recuts: int = 0
     frames_dropped_not_keyframe: int = 0
     static_intervals: int = 0

@@ -77,8 +77,10 @@ def marginal_cov(H, free, want_rows):
 @dataclass
 class Linearised:
     """The window's normal equations at one linearisation point: the landmark-reduced (H, g),
-    the vision blocks (for the landmark back-substitution), the non-vision part (H_nonvis,
-    g_nonvis: GTSAM factors + prior), the cost there and the vision's share of it."""
+    the vision blocks of the eliminated landmarks (for the back-substitution), the part
+    without them (H_nonvis, g_nonvis: GTSAM factors + prior + the kept landmarks' vision),
+    the cost there and the vision's share of it, and (H_factors, g_factors): GTSAM factors
+    + prior alone (None: the same as H_nonvis)."""
     H: np.ndarray
     g: np.ndarray
     vis: dict
@@ -86,6 +88,12 @@ class Linearised:
     g_nonvis: np.ndarray
     cost: float
     cost_vision: float
+    H_factors: np.ndarray | None = None
+    g_factors: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.H_factors is None:
+            self.H_factors, self.g_factors = self.H_nonvis, self.g_nonvis
 
 
 def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, vidx, N):

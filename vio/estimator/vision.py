@@ -93,13 +93,16 @@ class VisionTerm:
 
     # ------------------------------------------------------------------ linearisation
     def linearise(self, ob, Rs, ps, Tbc, theta, P, n_glob: int, want_jac=True, mask_lm=None,
-                  theta_free=True):
+                  theta_free=True, mask_obs=None):
         """Whitened, robustly weighted vision terms at body poses (Rs, ps), extrinsic Tbc,
-        time parameters theta and points P. Returns the robust cost and (with want_jac) the
-        blocks: Hll, gl (per landmark), Bm (pose/global x landmark), Hxx, gx over [pose dims of
-        all slots, global dims (n_glob)]."""
+        time parameters theta and points P (of the observations of the landmarks mask_lm, or
+        the observations mask_obs; default all). Returns the robust cost and (with want_jac)
+        the blocks: Hll, gl (per landmark), Bm (pose/global x landmark), Hxx, gx over [pose
+        dims of all slots, global dims (n_glob)]."""
         nW = Rs.shape[0]
         sel = slice(None) if mask_lm is None else mask_lm[ob["lm"]]
+        if mask_obs is not None:
+            sel = mask_obs
         w = ob["w"][sel]
         lm = ob["lm"][sel]
         lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm],
@@ -153,6 +156,28 @@ class VisionTerm:
         Hxx[6 * nW:, 6 * nW:] = Og[ig, ig]
         gx[6 * nW:] = -Og[ig, ir]
         return cost, dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
+
+    @staticmethod
+    def split_kept(vis: dict, kept: np.ndarray):
+        """(the vision blocks of the landmarks to eliminate, the blocks (Hll, gl, Bm) of the
+        kept ones): a kept landmark is a variable of the dense system (it is in the prior)."""
+        e = ~kept
+        ve = dict(vis, Hll=vis["Hll"][e], gl=vis["gl"][e], Bm=vis["Bm"][e])
+        return ve, (vis["Hll"][kept], vis["gl"][kept], vis["Bm"][kept])
+
+    @staticmethod
+    def add_kept(H: np.ndarray, g: np.ndarray, blocks, vidx: np.ndarray, lrows: np.ndarray):
+        """Add the kept landmarks' vision blocks (split_kept) to the dense system (H, g):
+        lrows (K, 3) are their rows, vidx the rows of the vision's pose/global dims."""
+        Hll, gl, Bm = blocks
+        if not lrows.shape[0]:
+            return
+        H[lrows[:, :, None], lrows[:, None, :]] += Hll        # rows distinct: no lost adds
+        g[lrows] += gl
+        lr = lrows.ravel()
+        Bt = Bm.transpose(1, 0, 2).reshape(Bm.shape[1], -1)   # (D, 3K)
+        H[np.ix_(vidx, lr)] += Bt
+        H[np.ix_(lr, vidx)] += Bt.T
 
     @staticmethod
     def damped_landmark_blocks(vis: dict, lam: float = 0.0) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 Owns: the Keyframe dataclass and the mapping from GTSAM keys to rows of the dense system
 (15 rows per keyframe: pose 6, velocity 3, bias 6; then the global block: the time
-parameters theta, and the camera extrinsic when it is a state). Must not touch: values,
+parameters theta, and the camera extrinsic when it is a state; then 3 rows per kept
+landmark point L(k)). Must not touch: values,
 factors, the prior (vio.estimator.core owns them)."""
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, C, T, V, X
+from gtsam.symbol_shorthand import B, C, L, T, V, X
 
 STATE_DIM = 15          # per keyframe: pose (6, GTSAM tangent [rot, trans]), velocity (3), bias (6)
 
@@ -34,8 +35,9 @@ class Keyframe:
         return self.t_cam + self.s_lin
 
 
-def layout(window: list, n_theta: int, ext: bool):
-    """key -> (first row, dims) for every variable of the window, and the system size."""
+def layout(window: list, n_theta: int, ext: bool, kept: list = ()):
+    """key -> (first row, dims) for every variable of the window, and the system size; the
+    kept landmarks' points L(k) (k in `kept`, 3 rows each) come last."""
     off = {}
     for w, kf in enumerate(window):
         off[X(kf.id)] = (STATE_DIM * w, 6)
@@ -45,7 +47,10 @@ def layout(window: list, n_theta: int, ext: bool):
     off[T(0)] = (n, n_theta)
     if ext:
         off[C(0)] = (n + n_theta, 6)
-    return off, n + n_theta + (6 if ext else 0)
+    n += n_theta + (6 if ext else 0)
+    for i, k in enumerate(kept):
+        off[L(k)] = (n + 3 * i, 3)
+    return off, n + 3 * len(kept)
 
 
 def rows(off: dict, keys) -> np.ndarray:
