@@ -95,10 +95,11 @@ def simulate():
     return ImuBuffer(ti, gyro, accel), pts, frames, rng
 
 
-def build(kept_landmarks=0):
+def build(kept_landmarks=0, kept_sigma_rel=1.0):
     """The estimator's window, through its public construction path (as vio.pipeline)."""
     imu, pts, frames, rng = simulate()
-    cfg = load_config(CFG, {"window": {"kept_landmarks": kept_landmarks}})
+    cfg = load_config(CFG, {"window": {"kept_landmarks": kept_landmarks,
+                                       "kept_max_sigma_rel": kept_sigma_rel}})
     est = Estimator(cfg, imu, ImuCalib(), T_BC.matrix(), FOCAL, [], False, TD_INIT, "online")
     kfs = []
     for k, (tc, ids, z, v) in enumerate(frames):
@@ -216,10 +217,10 @@ def optimise_spied(est):
     return res, calls
 
 
-def solved(kept_landmarks=0):
+def solved(kept_landmarks=0, kept_sigma_rel=1.0):
     """The window built, and optimise() run once (one Gauss-Newton iteration, see CFG) with
     its reduced system captured at the damped_step call."""
-    est, obs = build(kept_landmarks)
+    est, obs = build(kept_landmarks, kept_sigma_rel)
     values0 = gtsam.Values(est.values)
     chunk = {j: est.lmk.track_chunk[j] for j in range(N_LMK)}
     P0 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
@@ -477,3 +478,15 @@ def test_step_after_marginalising_with_kept_landmarks_equals_the_batch_step(kept
     ex = vec_err(c["dx"], ref, Lam[np.ix_(sub, sub)], power=0.5)
     print(f"step after marginalisation with kept points: err {ex:.2e} (D^1/2 units)")
     assert ex < 1e-6
+
+
+def test_only_points_the_window_pins_are_kept():
+    """window.kept_max_sigma_rel: a point whose weakest direction (from its window
+    observations) is not pinned to that fraction of its distance is consumed, not kept. Here
+    the points' depths are known to ~1-3 % (4 keyframes over 0.3 s, 3-6 m, 1 px): at 0.1 %
+    none qualifies, at 5 % all of the N_KEPT most observed do."""
+    for rel, n_kept in ((1e-3, 0), (0.05, N_KEPT)):
+        est = solved(N_KEPT, rel)["est"]
+        est.marginalise_oldest()
+        assert est.counters.landmarks_kept == n_kept and len(est.kept) == n_kept
+        assert est.counters.chunks_consumed == N_LMK - N_LATE - n_kept

@@ -24,6 +24,7 @@ from .imu_term import ImuTerm
 from .factor_set import FactorSet
 from .keyframes import StartWindow, keep_as_keyframe
 from .landmarks import PENDING, Landmarks
+from .linalg import inv3
 from .prior import Prior, marginal_prior
 from .recut import recut_window
 from .results import Counters, StageTimes, StepResult
@@ -31,7 +32,7 @@ from .solver import Linearised, levenberg_marquardt, newest_marginals
 from .stillness import Stillness
 from .steps import ClockSteps, freeze_before, split_td
 from .timemodel import TimeModel, window_td_sigma
-from .vision import VisionTerm, measured_image_velocities, predicted_image_velocity
+from .vision import LANDMARK_RIDGE, VisionTerm, measured_image_velocities, predicted_image_velocity
 from .window import STATE_DIM, Keyframe
 
 # The gauge of the first keyframe: position and yaw are unobservable in VIO, so they are fixed
@@ -76,6 +77,7 @@ class Estimator:
         # and the prior, in layout order (vio.estimator.landmarks)
         self.kept: list[int] = []
         self.max_kept = int(cfg["window"]["kept_landmarks"])
+        self.kept_sigma_rel = float(cfg["window"]["kept_max_sigma_rel"])
         self.factors = FactorSet()
         self.prior: Prior | None = None
         self.next_id = 0
@@ -578,9 +580,14 @@ class Estimator:
         self.times.marginalise += time.perf_counter() - t0
 
     def _keep_landmarks(self, ob, kf0):
-        """Of the chunks kf0 anchors, those whose track the newest frame still sees become
-        kept landmarks (most observed first, up to window.kept_landmarks in all): their
-        points enter the values now and the prior at this marginalisation."""
+        """Of the chunks kf0 anchors, those whose track the newest frame still sees and whose
+        point the window's observations pin (its weakest direction, mostly the depth, to
+        window.kept_max_sigma_rel x its distance) become kept landmarks, most observed first,
+        up to window.kept_landmarks in all: their points enter the values now and the prior
+        at this marginalisation. Why the pinning: the prior is linear in the point, and a
+        depth known to a few % is far from linear there - kept anyway, such points biased
+        the scale (+0.5 % on a 1.4 m/s slalom, ATE 0.046 -> 0.078 m); only points pinned to
+        1 % kept the scale (+0.1 %) and most of the td information."""
         room = self.max_kept - len(self.kept)
         if room <= 0 or not ob["uniq"].size:
             return
@@ -590,6 +597,12 @@ class Estimator:
                 & np.isin(u, newest[newest >= 0]))
         if not cand.any():
             return
+        P = self.lmk.P[u]
+        _, vis = self._vision(ob, self.values, P, mask_lm=cand)
+        sig = np.sqrt(np.linalg.eigvalsh(inv3(vis["Hll"][cand] + LANDMARK_RIDGE * np.eye(3)[None]))[:, -1])
+        c0 = self.values.atPose3(X(kf0.id)).compose(self.T_bc()).translation()
+        pinned = sig <= self.kept_sigma_rel * np.linalg.norm(P[cand] - c0, axis=1)
+        cand[np.nonzero(cand)[0][~pinned]] = False
         n_obs = np.bincount(ob["lm"], minlength=u.size)
         pick = np.nonzero(cand)[0]
         pick = pick[np.argsort(-n_obs[pick], kind="stable")][:room]

@@ -7,6 +7,7 @@ landmark point L(k)). Must not touch: values,
 factors, the prior (vio.estimator.core owns them)."""
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import gtsam
@@ -83,6 +84,7 @@ def to_vector_values(dx: np.ndarray, off: dict) -> gtsam.VectorValues:
     return vv
 
 
+@functools.lru_cache(maxsize=4096)      # ~350,000 calls a 30 s run (the prior's dx), ~1 us each
 def _kind(key) -> str:
     """The type of a window variable from its symbol: X, C Pose3; B ConstantBias; else vector."""
     sym = gtsam.Symbol(key).chr()
