@@ -586,8 +586,9 @@ class Estimator:
         up to window.kept_landmarks in all: their points enter the values now and the prior
         at this marginalisation. Why the pinning: the prior is linear in the point, and a
         depth known to a few % is far from linear there - kept anyway, such points biased
-        the scale (+0.5 % on a 1.4 m/s slalom, ATE 0.046 -> 0.078 m); only points pinned to
-        1 % kept the scale (+0.1 %) and most of the td information."""
+        the scale (+0.6 % on a 1.4 m/s slalom, ATE 0.046 -> 0.078 m with 100 kept); pinned
+        to 1 % they kept the scale (+0.1 %) but real V1_01 gained less (ATE 41 -> 30 mm
+        instead of 20); 2 %: +0.1..0.3 %, V1_01 20-22 mm."""
         room = self.max_kept - len(self.kept)
         if room <= 0 or not ob["uniq"].size:
             return
