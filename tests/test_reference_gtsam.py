@@ -361,18 +361,25 @@ def test_marginalisation_prior_equals_gtsam_elimination():
     assert list(pr.keys) == keep and list(pr.dims) == [6, 3, 6] * 3 + [1]
     elim = ordering([X(kf0), V(kf0), B(kf0)] + [L(j) for j in sorted(anchored)])
     _, rest = graph.linearize(vals).eliminatePartialSequential(elim)
-    present = [k for k in keep if rest.keys().count(k)]
-    dims = dict(zip(keep, pr.dims))
-    Hs, gs = dense(rest, present, [dims[k] for k in present])
-    idx = np.concatenate([np.arange(pr.offset(k), pr.offset(k) + dims[k]) for k in present])
+    eh, eg, present = prior_errors(pr, rest, keep)
+    print(f"prior H err {eh:.2e}, g err {eg:.2e} over {len(present)} keys")
+    assert eh < 1e-6 and eg < 1e-6
+    assert {keep[i] for i in present} == {X(1), V(1), B(1), X(2), X(3), T(0)}
+
+
+def prior_errors(pr, rest, ref_keys):
+    """The prior pr against the factors GTSAM's elimination left (rest); ref_keys[i] is the
+    reference's key for the prior's i-th key. Returns (H error, g error, the indices of the
+    prior's keys that rest has: the others must be zero in pr too)."""
+    present = [i for i, key in enumerate(ref_keys) if rest.keys().count(key)]
+    Hs, gs = dense(rest, [ref_keys[i] for i in present], [pr.dims[i] for i in present])
+    idx = np.concatenate([np.arange(pr.offset(pr.keys[i]), pr.offset(pr.keys[i]) + pr.dims[i])
+                          for i in present])
     Hr = np.zeros_like(pr.H)
     gr = np.zeros_like(pr.g)
     Hr[np.ix_(idx, idx)] = Hs
     gr[idx] = gs
-    eh, eg = mat_err(pr.H, Hr), vec_err(pr.g, gr, Hr)
-    print(f"prior H err {eh:.2e}, g err {eg:.2e} over {len(present)} keys")
-    assert eh < 1e-6 and eg < 1e-6
-    assert set(present) == {X(1), V(1), B(1), X(2), X(3), T(0)}
+    return mat_err(pr.H, Hr), vec_err(pr.g, gr, Hr), present
 
 
 # ---------------------------------------------------------------- kept landmarks
@@ -432,16 +439,7 @@ def test_kept_landmark_prior_equals_gtsam_elimination(kept_run):
     assert list(pr.dims) == [6, 3, 6] * 3 + [1] + [3] * N_KEPT
     elim = ordering([X(k["kf0"]), V(k["kf0"]), B(k["kf0"])] + [L(j) for j in sorted(consumed)])
     _, rest = graph.linearize(vals).eliminatePartialSequential(elim)
-    ref_keys = keep + [L(j) for j in kept_j]
-    present = [i for i, key in enumerate(ref_keys) if rest.keys().count(key)]
-    dims = list(pr.dims)
-    Hs, gs = dense(rest, [ref_keys[i] for i in present], [dims[i] for i in present])
-    idx = np.concatenate([np.arange(pr.offset(pr.keys[i]), pr.offset(pr.keys[i]) + dims[i]) for i in present])
-    Hr = np.zeros_like(pr.H)
-    gr = np.zeros_like(pr.g)
-    Hr[np.ix_(idx, idx)] = Hs
-    gr[idx] = gs
-    eh, eg = mat_err(pr.H, Hr), vec_err(pr.g, gr, Hr)
+    eh, eg, present = prior_errors(pr, rest, keep + [L(j) for j in kept_j])
     print(f"kept-landmark prior H err {eh:.2e}, g err {eg:.2e} over {len(present)} keys")
     assert eh < 1e-6 and eg < 1e-6
     assert all(rest.keys().count(L(j)) for j in kept_j)      # the kept points are in it
