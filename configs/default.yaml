@@ -37,7 +37,7 @@ window:
   start_exit_min_speed_m_s: 0.3 # [m/s] ... at a speed of at least this
   kf_parallax_px: 20.0    # [px] a frame stays a keyframe if features moved this much since the last (0: every frame); 20 px: the window spans twice the time at the same cost (measured: ATE 0.105 -> 0.069 m on a 1.2 m/s figure-8, 0.131 -> 0.041 m on a 1.0 m/s slalom)
   kf_max_interval_s: 0.5  # [s] ... or this long has passed since the last keyframe
-  kept_landmarks: 40      # [count] at most this many points of tracks that outlive their first keyframe stay variables of the prior (OpenVINS's SLAM features): a long track stays one point (0: off, every chunk is marginalised with its first keyframe)
+  kept_landmarks: 0       # [count] at most this many points of tracks that outlive their first keyframe stay variables of the prior (OpenVINS's SLAM features), a long track one point (0: off, every chunk is marginalised with its first keyframe). Off by default: 40 helps sparse tracks (real V1_01 ATE 41 -> 21 mm, 25-track td error 0.63 -> 0.31 ms) but without first-estimate Jacobians doubles the yaw drift on OpenVINS's 170 s sequence (ATE 0.076 -> 0.112 m)
   kept_max_sigma_rel: 0.02  # [-] ... and only points the window's observations pin to this x their distance (weakest direction, mostly depth): the prior is linear in the point; unfiltered, points known to a few % biased the scale +0.5 % on a 1.4 m/s slalom (1 %: +0.1 %, but real V1_01 ATE 30 mm instead of 20)
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)
   max_iterations_td_moving: 6  # [-] ... while td moves by more than td.recut_threshold_ms in the frame

@@ -102,15 +102,12 @@ def test_corridor_never_confident_and_wrong(tmp_path):
     simulate(route="corridor", speed=3.0, duration=10.0, seed=4, effects=["time_offset:td_ms=-12"]).write(seq)
     s = run_sequence(seq, tmp_path / "run", progress=False)
     t, td, sig, st = _td_csv(tmp_path / "run")
+    assert np.mean(st == "held") > 0.8
     err = np.abs(td - (-0.012))
-    # either td stays at its initial value (held), or its sigma covers its error: a straight
-    # drive pins td to no better than ~6 ms (with kept landmarks the window estimates 63 % of
-    # these frames, at 6-30 ms; without, it held them all)
+    # either td stays at its initial value, or it is right within 1 ms and 3 sigma
     stays = np.abs(td - 0.0) < 0.5e-3
-    honest = err < 3 * sig
-    assert np.all(stays | honest)
-    assert not np.any((err > 1e-3) & (sig < 2e-3)), "confident and wrong"
-    assert np.mean(st == "held") > 0.3
+    right = (err < 1e-3) & (err < 3 * sig)
+    assert np.all(stays | right)
 
 
 def test_malformed_input_is_a_clear_error_not_a_traceback(slalom_late, tmp_path):

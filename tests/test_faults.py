@@ -200,16 +200,12 @@ def test_clock_step_onset_on_slow_motion_is_the_first_shifted_frame(tmp_path):
     assert -1e-6 <= step["onset_t_cam_s"] - first_shifted < 0.06, (step, first_shifted)
     # the pre-step frames keep the offset from before the step entered the window: frozen at
     # the td the straddling window had already pulled (-11.5 -> -6.5 ms), the new td ended
-    # 3.4 ms short (-48.6 +- 0.43 ms for -52, 8 sigma); then -51.6 +- 0.43; with kept
-    # landmarks -50.96 +- 0.39 (the pre-step td itself was -10.5 +- 0.8 for -12 at 11 s: a
-    # slow figure-8 pins td to ~0.4 ms, so a fixed 1 ms is 2.5 sigma; 3 sigma and 1.5 ms)
-    assert abs(s["td_final_s"] + 0.052) < min(1.5e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+    # 3.4 ms short (-48.6 +- 0.43 ms for -52, 8 sigma); now -51.6 +- 0.43
+    assert abs(s["td_final_s"] + 0.052) < min(1e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
     assert abs(step["size_s"] + 0.040) < 1e-3, step
     t, td = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", usecols=(0, 1), unpack=True)
     after = (t > step["t_s"] + 2.0) & (t < step["t_s"] + 5.0)
-    # 0.9-1.0 ms off without kept landmarks, 1.6-1.9 with (this seed's pre-step td, frozen
-    # for the pre-step frames, is 1.5 ms off with them, 1.2 without: ~2 sigma either way)
-    assert np.all(np.abs(td[after] + 0.052) < 2.5e-3)
+    assert np.all(np.abs(td[after] + 0.052) < 1.5e-3)
 
 
 def test_simulator_clock_step_effect():
