@@ -123,3 +123,26 @@ def test_malformed_input_is_a_clear_error_not_a_traceback(slalom_late, tmp_path)
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
     assert "data.csv" in r.stderr and ":6" in r.stderr
+
+
+def test_kept_landmarks_end_to_end(tmp_path, monkeypatch):
+    """window.kept_landmarks on a sparse-track figure-8 (30 tracks a frame): points are kept
+    and retired along the run (the landmark table compacted under them every 64 slots, as a
+    long run does every 4096), and td is found as honestly as without them, with a smaller
+    sigma (measured 0.54 -> 0.38 ms: a long track stays one point)."""
+    import vio.estimator.landmarks as landmarks_mod
+    monkeypatch.setattr(landmarks_mod, "COMPACT_MIN_SLOTS", 64)
+    seq = tmp_path / "f8"
+    simulate(route="figure8", speed=2.0, duration=12.0, seed=5, max_tracks=30,
+             effects=["time_offset:td_ms=-12"]).write(seq)
+    runs = {k: run_sequence(seq, tmp_path / f"run{k}", progress=False, td_init_ms=0.0,
+                            output={"mcap": False, "progress": False}, window={"kept_landmarks": k})
+            for k in (0, 40)}
+    kept = runs[40]
+    c = kept["counters"]
+    assert c["landmarks_kept"] > 20 and c["landmarks_retired"] > 10
+    assert runs[0]["counters"]["landmarks_kept"] == 0
+    for s in runs.values():
+        err = abs(s["td_final_s"] + 0.012)
+        assert err < 3 * s["td_sigma_s"] and err < 2e-3, s["td_final_words"]
+    assert kept["td_sigma_s"] < runs[0]["td_sigma_s"] * 0.85
