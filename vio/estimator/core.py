@@ -419,8 +419,9 @@ class Estimator:
         self.values = values
         status = gate["status"]
         self.lmk.P[ob["uniq"]] = P
-        for k in self.kept:          # kept points the window no longer sees moved with the prior
-            self.lmk.P[self.lmk.chunk_of_key(k)] = values.atVector(L(k))
+        # kept points the window no longer sees moved with the prior (one scan of the table)
+        for c in np.nonzero(self.lmk.kept_key[: self.lmk.n] >= 0)[0] if self.kept else ():
+            self.lmk.P[c] = values.atVector(L(int(self.lmk.kept_key[c])))
         e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
         if status == "estimating" and self.cfg["td"]["detect_steps"]:
             ob_in, P_in = self.vision.frame_inliers(ob, P, e2)

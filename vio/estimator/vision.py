@@ -160,7 +160,10 @@ class VisionTerm:
     @staticmethod
     def split_kept(vis: dict, kept: np.ndarray):
         """(the vision blocks of the landmarks to eliminate, the blocks (Hll, gl, Bm) of the
-        kept ones): a kept landmark is a variable of the dense system (it is in the prior)."""
+        kept ones): a kept landmark is a variable of the dense system (it is in the prior).
+        With none kept, vis itself (no copy of the (L, D, 3) coupling block per linearisation)."""
+        if not kept.any():
+            return vis, (vis["Hll"][:0], vis["gl"][:0], vis["Bm"][:0])
         e = ~kept
         ve = dict(vis, Hll=vis["Hll"][e], gl=vis["gl"][e], Bm=vis["Bm"][e])
         return ve, (vis["Hll"][kept], vis["gl"][kept], vis["Bm"][kept])
