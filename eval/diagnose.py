@@ -26,7 +26,8 @@ online and the user's own models (RUN/diagnosis/probe_td/, unless the run is tha
 and once per continuous effect the run does not model, with that one parameter added
 (RUN/diagnosis/probe_<effect>/; each reused while newer than the run). One at a time, because
 switching every model on at once spreads the information over all of them (td's sigma 1 ms
-where td alone gets 0.1 ms on a 1.2 m/s figure-8). Each parameter is scored by how far it is
+where td alone gets 0.1 ms on a 1.2 m/s figure-8). The timing probes (exposure, drift, line
+time) keep up to 40 long tracks' points as states (KEPT_PROBES below). Each parameter is scored by how far it is
 from its no-model value in its own sigma AND by how much it moves td (vio.eval.diagnose_checks),
 and gets a verdict with honest power: present (size +- sigma), absent (with the smallest size
 this data would have detected) or not testable here (and what motion or duration would make
@@ -58,6 +59,16 @@ from vio.eval.report import read_json as _json, write_report
 EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter", "frame_drops", "extrinsics",
            "clock_step")
 PROBE_MODELS = ("exposure", "clock_drift", "rolling_shutter", "extrinsics")
+# The probes of the timing parameters (not extrinsics) keep up to this many long tracks'
+# points as states (window.kept_landmarks; the user's runs default to 0): a probe measures
+# one parameter, and on gentle motion most of the timing information is in the identity of
+# tracks that outlive the window (a 1.2 m/s, 60 s figure-8 with an 80 ppm drift: -73 +- 25
+# ppm, 2.9 sigma, with the default window; -80 +- 18 ppm, 4.4 sigma, with 40 kept points).
+# What kept points cost - more yaw drift over minutes without first-estimate Jacobians - is
+# a trajectory cost, not a parameter's. Such a probe is not the fix command's run (its
+# estimator is configured differently), so its fix is run as printed.
+KEPT_PROBES = ("exposure", "clock_drift", "rolling_shutter")
+PROBE_KEPT_LANDMARKS = 40
 INPUT_MODELS = ("imu_batch", "frame_drops")
 DIAG_DIR = "diagnosis"
 PROBE_PREFIX = "probe_"
@@ -157,22 +168,27 @@ def _probe_with_fix_config(probes: dict, models: list, effect: str) -> str | Non
     pr = probes.get(effect if effect in PROBE_MODELS else "td") or {}   # input-side models are in probe_td
     if pr.get("error") or pr.get("self") or not pr.get("dir") or sorted(pr.get("models") or []) != want:
         return None
+    if pr.get("kept_landmarks"):      # a timing probe: its estimator keeps points, the fix's not
+        return None
     return pr["dir"]
 
 
 def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: float, reuse: bool,
               progress: bool, run_sequence=None) -> dict:
-    """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir'} or {'error'}.
-    run_sequence: the estimator's runner (vio.pipeline.run_sequence, passed down by the CLI:
-    evaluation sits above the estimator and never imports it)."""
+    """Run (or reuse) RUN/diagnosis/probe_<key>; returns {'summary', 'theta', 'td', 'dir',
+    'models', 'kept_landmarks'} or {'error', ...}. The timing probes (KEPT_PROBES) keep
+    PROBE_KEPT_LANDMARKS points. run_sequence: the estimator's runner (vio.pipeline.run_sequence,
+    passed down by the CLI: evaluation sits above the estimator and never imports it)."""
     from vio.eval.tdreport import read_td_csv
     pdir = run_dir / DIAG_DIR / f"{PROBE_PREFIX}{key}"
     ps = pdir / "summary.json"
     rs = run_dir / "summary.json"
+    kept = PROBE_KEPT_LANDMARKS if key in KEPT_PROBES else 0
     summ = None
     if reuse and ps.is_file() and ps.stat().st_mtime >= rs.stat().st_mtime:
         old = _json(ps)
-        if old and sorted(old.get("models", [])) == sorted(models) and old.get("sequence") == str(Path(sequence).resolve()):
+        if (old and sorted(old.get("models", [])) == sorted(models) and (old.get("kept_landmarks") or 0) == kept
+                and old.get("sequence") == str(Path(sequence).resolve())):
             summ = old
     if summ is None:
         if run_sequence is None:
@@ -180,12 +196,13 @@ def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: 
                            "run_sequence=vio.pipeline.run_sequence (or probe=False)")
         try:
             summ = run_sequence(sequence, pdir, td_mode="online", td_init_ms=td_init_ms, models=models,
-                                progress=progress, output={"mcap": False, "progress": progress})
+                                progress=progress, output={"mcap": False, "progress": progress},
+                                **({"window": {"kept_landmarks": kept}} if kept else {}))
         except VioError as err:
             return {"error": f"the probe run with td online and {', '.join(models) or 'no other model'} failed: {err}",
-                    "models": models, "dir": str(pdir)}
+                    "models": models, "dir": str(pdir), "kept_landmarks": kept}
     return {"summary": summ, "theta": read_theta_csv(pdir / "theta.csv"), "td": read_td_csv(pdir / "td.csv"),
-            "dir": str(pdir), "models": models}
+            "dir": str(pdir), "models": models, "kept_landmarks": kept}
 
 
 # ------------------------------------------------------------------ the diagnosis
@@ -352,7 +369,7 @@ def diagnose_run(run_dir, *, sequence=None, probe: bool = True, reuse_probe: boo
         "findings": findings, "clean": clean, "run": str(run_dir.resolve()), "sequence": str(Path(seq_path).resolve()),
         "models": models, "td_mode": td_mode,
         "td_final_s": summary.get("td_final_s"), "td_words": td_words(summary.get("td_final_s"), summary.get("td_sigma_s")),
-        "probes": {key: {k: v for k, v in pr.items() if k in ("dir", "models", "error", "self")}
+        "probes": {key: {k: v for k, v in pr.items() if k in ("dir", "models", "error", "self", "kept_landmarks")}
                    for key, pr in probes.items()},
         "checks": jsonable(checks), "error_vs_speed": jsonable({k: v for k, v in (evs or {}).items()
                                                                        if k in ("slope_s", "intercept_m", "r2")}) or None,
@@ -463,6 +480,8 @@ def format_report(d: dict) -> str:
         if pr.get("self"):
             continue
         what = "td online" + (f" + {', '.join(pr['models'])}" if pr.get("models") else "")
+        if pr.get("kept_landmarks"):
+            what += f" ({pr['kept_landmarks']} kept points)"
         lines.append(f"  probe      {key:<16} {pr['error'] if pr.get('error') else what + ': ' + pr['dir']}")
     lines.append("")
     lines.append(f"  {'rank':<5}{'effect':<17}{'status':<14}{'confidence':>10}")

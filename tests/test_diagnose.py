@@ -259,6 +259,26 @@ def test_fix_recovers_the_parameter(work, effect, request):
     assert ok, msg
 
 
+@pytest.mark.slow
+def test_timing_probes_keep_long_tracks_and_their_fix_is_run_as_printed(work):
+    """The drift probe keeps points (window.kept_landmarks = PROBE_KEPT_LANDMARKS, recorded in
+    its summary, points kept during the run); the extrinsics probe and the fix run do not, so
+    the drift finding does not claim its probe as the fix's run, the extrinsics one may."""
+    from vio.eval.diagnose import KEPT_PROBES, PROBE_KEPT_LANDMARKS
+    assert "clock_drift" in KEPT_PROBES and "extrinsics" not in KEPT_PROBES
+    c = _case(work, "clock_drift")
+    d = c["diag"]
+    probe = json.loads((Path(d["probes"]["clock_drift"]["dir"]) / "summary.json").read_text())
+    assert probe["kept_landmarks"] == PROBE_KEPT_LANDMARKS == d["probes"]["clock_drift"]["kept_landmarks"]
+    assert probe["counters"]["landmarks_kept"] > 0
+    ext = json.loads((Path(d["probes"]["extrinsics"]["dir"]) / "summary.json").read_text())
+    assert ext["kept_landmarks"] == 0 and ext["counters"]["landmarks_kept"] == 0
+    top = d["findings"][0]
+    assert top["effect"] == "clock_drift" and not top.get("fix_run")
+    fix = json.loads((c["fix_run"] / "summary.json").read_text())
+    assert fix["kept_landmarks"] == 0 and fix["models"] == ["clock_drift"]
+
+
 # ---------------------------------------------------------------- fast unit checks of the measurements
 def test_imu_burst_histogram_is_scored_from_the_stamps():
     from vio.eval.diagnose_checks import imu_burst_check

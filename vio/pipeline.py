@@ -649,6 +649,7 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows: _RunLog, ca
         "counters": counters,
         "preprocess": info.pre_report,
         "window": cfg["window"]["size"],
+        "kept_landmarks": cfg["window"]["kept_landmarks"],
     }
     if "clock_drift" in est.theta_models and len(rows):
         k = est.theta_models.index("clock_drift")
