@@ -157,6 +157,54 @@ def test_clock_step_is_detected_and_followed(fast_slalom, tmp_path):
     assert (st == "step").sum() == 1
 
 
+def _aligned_errors(run: Path, seq: Path):
+    """(t since the ground truth's start, position error after SE3 alignment) of a run."""
+    from vio.eval import metrics
+    from vio.eval.cli_eval import load_reference
+    est = np.loadtxt(run / "trajectory.tum")
+    gt = load_reference(seq).gt
+    t, p = est[:, 0], est[:, 1:4]
+    gp = np.stack([np.interp(t, gt.t_s, gt.p[:, i]) for i in range(3)], 1)
+    al = metrics.umeyama(p, gp, False)
+    return t - gt.t_s[0], np.linalg.norm((al.R @ p.T).T + al.t - gp, axis=1)
+
+
+@pytest.mark.slow
+def test_clock_step_is_applied_at_its_onset_not_where_it_was_found(tmp_path):
+    # By the time a step is found (3-4 frames after it), those frames have bent the window:
+    # applied where it was found, the pre-step keyframes were written stretched - the 2 s
+    # before a +40 ms step at 9 s on this 3.4 m/s slalom up to 0.10 m off (clean run 0.03 m),
+    # ATE 2.1x the clean run. Rolled back to a state from before its onset (the onset frame
+    # read from the stamps' jump), the step costs nothing there and ATE stays ~1x.
+    from vio.eval.cli_eval import evaluate_run
+    sim = sim_core.simulate(route="slalom", speed=3.4, duration=16.0, seed=0, effects=["time_offset:td_ms=-12"])
+    d0 = sim.write(tmp_path / "seq")
+    run_sequence(d0, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    d = _copy(d0, tmp_path / "seq_step")
+    faults.camera_step(d, 9.0, 40.0)
+    s = run_sequence(d, tmp_path / "run_step", progress=False, td_init_ms=0.0, **NO_OUT)
+    assert len(s["clock_steps"]) == 1, s["clock_steps"]
+    step = s["clock_steps"][0]
+    cam = np.array([int(r.split(",")[0]) for r in
+                    (d / "mav0" / "cam0" / "data.csv").read_text().splitlines()[1:] if r])
+    jump = int(np.argmax(np.diff(cam))) + 1           # the first frame stamped 40 ms later
+    assert abs(step["onset_t_cam_s"] - cam[jump] * 1e-9) < 1e-6, step
+    t0, e0 = _aligned_errors(tmp_path / "run", d0)
+    t1, e1 = _aligned_errors(tmp_path / "run_step", d0)
+    around = lambda t: (t > 7.5) & (t < 9.5)   # noqa: E731
+    assert e1[around(t1)].max() < 1.5 * e0[around(t0)].max() + 0.01, (e1[around(t1)].max(), e0[around(t0)].max())
+    ate0 = evaluate_run(tmp_path / "run", plots=False)["ate_rmse_m"]
+    ate1 = evaluate_run(tmp_path / "run_step", plots=False)["ate_rmse_m"]
+    assert ate1 < 1.5 * ate0, (ate0, ate1)
+    # td.csv: one step row, at the onset frame (the first solve with td re-opened), and rows
+    # in time order (the rolled-back frames' rows were not written twice)
+    t, td = np.loadtxt(tmp_path / "run_step" / "td.csv", delimiter=",", usecols=(0, 1), unpack=True)
+    st = np.genfromtxt(tmp_path / "run_step" / "td.csv", delimiter=",", dtype=str, comments="#")[:, 4]
+    assert (st == "step").sum() == 1
+    assert np.unique(t).size == t.size
+    assert abs(td[st == "step"][0] + 0.052) < 3e-3
+
+
 @pytest.mark.slow
 def test_bad_matches_raise_no_false_clock_step(tmp_path):
     # 30 % bad matches (displaced, or id switches that stay on the wrong feature for frames)

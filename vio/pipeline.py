@@ -8,6 +8,7 @@ It owns files and the frame loop; the estimation itself is vio.estimator.
 from __future__ import annotations
 
 import json
+from collections import deque
 import sys
 import zipfile
 from array import array
@@ -48,6 +49,12 @@ IMU_EDGE_S = 1e-3
 # a re-initialisation is carried by the IMU when its velocity matches within
 # failure.propagation_tolerance_m_s + this x the new initialisation's velocity sigma
 REANCHOR_SIGMAS = 3.0
+# clock steps (vio.estimator.core.Estimator.apply_step): a snapshot of the estimator every
+# this many frames, this many kept (4 s at 20 Hz: a step is found 3-5 frames after its onset)
+STEP_SNAPSHOT_EVERY = 4
+STEP_SNAPSHOTS = 5
+# a frame interval off the period by more than this x the period shows a step's onset
+STEP_STAMP_JUMP = 0.25
 # [s] the good states kept for a rewind span failure.rewind_s and this much more
 HISTORY_EXTRA_S = 1.0
 # keyframes marginalised per frame at most: the start window shrinks by one a frame, so a
@@ -391,9 +398,44 @@ class _StreamWriter:
         self.t_last = -np.inf
         self.out_of_order = 0
         self._files = [f for f in (self.traj, self.td, self.theta, self.res, self.cov) if f]
+        # what the last `hold` frames produced is held back (frame number, writer, payload):
+        # a clock step rolls the window back a few frames (rollback), and what those frames
+        # wrote is then written again, not twice
+        self.hold = 0
+        self.frame = 0
+        self._held: list = []
+
+    def next_frame(self):
+        """A new frame begins: what is older than `hold` frames is written out."""
+        self.frame += 1
+        keep = self.frame - self.hold
+        n = 0
+        while n < len(self._held) and self._held[n][0] < keep:
+            n += 1
+        for _, fn, arg in self._held[:n]:
+            fn(arg)
+        del self._held[:n]
+
+    def rollback(self, frame: int):
+        """Forget what frames from `frame` on produced (they are run again)."""
+        if frame < self.frame - self.hold:
+            raise RuntimeError("rollback beyond the writer's hold")
+        self._held = [h for h in self._held if h[0] < frame]
+        self.frame = frame
+
+    def _put(self, fn, arg):
+        if self.hold:
+            self._held.append((self.frame, fn, arg))
+        else:
+            fn(arg)
 
     def poses(self, finished: list):
         """Write the poses in `finished` (t_state, Pose3) and empty it."""
+        if finished:
+            self._put(self._poses, list(finished))
+        finished.clear()
+
+    def _poses(self, finished: list):
         for t, P in finished:
             if t <= self.t_last:
                 # a pose finalised after td moved far (a re-cut) can fall behind one already
@@ -406,9 +448,11 @@ class _StreamWriter:
             ts = (self.t_ref_ns + t * 1e9) * 1e-9
             self.traj.write(f"{ts:.9f} {tr[0]:.9f} {tr[1]:.9f} {tr[2]:.9f} {q.x():.9f} "
                             f"{q.y():.9f} {q.z():.9f} {q.w():.9f}\n")
-        finished.clear()
 
     def td_row(self, r):
+        self._put(self._td_row, r)
+
+    def _td_row(self, r):
         self.log.add(r)
         ts = (self.t_ref_ns + r.t_state * 1e9) * 1e-9
         self.td.write(f"{ts:.9f},{r.td:.9e},{r.sigma:.9e},{r.excitation:.6g},{r.status}\n")
@@ -426,9 +470,16 @@ class _StreamWriter:
     def residuals(self, rows: np.ndarray):
         """Final residual rows (10 float64 each) streamed to disk: memory stays flat in run
         length (300 s of a 150-track slalom are ~0.9 M rows, 72 MB)."""
+        self._put(self._residuals, rows)
+
+    def _residuals(self, rows: np.ndarray):
         np.ascontiguousarray(rows, dtype=np.float64).tofile(self.res)
 
     def close(self):
+        """Write what is held and close (also after an interruption: nothing done is lost)."""
+        held, self._held = self._held, []
+        for _, fn, arg in held:
+            fn(arg)
         for fh in self._files:
             if not fh.closed:
                 fh.close()
@@ -451,6 +502,15 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
         st.frames_used += 1
         writer.td_row(res)
         writer.poses(est.finished_poses)
+
+    # clock steps are applied at their onset on a state from before it (Estimator.apply_step):
+    # a snapshot every STEP_SNAPSHOT_EVERY frames, the last STEP_SNAPSHOTS kept, and the
+    # writer holds back what the frames since the oldest one produced
+    rollback = est.td_mode == "online" and bool(cfg["td"]["detect_steps"])
+    est.rollback_steps = rollback
+    snaps: deque = deque(maxlen=STEP_SNAPSHOTS)
+    writer.hold = STEP_SNAPSHOTS * STEP_SNAPSHOT_EVERY + 2 if rollback else 0
+    pending = None                   # (frame index of the onset, onset t_cam, step record)
 
     while st.f < n:
         f = st.f
@@ -510,12 +570,40 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
             continue
         if f > init.decided_frame:
             bar.update(1)
+        writer.next_frame()
+        if pending is not None and f == pending[0]:
+            est.apply_step(pending[1], pending[2])
+            pending = None
+            snaps.clear()
+        elif rollback and f % STEP_SNAPSHOT_EVERY == 0:
+            snaps.append((f, est.snapshot(), writer.frame, list(history), prev_obs, st.vision_bad,
+                          st.frames_used))
         kf = est.make_keyframe(cam_t[f], exposure_s[f], tid, xy, vel, row_c)
         static = _is_static(est, imu, est.newest_state()[0].t_state, kf.t_state, prev_obs, obs[f], cfg)
         est.add_keyframe(kf, static)
         est.select_keyframe()
         prev_obs = obs[f]
         res = est.optimise()
+        if est.found_step is not None:
+            onset, step = est.found_step
+            est.found_step = None
+            f_on = _step_onset_frame(cam_t, step)
+            back = [sn for sn in snaps if sn[0] <= f_on] if f_on is not None else []
+            if back:
+                # the frames since the onset bent the window before the step was found: back
+                # to a state from before it, the step applied at its onset, the frames again
+                f_s, snap, mark, hist, prev_obs, st.vision_bad, st.frames_used = back[-1]
+                est.restore(snap)
+                writer.rollback(mark)
+                history[:] = hist
+                bar.update(-(f - f_s + 1))
+                snaps.clear()
+                step["onset_t_cam_s"] = float(cam_t[f_on])
+                pending = (f_on, float(cam_t[f_on]), step)
+                st.f = f_s
+                continue
+            est.apply_step_here(onset, step)   # no state from before it: where it was found
+            res.status = "step"
         now = health.newest_state(est)
         v_lim = float(fc["max_vision_rms"])
         st.vision_bad = st.vision_bad + 1 if v_lim > 0 and res.vision_rms > v_lim else 0
@@ -560,6 +648,27 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
                 est.marginalise_oldest()
         step_done(res)
         st.f += 1
+
+
+def _step_onset_frame(cam_t: np.ndarray, step: dict):
+    """Index of the first frame after a clock step found by the estimator (None: not a frame
+    of cam_t). The step test puts the onset at a window keyframe; frames dropped (no
+    keyframe) between it and the keyframe before can be on either side of the step. Where the
+    stamps show it - an interval longer than the frame period for a step to later stamps (td
+    falls), shorter for one to earlier stamps, by more than STEP_STAMP_JUMP x the period - the
+    onset is the frame after that interval: on a 3.4 m/s slalom a first post-step frame
+    taken as pre-step kept its 40 ms error in the window (ATE 2.2x the clean run, 1.0x so)."""
+    f_on = int(np.searchsorted(cam_t, step["onset_t_cam_s"] - 1e-9))
+    if f_on >= cam_t.shape[0] or abs(cam_t[f_on] - step["onset_t_cam_s"]) > 1e-6:
+        return None
+    lo = int(np.searchsorted(cam_t, step.get("pre_t_cam_s", step["onset_t_cam_s"]) + 1e-9))
+    if lo < 1 or lo >= f_on or cam_t.shape[0] < 3:
+        return f_on
+    period = float(np.median(np.diff(cam_t)))
+    later = -np.sign(step["innovation_s"])          # td falls: camera stamps later, longer interval
+    dev = later * (np.diff(cam_t[lo - 1:f_on + 1]) - period)
+    g = int(np.argmax(dev))
+    return lo + g if dev[g] > STEP_STAMP_JUMP * period else f_on
 
 
 def _clock_steps(steps: list, log: _RunLog, t_ref_ns: int,

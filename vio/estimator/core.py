@@ -11,6 +11,7 @@ talks to (the public methods and properties below; nothing starting with an unde
 """
 from __future__ import annotations
 
+import copy
 import time
 
 import gtsam
@@ -92,6 +93,12 @@ class Estimator:
         # several cm between neighbours when the window corrects a drift
         self._dropped_rel: dict = {}     # keyframe id -> [(t_cam, coeff, Pose3 relative to it)]
         self.lam = cfg["window"]["lm_lambda0"]
+        # clock steps: when the caller can roll the window back (snapshot/restore), a step
+        # found is only reported (found_step) and applied at its onset (apply_step) on a
+        # state from before the onset frame entered; otherwise it is applied where found
+        self.rollback_steps = False
+        self.found_step = None           # (onset t_cam, step record) found by the last optimise
+        self._step_next = False          # the next solve is the first after a step: td free
         self.residual_log: list = []
         # where the final residuals of observations leaving the window go (rows of 10
         # floats, VisionTerm.residual_rows): kept in memory unless the caller streams them
@@ -359,6 +366,9 @@ class Estimator:
         th0 = STATE_DIM * len(self.window)
         free = np.ones(N, bool)
         gate = {"status": "fixed" if self.td_mode != "online" else None, "excitation": 0.0}
+        if self._step_next and self.td_mode == "online":
+            gate["status"] = "step"      # the first solve after a step applied at its onset
+        self._step_next = False
         km, lrows = self._kept_rows(ob, off)
         kept_at = np.nonzero(km)[0]
         kept_keys = [L(int(k)) for k in self.lmk.kept_key[ob["uniq"][kept_at]]]
@@ -467,7 +477,11 @@ class Estimator:
     def _clock_step(self, ob, values, P, nonvis) -> bool:
         """Run the clock-step test (vio.estimator.timemodel.ClockSteps); on a step, the frames
         before its onset keep the offset from before the step's first frames entered, and td
-        is re-opened in the prior."""
+        is re-opened in the prior. With rollback_steps the step is only reported
+        (found_step): the caller restores a state from before its onset and applies it there
+        (apply_step), because by the time a step is found the frames after it have already
+        bent the window - measured on a 3.4 m/s slalom: the pre-step keyframes stretched by
+        0.10 m over 1.2 s, written so, 1.7 s of poses 0.14 m off (ATE 2.3x the clean run)."""
         off, N = self._layout()
         vidx = win.vision_rows(len(self.window), self.n_glob)
         # the vision with one more global dim: the newest frames' own td change (every
@@ -479,6 +493,18 @@ class Estimator:
         if found is None:
             return False
         onset, step = found
+        if self.rollback_steps:
+            self.found_step = (onset, step)
+            self.clock.steps.remove(step)    # recorded again when applied (apply_step)
+            return False
+        self.apply_step_here(onset, step, recorded=True)
+        return True
+
+    def apply_step_here(self, onset: float, step: dict, recorded: bool = False):
+        """A clock step applied where it was found: the window frames before its onset keep
+        the offset from before its first frames entered; td is re-opened in the prior."""
+        if not recorded:
+            self.clock.steps.append(step)
         self.counters.clock_steps += 1
         # the offset the pre-step frames were taken with is the one from before any post-step
         # frame entered: the solves since then pulled the single td of the straddling window
@@ -491,6 +517,52 @@ class Estimator:
             self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2,
                                  float(self.theta()[0]))
         return True
+
+    # ------------------------------------------------------------------ rolling back
+    # what a frame changes (the rest is configuration, the IMU, or kept across a rollback:
+    # the stage times and the residual sink)
+    _STATE = ("tm", "clock", "lmk", "still", "start", "window", "kept", "next_id", "counters",
+              "status", "ext_sigma", "lam")
+
+    def snapshot(self) -> dict:
+        """The estimator's state between two frames, for restore(): a copy that later frames do
+        not change (GTSAM factors are immutable here and shared; values, prior, landmarks,
+        keyframes and bookkeeping copied)."""
+        snap = {k: copy.deepcopy(getattr(self, k)) for k in self._STATE}
+        snap["values"] = gtsam.Values(self.values)
+        fs = FactorSet()
+        fs.items = [(f, set(k), t) for f, k, t in self.factors.items]
+        snap["factors"] = fs
+        pr = self.prior
+        snap["prior"] = None if pr is None else Prior(list(pr.keys), list(pr.dims), pr.H.copy(), pr.g.copy(),
+                                                      gtsam.Values(pr.lin))
+        snap["_dropped_rel"] = {k: list(v) for k, v in self._dropped_rel.items()}
+        snap["residual_scale"] = self.vision.residual_scale
+        return snap
+
+    def restore(self, snap: dict):
+        """Back to a snapshot() (used once: its objects become the estimator's)."""
+        for k, v in snap.items():
+            if k == "residual_scale":
+                self.vision.residual_scale = v
+            else:
+                setattr(self, k, v)
+        self.finished_poses = []
+        self.found_step = None
+
+    def apply_step(self, onset: float, step: dict):
+        """A clock step found later (found_step), applied on a restored state in which no frame
+        of it has entered yet: every window frame keeps the offset it has (it is before the
+        onset), td is re-opened in the prior, and the next solve estimates td whatever the gate."""
+        th = self.theta()
+        step["td_before_s"] = float(th[0])
+        freeze_before(self.window, self._dropped_rel, onset, th)
+        if self.prior is not None:
+            self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2, float(th[0]))
+        self.clock.steps.append(step)
+        self.clock.hold(2 * self.W)
+        self.counters.clock_steps += 1
+        self._step_next = True
 
     # ------------------------------------------------------------------ re-cutting
     def _maybe_recut(self):

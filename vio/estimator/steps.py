@@ -111,16 +111,25 @@ class ClockSteps:
         # sightings.
         n_split = min(k + len(self._hist) - 1, len(window) - 3)
         best, onset = -1.0, self._hist[0][1]
+        pre = window[-k - 1].t_cam
         for kk in range(1, n_split + 1):
             d_k, s_k = split(kk)
             if np.isfinite(s_k) and np.sign(d_k) == np.sign(delta) and (d_k / s_k) ** 2 > best:
-                best, onset = (d_k / s_k) ** 2, window[-kk].t_cam
+                best, onset, pre = (d_k / s_k) ** 2, window[-kk].t_cam, window[-kk - 1].t_cam
         self._hist = []
         self._cooldown = 2 * window_size
-        step = {"t_s": float(window[-1].t_state), "onset_t_cam_s": float(onset),
+        # pre_t_cam_s: the window frame before the onset (frames dropped between the two are
+        # on either side of the step: the caller can tell them by their stamps)
+        step = {"t_s": float(window[-1].t_state), "onset_t_cam_s": float(onset), "pre_t_cam_s": float(pre),
                 "innovation_s": float(delta), "window_sigma_s": float(sig)}
         self.steps.append(step)
         return onset, step
+
+    def hold(self, frames: int):
+        """No test for this many frames (a step was just applied: the window fills with
+        post-step frames first)."""
+        self._hist = []
+        self._cooldown = int(frames)
 
     def retract_since(self, t_bad: float, t_fail: float, why: str):
         """Mark the clock steps detected at or after t_bad as retracted: they were found in an
