@@ -6,7 +6,7 @@ on it from its own initialisation with td online from 0, and prints one row for 
 one for this project. Nothing asserted.
 
     OMP_NUM_THREADS=1 python bench/openvins_side_by_side.py [--work /tmp/ov_bench]
-        [--out /tmp/ov_bench/out] [--tag fix] [--rerun] [--progress]
+        [--out /tmp/ov_bench/out] [--tag fix] [--rerun] [--progress] [--config YAML]
 
 Measured, for both rows alike: td error = td_est - 20 ms (t_imu = t_cam + td) over time; its
 RMS over the second half of the sequence span (the same absolute times for both); the final
@@ -67,14 +67,14 @@ def unpack(work: Path) -> Path:
     return seq
 
 
-def run_ours(seq: Path, run_dir: Path, rerun: bool, progress: bool) -> dict:
+def run_ours(seq: Path, run_dir: Path, rerun: bool, progress: bool, config=None) -> dict:
     """run_sequence once (or reuse run_dir); returns CPU/wall seconds of the call."""
     cpu_file = run_dir / "bench_cpu.json"
     if not rerun and cpu_file.is_file() and (run_dir / "td.csv").is_file():
         return dict(json.loads(cpu_file.read_text()), reused=True)
     from vio.pipeline import run_sequence
     c0, w0 = time.process_time(), time.perf_counter()
-    run_sequence(str(seq), run_dir, td_mode="online", td_init_ms=0.0, progress=progress)
+    run_sequence(str(seq), run_dir, config=config, td_mode="online", td_init_ms=0.0, progress=progress)
     t = {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - w0,
          "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
     cpu_file.write_text(json.dumps(t, indent=2))
@@ -154,6 +154,7 @@ def main() -> int:
     ap.add_argument("--tag", default="default", help="run dir name under WORK/runs (one per code)")
     ap.add_argument("--rerun", action="store_true", help="run again even if WORK/runs/TAG exists")
     ap.add_argument("--progress", action="store_true", help="show the run's progress bar")
+    ap.add_argument("--config", default=None, help="YAML overlaid on the default config (give it its own --tag)")
     a = ap.parse_args()
     out = a.out or a.work / "out"
     out.mkdir(parents=True, exist_ok=True)
@@ -162,7 +163,7 @@ def main() -> int:
 
     seq = unpack(a.work)
     run_dir = a.work / "runs" / a.tag
-    timing = run_ours(seq, run_dir, a.rerun, a.progress)
+    timing = run_ours(seq, run_dir, a.rerun, a.progress, a.config)
     summary = json.loads((run_dir / "summary.json").read_text())
     gt_csv = seq / "mav0" / "state_groundtruth_estimate0" / "data.csv"
     gt = load_reference(gt_csv).gt
