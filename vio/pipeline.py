@@ -596,7 +596,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
                 est.restore(snap)
                 writer.rollback(mark)
                 history[:] = hist
-                bar.update(-(f - f_s + 1))
+                bar.update(-sum(1 for g in range(f_s, f + 1) if g > init.decided_frame))
                 snaps.clear()
                 step["onset_t_cam_s"] = float(cam_t[f_on])
                 pending = (f_on, float(cam_t[f_on]), step)
@@ -633,6 +633,8 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
                   f"re-initialising", file=sys.stderr)
             td_good = good.td if good is not None else est.last_good_td
             est.restart(td_good)
+            snaps.clear()                # states of the estimate thrown away
+            pending = None
             st.anchor, st.last_anchor, st.cur = good, good, None
             active = make_initer(td_good)
             history.clear()
