@@ -602,7 +602,7 @@ def _frame_loop(st, est, initer, obs, cam_t, imu_t, imu, exposure_s, td_init_ms,
                 pending = (f_on, float(cam_t[f_on]), step)
                 st.f = f_s
                 continue
-            est.apply_step_here(onset, step)   # no state from before it: where it was found
+            est.apply_step(onset, step, where_found=True)   # no state from before it
             res.status = "step"
         now = health.newest_state(est)
         v_lim = float(fc["max_vision_rms"])

@@ -495,28 +495,32 @@ class Estimator:
         onset, step = found
         if self.rollback_steps:
             self.found_step = (onset, step)
-            self.clock.steps.remove(step)    # recorded again when applied (apply_step)
+            self.clock.steps.remove(step)    # recorded when applied (apply_step)
             return False
-        self.apply_step_here(onset, step, recorded=True)
+        self.apply_step(onset, step, where_found=True)
         return True
 
-    def apply_step_here(self, onset: float, step: dict, recorded: bool = False):
-        """A clock step applied where it was found: the window frames before its onset keep
-        the offset from before its first frames entered; td is re-opened in the prior."""
-        if not recorded:
+    def apply_step(self, onset: float, step: dict, where_found: bool = False):
+        """Apply a clock step: the window frames before its onset keep the offset from before
+        its first frames entered (the solves since pulled the single td of the straddling
+        window: measured -11.5 -> -6.5 ms in the 4 frames before a -40 ms step was declared,
+        and freezing them there put the new td 5 ms short), and td is re-opened in the prior.
+        Either where it was found, or (the caller's rollback, found_step) on a restored state
+        in which no frame of it has entered yet: then every window frame keeps its offset,
+        the test waits while the window fills, and the next solve estimates td whatever
+        the gate says."""
+        if step not in self.clock.steps:
             self.clock.steps.append(step)
         self.counters.clock_steps += 1
-        # the offset the pre-step frames were taken with is the one from before any post-step
-        # frame entered: the solves since then pulled the single td of the straddling window
-        # (measured: -11.5 -> -6.5 ms in the 4 frames before a -40 ms step was declared), and
-        # freezing them there put the new td 5 ms short for the rest of the run
         th_pre = self.tm.before(onset, self.theta())
         step["td_before_s"] = float(th_pre[0])
         freeze_before(self.window, self._dropped_rel, onset, th_pre)
         if self.prior is not None:
             self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2,
                                  float(self.theta()[0]))
-        return True
+        if not where_found:
+            self.clock.hold(2 * self.W)
+            self._step_next = True
 
     # ------------------------------------------------------------------ rolling back
     # what a frame changes (the rest is configuration, the IMU, or kept across a rollback:
@@ -549,20 +553,6 @@ class Estimator:
                 setattr(self, k, v)
         self.finished_poses = []
         self.found_step = None
-
-    def apply_step(self, onset: float, step: dict):
-        """A clock step found later (found_step), applied on a restored state in which no frame
-        of it has entered yet: every window frame keeps the offset it has (it is before the
-        onset), td is re-opened in the prior, and the next solve estimates td whatever the gate."""
-        th = self.theta()
-        step["td_before_s"] = float(th[0])
-        freeze_before(self.window, self._dropped_rel, onset, th)
-        if self.prior is not None:
-            self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2, float(th[0]))
-        self.clock.steps.append(step)
-        self.clock.hold(2 * self.W)
-        self.counters.clock_steps += 1
-        self._step_next = True
 
     # ------------------------------------------------------------------ re-cutting
     def _maybe_recut(self):
