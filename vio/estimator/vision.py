@@ -198,12 +198,13 @@ class VisionTerm:
         Hll = VisionTerm.damped_landmark_blocks(vis, lam)
         Hinv = inv3(Hll)
         Bm = vis["Bm"]
-        C_ = np.einsum("ldk,lkm->ldm", Bm, Hinv)                 # (L,D,3)
+        # batched matmul, not einsum: einsum's generic loop was 3x slower on (150, 61, 3)
+        C_ = np.matmul(Bm, Hinv)                                  # (L,D,3)
         D = Bm.shape[1]
         Ct = C_.transpose(1, 0, 2).reshape(D, -1)
         Bt = Bm.transpose(1, 0, 2).reshape(D, -1)
         H = vis["Hxx"] - Ct @ Bt.T
-        g = vis["gx"] - np.einsum("ldm,lm->d", C_, vis["gl"])
+        g = vis["gx"] - Ct @ vis["gl"].ravel()
         return H, g, Hinv
 
     @staticmethod
@@ -214,8 +215,9 @@ class VisionTerm:
         was undamped and only this was damped: two different systems, dP off by 0.55 relative
         at lambda = 1, tests/test_reference_gtsam.py. Not damping the landmarks at all instead
         let weakly observed depths jump: 30x the chi-square rejections on a figure-8.)"""
-        rhs = vis["gl"] - np.einsum("ldm,d->lm", vis["Bm"], dx_vis)
-        return np.einsum("lij,lj->li", inv3(VisionTerm.damped_landmark_blocks(vis, lam)), rhs)
+        rhs = vis["gl"] - dx_vis @ vis["Bm"]                        # (L,3)
+        Hinv = inv3(VisionTerm.damped_landmark_blocks(vis, lam))
+        return np.matmul(Hinv, rhs[:, :, None])[:, :, 0]
 
     # ------------------------------------------------------------------ residuals and gates
     def whitened_errors(self, ob, Rs, ps, Tbc, theta, P):
@@ -223,6 +225,19 @@ class VisionTerm:
         lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
                            ob["z"], ob["v"], ob["coeff"], ob["s_lin"], theta, want_jacobians=False)
         return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
+
+    @staticmethod
+    def landmarks_too_close(ob, Rs, ps, Tbc, P, min_depth: float) -> np.ndarray:
+        """Per landmark of ob: True when some frame that sees it has it closer than
+        min_depth (or behind) at poses (Rs, ps) and points P. Only the depth is computed
+        (the camera-frame z of each observation's point)."""
+        w = ob["w"]
+        R_wc = Rs[w] @ Tbc.rotation().matrix()                       # (N,3,3)
+        p_wc = ps[w] + Rs[w] @ Tbc.translation()
+        zc = np.einsum("ni,ni->n", R_wc[:, :, 2], P[ob["lm"]] - p_wc)
+        bad = np.zeros(P.shape[0], bool)
+        bad[ob["lm"][zc < min_depth]] = True
+        return bad
 
     def frame_gates(self, ob, e2):
         """Per observation, the chi-square gate scaled by its frame's own residual spread."""
