@@ -28,15 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """Batched cross-product matrices: (...,3) -> (...,3,3)."""
-    v = np.asarray(v)
-    z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], -1),
-        np.stack([v[..., 2], z, -v[..., 0]], -1),
-        np.stack([-v[..., 1], v[..., 0], z], -1),
-    ], -2)
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b of (n,3) arrays (np.cross's generic path is ~3x slower on these)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 @dataclass
@@ -67,20 +65,32 @@ def reprojection(R_wb: np.ndarray, p_wb: np.ndarray, R_bc: np.ndarray, p_bc: np.
     if not want_jacobians:
         return ReprojectionLinearisation(r, None, None, None, None, zc)
     n = P_w.shape[0]
-    J_proj = np.zeros((n, 2, 3))
-    J_proj[:, 0, 0] = inv_z
-    J_proj[:, 1, 1] = inv_z
-    J_proj[:, 0, 2] = -proj[:, 0] * inv_z
-    J_proj[:, 1, 2] = -proj[:, 1] * inv_z
-    Jc_b = J_proj @ R_bc.T                          # d r / d P_b   (N,2,3)
+    # d pi / d P_c = inv_z [[1, 0, -x], [0, 1, -y]]; its rows times R_bc^T are the rows of
+    # d r / d P_b: inv_z (R_bc[:, k] - x_k R_bc[:, 2]) for k = 0, 1
+    Jc_b = np.empty((n, 2, 3))
+    Jc_b[:, 0] = inv_z[:, None] * (R_bc[:, 0][None] - proj[:, 0:1] * R_bc[:, 2][None])
+    Jc_b[:, 1] = inv_z[:, None] * (R_bc[:, 1][None] - proj[:, 1:2] * R_bc[:, 2][None])
     J_pose = np.empty((n, 2, 6))
-    J_pose[:, :, :3] = Jc_b @ skew(P_b)             # dP_b/ddw = [P_b]x
+    # dP_b/ddw = [P_b]x, and a row a times [p]x is (a x p)
+    J_pose[:, 0, :3] = _cross(Jc_b[:, 0], P_b)
+    J_pose[:, 1, :3] = _cross(Jc_b[:, 1], P_b)
     J_pose[:, :, 3:] = -Jc_b                        # dP_b/ddt = -I
-    J_point = np.einsum("nik,njk->nij", Jc_b, R_wb)  # Jc_b @ R_wb^T
+    # Jc_b @ R_wb^T: row a -> R_wb a (three fused multiply-adds: einsum or a batched matmul
+    # of thousands of 3x3 products is several times slower)
+    J_point = np.empty((n, 2, 3))
+    for k in range(2):
+        a = Jc_b[:, k]
+        J_point[:, k] = R_wb[:, :, 0] * a[:, 0:1] + R_wb[:, :, 1] * a[:, 1:2] + R_wb[:, :, 2] * a[:, 2:3]
     J_theta = v[:, :, None] * coeff[:, None, :]
     J_ext = None
     if want_ext:
+        J_proj = np.zeros((n, 2, 3))
+        J_proj[:, 0, 0] = inv_z
+        J_proj[:, 1, 1] = inv_z
+        J_proj[:, 0, 2] = -proj[:, 0] * inv_z
+        J_proj[:, 1, 2] = -proj[:, 1] * inv_z
         J_ext = np.empty((n, 2, 6))
-        J_ext[:, :, :3] = J_proj @ skew(P_c)        # dP_c/dphi = [P_c]x
+        J_ext[:, 0, :3] = _cross(J_proj[:, 0], P_c)   # dP_c/dphi = [P_c]x
+        J_ext[:, 1, :3] = _cross(J_proj[:, 1], P_c)
         J_ext[:, :, 3:] = -J_proj                   # dP_c/drho = -I
     return ReprojectionLinearisation(r, J_pose, J_point, J_theta, J_ext, zc)

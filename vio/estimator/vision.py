@@ -111,50 +111,64 @@ class VisionTerm:
         r = lin.r / self.sigma_n
         e = np.sqrt((r * r).sum(1))
         k = self.huber
-        wt = np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
-        cost = float(np.where(e <= k, 0.5 * e * e, k * e - 0.5 * k * k).sum())
+        inl = e <= k
+        cost = float(np.where(inl, 0.5 * e * e, k * e - 0.5 * k * k).sum())
         cost += BEHIND_CAMERA_COST * float(np.sum(lin.depth < BEHIND_CAMERA_DEPTH_M))
         if not want_jac:
             return cost, None
-        sw = np.sqrt(wt)[:, None] / self.sigma_n
-        r_w = lin.r * sw
-        Jp = lin.J_pose * sw[:, :, None]
-        Jl = lin.J_point * sw[:, :, None]
-        Jg = lin.J_theta * sw[:, :, None]
-        if not theta_free:
-            Jg = np.zeros_like(Jg)
+        wt = np.where(inl, 1.0, k / np.maximum(e, 1e-12))
+        sw = np.sqrt(wt)[:, None, None] / self.sigma_n
+        Jg = lin.J_theta if theta_free else np.zeros_like(lin.J_theta)
         if self.ext:
-            Jg = np.concatenate([Jg, lin.J_ext * sw[:, :, None]], axis=2)
-        nL = P.shape[0]
+            Jg = np.concatenate([Jg, lin.J_ext], axis=2)
         ng = n_glob
+        nL = P.shape[0]
         D = 6 * nW + ng
-        # one batched outer product per observation of M = [J_pose | J_glob | J_point | r]
-        M = np.concatenate([Jp, Jg, Jl, r_w[:, :, None]], axis=2)   # (N,2,K)
-        O = np.matmul(M.transpose(0, 2, 1), M)                        # (N,K,K)
-        ip, ig, il, ir = slice(0, 6), slice(6, 6 + ng), slice(6 + ng, 9 + ng), 9 + ng
-        # per-landmark sums (segment sums in landmark order) and per-keyframe sums
+        n = w.shape[0]
+        # whitened rows F = [J_pose | J_glob | J_point | r] (n, 2, K), one per observation
+        K = 10 + ng
+        F = np.empty((n, 2, K))
+        F[:, :, :6] = lin.J_pose
+        F[:, :, 6:6 + ng] = Jg
+        F[:, :, 6 + ng:9 + ng] = lin.J_point
+        F[:, :, 9 + ng] = lin.r
+        F *= sw
+        Jl = F[:, :, 6 + ng:9 + ng]
+        # per observation: J_point' [J_pose | J_glob | J_point | r] (n, 3, K); its landmark sums
+        # give Hll, gl and the global coupling; its pose part is the (landmark, slot) block
+        OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
         order = np.argsort(lm, kind="stable")
         lb = np.searchsorted(lm[order], np.arange(nL + 1))
-        Ol = segment_sum(O[order], lb)
-        Hll = Ol[:, il, il]
-        gl = -Ol[:, il, ir]
+        OLs = segment_sum(OL[order], lb)                          # (nL, 3, K)
+        il = slice(6 + ng, 9 + ng)
+        Hll = OLs[:, :, il]
+        gl = -OLs[:, :, 9 + ng]
         Bm = np.zeros((nL, D, 3))
         rows = (6 * w)[:, None] + np.arange(6)[None]
-        Bm[lm[:, None], rows] = O[:, ip, il]                      # one obs per (lm, slot)
-        Bm[:, 6 * nW:] = Ol[:, ig, il]
-        wb = np.searchsorted(w, np.arange(nW + 1))                 # obs are in keyframe order
-        Ow = segment_sum(O, wb)
+        Bm[lm[:, None], rows] = OL[:, :, :6].transpose(0, 2, 1)   # one obs per (lm, slot)
+        Bm[:, 6 * nW:] = OLs[:, :, 6:6 + ng].transpose(0, 2, 1)
+        # per keyframe: the normal equations of [J_pose | J_glob | r] by one product per frame
+        # (the observations are in keyframe order)
         Hxx = np.zeros((D, D))
         gx = np.zeros(D)
+        G = np.zeros((ng + 1, ng + 1))
+        cols = np.r_[0:6 + ng, 9 + ng]
+        Fx = F[:, :, cols].reshape(2 * n, 7 + ng)
+        wb = np.searchsorted(w, np.arange(nW + 1))
         for s_ in range(nW):
+            a, b = 2 * wb[s_], 2 * wb[s_ + 1]
+            if a == b:
+                continue
+            Fs = Fx[a:b]
+            O = Fs.T @ Fs
             sl = slice(6 * s_, 6 * s_ + 6)
-            Hxx[sl, sl] = Ow[s_, ip, ip]
-            Hxx[sl, 6 * nW:] = Ow[s_, ip, ig]
-            Hxx[6 * nW:, sl] = Ow[s_, ig, ip]
-            gx[sl] = -Ow[s_, ip, ir]
-        Og = Ow.sum(0)
-        Hxx[6 * nW:, 6 * nW:] = Og[ig, ig]
-        gx[6 * nW:] = -Og[ig, ir]
+            Hxx[sl, sl] = O[:6, :6]
+            Hxx[sl, 6 * nW:] = O[:6, 6:6 + ng]
+            Hxx[6 * nW:, sl] = O[6:6 + ng, :6]
+            gx[sl] = -O[:6, 6 + ng]
+            G += O[6:, 6:]
+        Hxx[6 * nW:, 6 * nW:] = G[:ng, :ng]
+        gx[6 * nW:] = -G[:ng, ng]
         return cost, dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
 
     @staticmethod
