@@ -42,6 +42,16 @@ class Landmarks:
         self.track_point: dict[int, np.ndarray] = {}
         self.track_seed: dict[int, tuple] = {}   # track -> (camera centre, world ray) before the window
 
+    def __deepcopy__(self, memo):
+        """A copy later frames do not change (Estimator.snapshot): the arrays copied, the
+        per-track dicts copied one level (their values are never changed in place, only
+        replaced). copy.deepcopy's generic walk took 10 ms per snapshot on a 250-track
+        sequence, 4 % of the run."""
+        new = object.__new__(Landmarks)
+        for k, v in self.__dict__.items():
+            new.__dict__[k] = v.copy() if isinstance(v, (np.ndarray, dict)) else v
+        return new
+
     def new(self, track: int, first: int, P=None) -> int:
         if self.n >= self._cap:
             cap = max(1024, 2 * self._cap)
@@ -92,55 +102,84 @@ class Landmarks:
         from before the window), a depth within [min_depth_m, max_depth_m] in every frame and
         must fit the rays it was made from (presolve_gate_factor x chi2_gate)."""
         vc = self.vc
-        obs = {}
+        # vectorised over the pending chunks (a Python loop per chunk was 9 % of a run)
+        cs, ws, xs = [], [], []
         for w, kf in enumerate(window):
-            m = (kf.chunk >= 0) & (self.state[kf.chunk] == PENDING)
-            for j in np.nonzero(m)[0]:
-                obs.setdefault(int(kf.chunk[j]), []).append((w, j))
-        if not obs:
+            m = (kf.chunk >= 0) & (self.state[np.maximum(kf.chunk, 0)] == PENDING)
+            js = np.nonzero(m)[0]
+            cs.append(kf.chunk[js])
+            ws.append(np.full(js.size, w))
+            xs.append(kf.xy[js])
+        c_all = np.concatenate(cs)
+        if not c_all.size:
             return
-        cos_min = np.cos(np.deg2rad(vc["min_parallax_deg"]))
-        gross = float(vc["presolve_gate_factor"]) * float(vc["chi2_gate"]) * max(1.0, residual_scale)
-        for c, lst in obs.items():
-            if len(lst) < 2:
-                continue
-            ws = np.array([w for w, _ in lst])
-            xy = np.array([window[w].xy[j] for w, j in lst])
-            d = np.einsum("nij,nj->ni", Rwc[ws], np.column_stack([xy, np.ones(len(lst))]))
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
-            if self.has_init[c]:
-                P = self.P[c]
-            else:
-                if len(lst) < 3:
-                    continue
-                # rays of this track seen before the window (its seed) lengthen the baseline:
-                # at low speed the window alone rarely has the parallax to triangulate
+        w_all = np.concatenate(ws)
+        xy_all = np.concatenate(xs)
+        # group the observations by chunk, in window order within a chunk
+        order = np.argsort(c_all, kind="stable")
+        c_all, w_all, xy_all = c_all[order], w_all[order], xy_all[order]
+        chunks, start, count = np.unique(c_all, return_index=True, return_counts=True)
+        init = self.has_init[chunks]
+        # a chunk needs 2 observations with an initial point, 3 without
+        go = count >= np.where(init, 2, 3)
+        if not go.any():
+            return
+        # unit rays of every observation in the world
+        h = np.column_stack([xy_all, np.ones(xy_all.shape[0])])
+        d = np.einsum("nij,nj->ni", Rwc[w_all], h)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        ci = np.repeat(np.arange(chunks.size), count)            # chunk index per observation
+        pos = np.arange(c_all.size) - start[ci]                   # position within its chunk
+        P = self.P[chunks].copy()
+        new = go & ~init
+        ok = go.copy()
+        if new.any():
+            # rays of the track from before the window (its seed) lengthen the baseline: at low
+            # speed the window alone rarely has the parallax to triangulate. Padded per chunk:
+            # slot 0 the seed (or nothing), then the window's rays
+            ni = np.nonzero(new)[0]
+            M = int(count[ni].max()) + 1
+            R = np.zeros((ni.size, M, 3))           # rays
+            C_ = np.zeros((ni.size, M, 3))          # camera centres
+            has = np.zeros((ni.size, M), bool)
+            row = np.full(chunks.size, -1)
+            row[ni] = np.arange(ni.size)
+            sel = row[ci] >= 0
+            R[row[ci[sel]], pos[sel] + 1] = d[sel]
+            C_[row[ci[sel]], pos[sel] + 1] = pwc[w_all[sel]]
+            has[row[ci[sel]], pos[sel] + 1] = True
+            for r_, c in enumerate(chunks[ni]):
                 seed = self.track_seed.get(int(self.track[c]))
-                dd, cc = d, pwc[ws]
                 if seed is not None:
-                    dd = np.vstack([seed[1][None], d])
-                    cc = np.vstack([seed[0][None], cc])
-                if (dd @ dd.T).min() > cos_min:
-                    continue        # not enough parallax yet
-                A = np.eye(3)[None] - dd[:, :, None] * dd[:, None, :]
-                P = np.linalg.solve(A.sum(0), np.einsum("nij,nj->i", A, cc))
-            Pc = np.einsum("nji,nj->ni", Rwc[ws], P[None] - pwc[ws])  # in each camera
-            zc = Pc[:, 2]
-            # a point must fit the rays it was made from: a kept estimate after its chunk
-            # lost observations (or a triangulation from a bad match) can sit 0.23 m from
-            # the camera with a 900 px error in another frame - admitted, its 1/depth^2
-            # image velocity gave td a fake 0.5 ms sigma and a 10 ms jump
-            with np.errstate(divide="ignore", invalid="ignore"):
-                e2 = (((Pc[:, :2] / zc[:, None] - xy) / sigma_n) ** 2).sum(1)
-            if (zc.min() < vc["min_depth_m"] or zc.max() > vc["max_depth_m"]
-                    or not np.all(e2 <= gross)):
-                if self.has_init[c]:
-                    self.has_init[c] = False   # retry from scratch
-                else:
-                    counters.chunks_rejected_depth += 1
-                continue
-            self.P[c] = P
-            self.state[c] = ACTIVE
+                    C_[r_, 0], R[r_, 0], has[r_, 0] = seed[0], seed[1], True
+            cos = np.einsum("cmi,cni->cmn", R, R)
+            cos[~(has[:, :, None] & has[:, None, :])] = 1.0
+            par = cos.min(axis=(1, 2)) <= np.cos(np.deg2rad(vc["min_parallax_deg"]))
+            A = np.eye(3)[None, None] - R[:, :, :, None] * R[:, :, None, :]
+            A *= has[:, :, None, None]
+            As = A.sum(1)
+            b = np.einsum("cmij,cmj->ci", A, C_)
+            if par.any():
+                P[ni[par]] = np.linalg.solve(As[par], b[par][:, :, None])[:, :, 0]
+            ok[ni[~par]] = False                                   # not enough parallax yet
+        # every observation's point in its camera; a point must fit the rays it was made from
+        # (a kept estimate after its chunk lost observations, or a triangulation from a bad
+        # match, can sit 0.23 m from the camera with a 900 px error in another frame: admitted,
+        # its 1/depth^2 image velocity gave td a fake 0.5 ms sigma and a 10 ms jump)
+        Pc = np.einsum("nji,nj->ni", Rwc[w_all], P[ci] - pwc[w_all])
+        zc = Pc[:, 2]
+        gross = float(vc["presolve_gate_factor"]) * float(vc["chi2_gate"]) * max(1.0, residual_scale)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e2 = (((Pc[:, :2] / zc[:, None] - xy_all) / sigma_n) ** 2).sum(1)
+        bad_obs = (zc < vc["min_depth_m"]) | (zc > vc["max_depth_m"]) | ~(e2 <= gross)
+        bad = np.zeros(chunks.size, bool)
+        np.logical_or.at(bad, ci, bad_obs)
+        fail = ok & bad
+        self.has_init[chunks[fail & init]] = False                 # retry from scratch
+        counters.chunks_rejected_depth += int((fail & ~init).sum())
+        good = ok & ~bad
+        self.P[chunks[good]] = P[good]
+        self.state[chunks[good]] = ACTIVE
 
     def drop_observations(self, window: list, ob: dict, bad: np.ndarray):
         """Take the observations `bad` of `ob` out of their chunks for good; chunks left with
