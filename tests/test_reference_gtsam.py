@@ -454,7 +454,9 @@ def test_step_after_marginalising_with_kept_landmarks_equals_the_batch_step(kept
     The window converged in its first step, so this one is second-order small: the 1e-9
     ridge on each eliminated landmark block (in the first solve and the marginalisation) alone
     is 1.5e-6 of it (measured, with and without kept points alike), so it is 0 for this
-    window (then 2e-7)."""
+    window. What is left is rounding, amplified because the step is tiny: 2e-7, 5e-7 or
+    1.2e-6 as the same sums are taken in another order (numpy einsum, per-keyframe products,
+    GTSAM's C++ Hessian assembly; entrywise the systems agree to 4e-16), hence 3e-6."""
     import vio.estimator.vision as vision_mod
     monkeypatch.setattr(vision_mod, "LANDMARK_RIDGE", 0.0)
     k, est, run = kept_run, kept_run["est"], kept_run["run"]
@@ -475,7 +477,7 @@ def test_step_after_marginalising_with_kept_landmarks_equals_the_batch_step(kept
     sub = np.concatenate([np.arange(starts[pos[key]], starts[pos[key] + 1]) for key in want])
     ex = vec_err(c["dx"], ref, Lam[np.ix_(sub, sub)], power=0.5)
     print(f"step after marginalisation with kept points: err {ex:.2e} (D^1/2 units)")
-    assert ex < 1e-6
+    assert ex < 3e-6
 
 
 def test_only_points_the_window_pins_are_kept():

@@ -8,7 +8,7 @@ import importlib
 import signal
 import sys
 
-# subcommand -> (module, one-line help). Modules are imported lazily.
+# subcommand -> (module, one-line help). Only the module of the subcommand run is imported.
 COMMANDS = {
     "simulate": ("vio.datasets.sim.cli", "simulate a sequence folder with injectable timing effects"),
     "run": ("vio.run", "run VIO on a sequence folder, ROS bag or MCAP"),
@@ -25,11 +25,21 @@ COMMANDS = {
 TD_CONVENTION = "Sign convention: t_imu = t_cam + td (camera stamps 12 ms late => td = -12 ms)."
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def build_parser(argv: list[str] | None = None) -> tuple[argparse.ArgumentParser, dict]:
+    """The parser and the subcommand modules. With argv, only the module of the subcommand
+    argv names is imported (the others are listed by their help line): importing all ten
+    cost ~1.5 CPU-s per `vio run`, 5 % of a 30 s sequence's run. Without argv, all of them."""
     parser = argparse.ArgumentParser(prog="vio", description="Visual-inertial odometry that estimates the camera-IMU time offset td online. " + TD_CONVENTION)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {}
+    wanted = None
+    if argv is not None:
+        wanted = next((a for a in argv if not a.startswith("-")), None)
     for name, (modname, help_) in COMMANDS.items():
+        if wanted is not None and name != wanted:
+            sub.add_parser(name, help=help_)
+            modules[name] = None
+            continue
         try:
             mod = importlib.import_module(modname)
         except ImportError as exc:  # a subcommand whose module is missing stays listed
@@ -48,7 +58,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
 def main(argv: list[str] | None = None) -> int:
     from vio.errors import VioError
 
-    parser, modules = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser, modules = build_parser(argv)
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()

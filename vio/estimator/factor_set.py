@@ -4,6 +4,7 @@ keyframes it touches and a tag, and their normal equations (linearised in C++).
 Owns: the list of factors. Must not touch: values (passed in), the prior, the vision term."""
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 
 from .window import rows
@@ -11,10 +12,21 @@ from .window import rows
 
 class FactorSet:
     def __init__(self):
-        self.items: list = []      # (gtsam factor, set of keyframe ids, tag)
+        self._items: list = []     # (gtsam factor, set of keyframe ids, tag)
+        self._graphs: dict = {}    # the GTSAM graphs of system(), for the current items
+
+    @property
+    def items(self) -> list:
+        return self._items
+
+    @items.setter
+    def items(self, items: list):
+        self._items = items
+        self._graphs = {}
 
     def add(self, f, kf_ids: set, tag: str):
-        self.items.append((f, set(kf_ids), tag))
+        self._items.append((f, set(kf_ids), tag))
+        self._graphs = {}
 
     def drop_touching(self, kf_id: int):
         """Remove every factor on keyframe kf_id (a frame dropped as no keyframe)."""
@@ -32,28 +44,47 @@ class FactorSet:
         """Rebuild every factor with this tag: make(factor, keyframe ids) -> new factor."""
         self.items = [(make(f, kids) if t == tag else f, kids, t) for f, kids, t in self.items]
 
+    def _graph(self, sel, tag=None, off=None):
+        """(graph, its keys in layout order) of the factors sel (a mask or None), those with
+        this tag only (or all), built once per set of items and layout."""
+        ck = (None if sel is None else tuple(sel), tag, None if off is None else tuple(off))
+        got = self._graphs.get(ck)
+        if got is None:
+            graph = gtsam.NonlinearFactorGraph()
+            keys = set()
+            for i, (f, _, t) in enumerate(self._items):
+                if (sel is not None and not sel[i]) or (tag is not None and t != tag):
+                    continue
+                graph.push_back(f)
+                keys.update(f.keys())
+            keys = sorted(keys, key=lambda k: off[k][0]) if off is not None else sorted(keys)
+            ordering = gtsam.Ordering()
+            for k in keys:
+                ordering.push_back(k)
+            got = self._graphs[ck] = (graph, ordering, keys)
+        return got
+
+    def _dense(self, values, off, N, sel=None, tag=None):
+        graph, ordering, keys = self._graph(sel, tag, off)
+        H = np.zeros((N, N))
+        g = np.zeros(N)
+        if not keys:
+            return H, g, 0.0
+        # one GTSAM call linearises the factors and forms [A b]'[A b] in C++ (a Python loop
+        # over the factors' Jacobians was 1.1 ms per linearisation, 8 % of a run)
+        Ab = graph.linearize(values).augmentedHessian(ordering)
+        idx = rows(off, keys)
+        H[np.ix_(idx, idx)] = Ab[:-1, :-1]
+        g[idx] = Ab[:-1, -1]
+        return H, g, 0.5 * float(Ab[-1, -1])
+
     def system(self, values, off, N, sel=None, split_tag=None):
         """Normal equations (H, g, cost) of the factors (sel: a mask) in the layout off. With
         split_tag, the Hessian of the factors with that tag is also returned on its own."""
-        H = np.zeros((N, N))
-        g = np.zeros(N)
-        Hs = np.zeros((N, N)) if split_tag else None
-        cost = 0.0
-        for i, (f, _, tag) in enumerate(self.items):
-            if sel is not None and not sel[i]:
-                continue
-            jf = f.linearize(values)
-            A, b = jf.jacobian()
-            idx = rows(off, list(jf.keys()))
-            AtA = A.T @ A
-            H[np.ix_(idx, idx)] += AtA
-            if split_tag and tag == split_tag:
-                Hs[np.ix_(idx, idx)] += AtA
-            g[idx] += A.T @ b
-            cost += 0.5 * float(b @ b)
+        H, g, cost = self._dense(values, off, N, sel)
         if split_tag:
-            return H, g, cost, Hs
+            return H, g, cost, self._dense(values, off, N, sel, split_tag)[0]
         return H, g, cost
 
     def cost(self, values) -> float:
-        return sum(float(f.error(values)) for f, _, _ in self.items)
+        return float(self._graph(None, None)[0].error(values)) if self._items else 0.0

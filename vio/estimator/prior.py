@@ -60,13 +60,26 @@ class Prior:
     def system(self, values: gtsam.Values, off: dict, N: int, n_theta: int, drop_theta=False):
         """The prior's normal equations (H, g) in the window's layout `off` (size N) and its
         cost at values. With drop_theta: only its information about the states (theta
-        marginalised out, g left zero): the window-alone td sigma must not see the prior's td."""
-        H = np.zeros((N, N))
-        g = np.zeros(N)
+        marginalised out, g left zero): the window-alone td sigma must not see the prior's td.
+        H is the same read-only array for every call with the same layout until the prior
+        changes (it does not depend on values): a solve asks for it 4-5 times a frame."""
         dx = self.dx(values)
-        Hp, gp = self.H, self.g - self.H @ dx
         cost = 0.5 * float(dx @ self.H @ dx) - float(self.g @ dx)
+        g = np.zeros(N)
+        cache = self.__dict__.setdefault("_cache", {})
+        ck = (tuple(off.items()), N, drop_theta)
+        if ck not in cache:
+            cache[ck] = (self._layout_H(off, N, n_theta, drop_theta), rows(off, self.keys))
+        H, idx = cache[ck]
+        if drop_theta and T(0) in self.keys:
+            return H, g, cost
+        g[idx] += self.g - self.H @ dx
+        return H, g, cost
+
+    def _layout_H(self, off: dict, N: int, n_theta: int, drop_theta: bool) -> np.ndarray:
+        H = np.zeros((N, N))
         idx = rows(off, self.keys)
+        Hp = self.H
         if drop_theta and T(0) in self.keys:
             o = self.offset(T(0))
             th = np.arange(o, o + n_theta)
@@ -74,15 +87,19 @@ class Prior:
             Htt = Hp[np.ix_(th, th)] + THETA_RIDGE * np.eye(len(th))
             Hk = Hp[np.ix_(keep, keep)] - Hp[np.ix_(keep, th)] @ np.linalg.solve(Htt, Hp[np.ix_(th, keep)])
             H[np.ix_(idx[keep], idx[keep])] += Hk
-            return H, g, cost
-        H[np.ix_(idx, idx)] += Hp
-        g[idx] += gp
-        return H, g, cost
+        else:
+            H[np.ix_(idx, idx)] += Hp
+        H.flags.writeable = False
+        return H
+
+    def _changed(self):
+        self.__dict__.pop("_cache", None)
 
     def marginalise(self, drop_keys: list):
         """Marginalise drop_keys out (Schur complement): a frame dropped as no keyframe."""
         m = np.concatenate([np.arange(self.offset(k), self.offset(k) + d)
                             for k, d in zip(self.keys, self.dims) if k in drop_keys])
+        self._changed()
         self.H, self.g, _ = schur_eliminate(self.H, self.g, m)
         kept = [(k, d) for k, d in zip(self.keys, self.dims) if k not in drop_keys]
         self.keys = [k for k, _ in kept]
@@ -95,6 +112,7 @@ class Prior:
         singular H), mean unchanged."""
         if T(0) not in self.keys:
             return
+        self._changed()
         o = self.offset(T(0))
         He = self.H[:, o].copy()
         denom = 1.0 / q + He[o]
@@ -110,9 +128,11 @@ class Prior:
         measured, td then covered only 27 of 40 ms in 5 s.)"""
         if T(0) not in self.keys:
             return
+        self._changed()
         o = self.offset(T(0))
         h = self.H[:, o].copy()
         hoo = float(h[o])
+        self.H = self.H.copy()
         if hoo > 0:
             self.H = self.H - np.outer(h, h) / hoo
             self.g = self.g - h * (self.g[o] / hoo)
