@@ -258,3 +258,62 @@ def test_presolve_rejects_near_points_and_gross_mismatches_of_their_own_frame():
     depth[7] = 0.05                                        # at the camera plane
     bad, near = vt.presolve_rejects({"w": w}, e2, depth)
     assert set(np.nonzero(bad)[0]) == {3, 7} and set(np.nonzero(near)[0]) == {7}
+
+
+def _vision_window(seed=3, nW=5, nL=40, ext=False):
+    """A small window for the vision term: nW body poses along x, nL points 3-8 m ahead,
+    every point seen by every frame (noisy, some Huber-weighted), image velocities."""
+    from vio.estimator.vision import VisionTerm
+    rng = np.random.default_rng(seed)
+    Rs = np.array([gtsam.Rot3.Rz(0.05 * s).matrix() for s in range(nW)])
+    ps = np.column_stack([0.3 * np.arange(nW), 0.02 * rng.normal(size=nW), np.zeros(nW)])
+    P = np.column_stack([rng.uniform(-2, 2, nL), rng.uniform(-2, 2, nL), rng.uniform(3, 8, nL)])
+    Tbc = gtsam.Pose3(gtsam.Rot3.Ry(0.1), np.array([0.05, 0.0, 0.02]))
+    w = np.repeat(np.arange(nW), nL)
+    lm = np.tile(np.arange(nL), nW)
+    Rwc = Rs[w] @ Tbc.rotation().matrix()
+    pwc = ps[w] + Rs[w] @ Tbc.translation()
+    Pc = np.einsum("nji,nj->ni", Rwc, P[lm] - pwc)
+    z = Pc[:, :2] / Pc[:, 2:3] + rng.normal(scale=3.0 / 400, size=(w.size, 2))
+    ob = dict(w=w, lm=lm, z=z, v=rng.normal(scale=0.5, size=(w.size, 2)), coeff=np.ones((w.size, 1)),
+              s_lin=np.full(w.size, 0.001))
+    vt = VisionTerm(CFG["vision"], 400.0, ["td"], ext)
+    return vt, ob, Rs, ps, Tbc, P
+
+
+@pytest.mark.parametrize("ext", [False, True])
+def test_split_column_from_stored_rows_equals_a_linearisation_with_its_own_offset(ext):
+    """The clock-step test's vision (with_split_column: the newest slots' own td change, from
+    the rows stored by linearise, a subset of the observations) is the vision linearised
+    afresh with an extra time parameter on those slots' observations, over that subset."""
+    from vio.estimator.vision import VisionTerm
+    vt, ob, Rs, ps, Tbc, P = _vision_window(ext=ext)
+    theta = np.array([0.004])
+    ng = 1 + (6 if ext else 0)
+    _, vis = vt.linearise(ob, Rs, ps, Tbc, theta, P, ng)
+    keep = np.random.default_rng(1).random(ob["w"].size) > 0.2
+    newest = np.zeros(Rs.shape[0], bool)
+    newest[-2:] = True
+    got = VisionTerm.with_split_column(vis, keep, newest, 1)
+    uniq, lm = np.unique(ob["lm"][keep], return_inverse=True)
+    ob2 = {k: ob[k][keep] for k in ("w", "z", "v", "s_lin")}
+    ob2["lm"] = lm
+    ob2["coeff"] = np.column_stack([ob["coeff"][keep], newest[ob2["w"]].astype(float)])
+    _, ref = vt.linearise(ob2, Rs, ps, Tbc, np.r_[theta, 0.0], P[uniq], ng + 1)
+    for k in ("Hll", "gl", "Bm", "Hxx", "gx"):
+        assert got[k].shape == ref[k].shape
+        np.testing.assert_allclose(got[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
+
+
+def test_a_landmark_step_that_reaches_the_camera_plane_is_held():
+    """landmarks_too_close flags exactly the points some observing frame sees closer than
+    the limit (the LM retract then keeps them in place)."""
+    from vio.estimator.vision import VisionTerm
+    vt, ob, Rs, ps, Tbc, P = _vision_window()
+    P = P.copy()
+    assert not VisionTerm.landmarks_too_close(ob, Rs, ps, Tbc, P, 0.2).any()
+    cam = ps[2] + Rs[2] @ Tbc.translation()
+    ahead = (Rs[2] @ Tbc.rotation().matrix())[:, 2]
+    P[5] = cam + 0.1 * ahead                    # 0.1 m in front of frame 2's camera
+    P[9] = cam - 1.0 * ahead                    # behind it
+    assert np.nonzero(VisionTerm.landmarks_too_close(ob, Rs, ps, Tbc, P, 0.2))[0].tolist() == [5, 9]

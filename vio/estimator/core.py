@@ -448,8 +448,8 @@ class Estimator:
             self.lmk.P[c] = values.atVector(L(int(self.lmk.kept_key[c])))
         e2, depth = self._whitened_errors(ob, P)     # once, for the step test and the gate
         if status == "estimating" and self.cfg["td"]["detect_steps"]:
-            ob_in, P_in = self.vision.frame_inliers(ob, P, e2)
-            if self._clock_step(ob_in, values, P_in, (last.H_factors, last.g_factors)):
+            keep = self.vision.frame_inliers(ob, e2)
+            if self._clock_step(keep, last.vis, (last.H_factors, last.g_factors)):
                 status = "step"
         bad = self.vision.outliers(e2, depth)
         if bad.any():
@@ -488,7 +488,7 @@ class Estimator:
                           pose_cov, v_rms)
 
     # ------------------------------------------------------------------ clock steps
-    def _clock_step(self, ob, values, P, nonvis) -> bool:
+    def _clock_step(self, keep, vis, nonvis) -> bool:
         """Run the clock-step test (vio.estimator.timemodel.ClockSteps); on a step, the frames
         before its onset keep the offset from before the step's first frames entered, and td
         is re-opened in the prior. With rollback_steps the step is only reported
@@ -498,11 +498,11 @@ class Estimator:
         0.10 m over 1.2 s, written so, 1.7 s of poses 0.14 m off (ATE 2.3x the clean run)."""
         off, N = self._layout()
         vidx = win.vision_rows(len(self.window), self.n_glob)
-        # the vision with one more global dim: the newest frames' own td change (every
-        # landmark eliminated, kept ones too: nonvis holds only their prior information)
-        lin = lambda ob2, vals2: self._vision(ob2, vals2, P, n_glob=self.n_glob + 1)[1]  # noqa: E731
-        found = self.clock.detect(lambda k: split_td(lin, ob, values, k, nonvis, len(self.window),
-                                                     N, vidx, self.tm.n),
+        # the vision of the frame inliers (keep) with one more global dim: the newest frames'
+        # own td change (every landmark eliminated, kept ones too: nonvis holds only their
+        # prior information)
+        vision = lambda newest: VisionTerm.with_split_column(vis, keep, newest, self.tm.n)  # noqa: E731
+        found = self.clock.detect(lambda k: split_td(vision, k, nonvis, len(self.window), N, vidx, self.tm.n),
                                   self.window, self.W)
         if found is None:
             return False

@@ -19,26 +19,23 @@ from .vision import VisionTerm
 STEP_RIDGE = 1e-9
 
 
-def split_td(linearise, ob, values, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
+def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
     """Test of a td change inside the window: the newest k frames get a td of their own,
     td + delta, and delta is estimated with everything else (poses, landmarks, td, the
-    prior) free: the vision at the converged state (linearise(ob, values) -> the vision
-    blocks with one more global dim, VisionTerm.linearise), the IMU/static factors and the
-    prior as linearised in the last iteration (nonvis = (H, g) in the layout of size N; one
-    step away, and re-building them costs a GTSAM linearisation per frame). vidx: the
-    layout rows of the vision dims. Returns (delta, sigma) in seconds. (The window-alone td
-    step is no test for this: a single td for a window that straddles a step explains
-    neither side, and the poses absorb the step instead.)"""
+    prior) free, from the window's last linearisation: vision(newest) -> its vision blocks
+    with one more global dim, the newest slots' td change (VisionTerm.with_split_column),
+    and nonvis = (H, g), the IMU/static factors and the prior in the layout of size N.
+    Linearised one step before the converged state, the test solves for delta at the minimum
+    of that linear model, which is the converged state's to first order (and re-linearising
+    the vision for it cost a reprojection per frame, 9 % of a run). vidx: the layout rows of
+    the vision dims. Returns (delta, sigma) in seconds. (The window-alone td step is no test
+    for this: a single td for a window that straddles a step explains neither side, and the
+    poses absorb the step instead.)"""
     if nW < k + 3:
         return 0.0, np.inf
     newest = np.zeros(nW, bool)
     newest[-k:] = True
-    ob2 = dict(ob)
-    ob2["coeff"] = np.column_stack([ob["coeff"], ob["coeff"][:, 0] * newest[ob["w"]]])
-    th = np.asarray(values.atVector(T(0)), float)
-    vals2 = gtsam.Values(values)
-    vals2.update(T(0), np.r_[th, 0.0])
-    Hv, gv, _ = VisionTerm.eliminate_landmarks(linearise(ob2, vals2))
+    Hv, gv, _ = VisionTerm.eliminate_landmarks(vision(newest))
     # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
     nv = Hv.shape[0]
     d_pos = 6 * nW + n_theta

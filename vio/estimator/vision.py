@@ -69,27 +69,15 @@ class VisionTerm:
                     row=row, t_cam=tcam, track_id=tids,
                     kf_obs=[(w, js) for w, js, _ in L])
 
-    def frame_inliers(self, ob: dict, P: np.ndarray, e2: np.ndarray):
-        """The observations the clock-step test uses: in each frame, those within the outlier
-        gate of that frame's own residual spread. A step shifts every observation of the
-        newest frames together (their spread grows, they stay in); a bad match stands out
-        from its frame. Why: with 30 % bad matches (an id switch stays on the wrong feature
-        for frames) the newest frames' own td was pulled 18-51 ms away twice in a row, a
-        false step; the window-wide gate of the outlier rejection would instead drop the very
-        observations that carry a real step."""
-        keep = e2 <= self.frame_gates(ob, e2)
-        if keep.all():
-            return ob, P
-        return self.subset(ob, keep, P)
-
-    @staticmethod
-    def subset(ob: dict, keep: np.ndarray, P: np.ndarray):
-        """The observations `keep` of ob (landmarks renumbered) and their points."""
-        sub = {k: ob[k][keep] for k in ("w", "cid", "z", "v", "coeff", "s_lin", "row", "t_cam",
-                                        "track_id")}
-        uniq, lm = np.unique(sub["cid"], return_inverse=True)
-        sub.update(uniq=uniq, lm=lm)
-        return sub, P[np.searchsorted(ob["uniq"], uniq)]
+    def frame_inliers(self, ob: dict, e2: np.ndarray) -> np.ndarray:
+        """The observations the clock-step test uses (a mask over ob): in each frame, those
+        within the outlier gate of that frame's own residual spread. A step shifts every
+        observation of the newest frames together (their spread grows, they stay in); a bad
+        match stands out from its frame. Why: with 30 % bad matches (an id switch stays on
+        the wrong feature for frames) the newest frames' own td was pulled 18-51 ms away
+        twice in a row, a false step; the window-wide gate of the outlier rejection would
+        instead drop the very observations that carry a real step."""
+        return e2 <= self.frame_gates(ob, e2)
 
     # ------------------------------------------------------------------ linearisation
     def linearise(self, ob, Rs, ps, Tbc, theta, P, n_glob: int, want_jac=True, mask_lm=None,
@@ -123,7 +111,6 @@ class VisionTerm:
             Jg = np.concatenate([Jg, lin.J_ext], axis=2)
         ng = n_glob
         nL = P.shape[0]
-        D = 6 * nW + ng
         n = w.shape[0]
         # whitened rows F = [J_pose | J_glob | J_point | r] (n, 2, K), one per observation
         K = 10 + ng
@@ -133,6 +120,17 @@ class VisionTerm:
         F[:, :, 6 + ng:9 + ng] = lin.J_point
         F[:, :, 9 + ng] = lin.r
         F *= sw
+        vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng)
+        vis["rows"] = (F, w, lm, nL)     # for the clock-step test (with_split_column)
+        return cost, vis
+
+    @staticmethod
+    def normal_equations(F, w, lm, nL: int, nW: int, ng: int) -> dict:
+        """The vision blocks (see linearise) from the whitened rows F (n, 2, 10 + ng) =
+        [J_pose | J_glob | J_point | r] of observations in keyframe order (slot w, landmark lm
+        of nL)."""
+        n = w.shape[0]
+        D = 6 * nW + ng
         Jl = F[:, :, 6 + ng:9 + ng]
         # per observation: J_point' [J_pose | J_glob | J_point | r] (n, 3, K); its landmark sums
         # give Hll, gl and the global coupling; its pose part is the (landmark, slot) block
@@ -169,7 +167,23 @@ class VisionTerm:
             G += O[6:, 6:]
         Hxx[6 * nW:, 6 * nW:] = G[:ng, :ng]
         gx[6 * nW:] = -G[:ng, ng]
-        return cost, dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
+        return dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
+
+    @staticmethod
+    def with_split_column(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int) -> dict:
+        """The vision blocks of the observations `keep` of a linearisation (vis, from
+        linearise over every observation) with one more global dim after the time parameters:
+        a td change of the window slots `newest` (a mask over slots), whose Jacobian is td's
+        own column on those slots' observations (the clock-step test, vio.estimator.steps).
+        From the stored whitened rows: no new reprojection."""
+        F, w, lm, _ = vis["rows"]
+        F, w = F[keep], w[keep]
+        uniq, lm = np.unique(lm[keep], return_inverse=True)
+        j = 6 + n_theta                                     # after [pose | theta]
+        col = F[:, :, 6:7] * newest[w][:, None, None]       # td's Jacobian on the newest slots
+        F2 = np.concatenate([F[:, :, :j], col, F[:, :, j:]], axis=2)
+        ng = F.shape[2] - 10
+        return VisionTerm.normal_equations(F2, w, lm, uniq.size, newest.size, ng + 1)
 
     @staticmethod
     def split_kept(vis: dict, kept: np.ndarray):
