@@ -300,7 +300,7 @@ def test_split_column_from_stored_rows_equals_a_linearisation_with_its_own_offse
     ob2["lm"] = lm
     ob2["coeff"] = np.column_stack([ob["coeff"][keep], newest[ob2["w"]].astype(float)])
     _, ref = vt.linearise(ob2, Rs, ps, Tbc, np.r_[theta, 0.0], P[uniq], ng + 1)
-    for k in ("Hll", "gl", "Bm", "Hxx", "gx"):
+    for k in ("Hll", "gl", "Bt", "Hxx", "gx"):
         assert got[k].shape == ref[k].shape
         np.testing.assert_allclose(got[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
 

@@ -9,7 +9,7 @@ from vio import preprocess
 from vio.configs.loader import load_config
 from vio.estimator import Estimator, Prior
 from vio.estimator.landmarks import Landmarks
-from vio.estimator.linalg import inv3 as _inv3, segment_sum as _segment_sum
+from vio.estimator.linalg import inv3 as _inv3
 from vio.estimator.solver import damped_step
 from vio.estimator.vision import VisionTerm
 from vio.datasets.types import CameraCalib, CameraFrames, ImuCalib, ImuData, Sequence
@@ -32,18 +32,11 @@ def test_prior_td_random_walk_adds_exactly_q_to_the_td_variance():
     np.testing.assert_allclose(np.linalg.solve(pr.H, pr.g), np.linalg.solve(H, g), rtol=1e-9)
 
 
-def test_inv3_and_segment_sum():
+def test_inv3():
     rng = np.random.default_rng(1)
     A = rng.normal(size=(50, 3, 3))
     S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
     np.testing.assert_allclose(_inv3(S), np.linalg.inv(S), rtol=1e-8, atol=1e-10)
-    x = rng.normal(size=(10, 2, 2))
-    b = np.array([0, 3, 3, 7, 10])        # includes an empty segment
-    s = _segment_sum(x, b)
-    np.testing.assert_allclose(s[0], x[0:3].sum(0))
-    np.testing.assert_allclose(s[1], 0)
-    np.testing.assert_allclose(s[2], x[3:7].sum(0))
-    np.testing.assert_allclose(s[3], x[7:10].sum(0))
 
 
 def _seq(imu_t, frame_t, counter=None):
@@ -174,9 +167,9 @@ def test_landmark_schur_complement_and_back_substitution_equal_the_dense_solve()
     Hfull = J.T @ J + np.eye(D + 3 * L) * 0.5
     gfull = rng.normal(size=D + 3 * L)
     Hxx = Hfull[:D, :D]
-    Bm = np.stack([Hfull[:D, D + 3 * l: D + 3 * l + 3] for l in range(L)])           # (L,D,3)
+    Bt = np.stack([Hfull[:D, D + 3 * l: D + 3 * l + 3] for l in range(L)], axis=2)   # (D,3,L)
     Hll = np.stack([Hfull[D + 3 * l: D + 3 * l + 3, D + 3 * l: D + 3 * l + 3] for l in range(L)])
-    vis = {"Hxx": Hxx, "gx": gfull[:D], "Bm": Bm, "Hll": Hll, "gl": gfull[D:].reshape(L, 3)}
+    vis = {"Hxx": Hxx, "gx": gfull[:D], "Bt": Bt, "Hll": Hll, "gl": gfull[D:].reshape(L, 3)}
     Hr, gr, _ = VisionTerm.eliminate_landmarks(vis)
     dx, dP = damped_step(Hr, gr, vis, np.ones(D, bool), 0.0, np.arange(D), D)
     ref = np.linalg.solve(Hfull, gfull)

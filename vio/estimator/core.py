@@ -617,8 +617,7 @@ class Estimator:
             if consumed.any():
                 _, vis = self._vision(ob, self.values, P, mask_lm=consumed, theta_free=theta_free)
                 keep_l = vis["lm_used"]
-                for k in ("Hll", "gl", "Bm"):
-                    vis[k] = vis[k][keep_l]
+                vis["Hll"], vis["gl"], vis["Bt"] = vis["Hll"][keep_l], vis["gl"][keep_l], vis["Bt"][:, :, keep_l]
                 Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
                 H[np.ix_(vidx, vidx)] += Hv
                 g[vidx] += gv

@@ -13,6 +13,10 @@ from gtsam.symbol_shorthand import B, V, X
 from vio.factors.imu import ImuBuffer, make_params
 
 
+# instants whose raw IMU means body_rates keeps (a window has ~11, a run re-cuts them)
+RATE_CACHE = 512
+
+
 class ImuTerm:
     def __init__(self, cfg_imu: dict, imu: ImuBuffer, imu_calib):
         self.ic = cfg_imu
@@ -22,6 +26,7 @@ class ImuTerm:
                                   cfg_imu["integration_sigma"])
         self.gravity = np.array([0.0, 0.0, -cfg_imu["gravity"]])
         self.rate_window_s = float(cfg_imu["rate_window_ms"]) * 1e-3
+        self._means: dict = {}           # instant -> raw (gyro, accel) means (body_rates)
 
     def gap_params(self, gap_s: float):
         """Preintegration noise for an interval that overlaps an IMU gap of gap_s seconds:
@@ -52,11 +57,19 @@ class ImuTerm:
         (100+ Hz, 0.05 rad/s) in a +-6 ms mean put 20 px/s of made-up image velocity on a
         parked, vibrating platform and pulled td by 6 ms; +-25 ms averages it out and
         attenuates a 3 Hz motion by 4 %. None when there is no sample."""
-        h = self.rate_window_s
-        gy, ac = self.imu.window(t - h, t + h)
-        if not gy.shape[0]:
+        means = self._means.get(t)
+        if means is None:
+            # the raw means at an instant are asked for by every solve of a frame's window
+            # (the predicted image velocities): kept for the last few hundred instants
+            h = self.rate_window_s
+            gy, ac = self.imu.window(t - h, t + h)
+            means = (gy.mean(0), ac.mean(0)) if gy.shape[0] else None
+            if len(self._means) >= RATE_CACHE:
+                self._means.clear()
+            self._means[t] = means
+        if means is None:
             return None
-        return gy.mean(0) - bias.gyroscope(), ac.mean(0) - bias.accelerometer()
+        return means[0] - bias.gyroscope(), means[1] - bias.accelerometer()
 
     def motion_at(self, pose: gtsam.Pose3, rates):
         """(body rate, world acceleration) for a shift along the motion; without IMU samples

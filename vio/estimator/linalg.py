@@ -1,25 +1,11 @@
 """Small dense linear-algebra kernels of the estimator: batched 3x3 inverses (the landmark
-blocks), segment sums (per-landmark and per-keyframe sums of per-observation blocks) and
-the Schur complement that eliminates a set of variables from normal equations.
+blocks) and the Schur complement that eliminates a set of variables from normal equations.
 
 Owns nothing; pure functions of arrays. numpy has no batched symmetric 3x3 inverse that is
 fast on 10^4 tiny matrices (np.linalg.inv loops in LAPACK per matrix), hence inv3."""
 from __future__ import annotations
 
 import numpy as np
-
-
-def segment_sum(A: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Sums of A[bounds[i]:bounds[i+1]] along axis 0 (bounds non-decreasing; empty segments
-    give zeros). np.add.reduceat over the non-empty segments: each sum is exact (a difference
-    of cumulative sums loses the small ones' digits) and 5x faster on (3000, 14, 14)."""
-    out = np.zeros((len(bounds) - 1,) + A.shape[1:])
-    full = bounds[1:] > bounds[:-1]
-    if full.any():
-        # a non-empty segment ends where the next non-empty one starts (empty ones between
-        # have zero length); the last ends at bounds[-1]
-        out[full] = np.add.reduceat(A[: bounds[-1]], bounds[:-1][full], axis=0)
-    return out
 
 
 def inv3(A: np.ndarray) -> np.ndarray:

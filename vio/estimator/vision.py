@@ -14,11 +14,12 @@ window slot, global dims]. Must not touch: values, factors, the prior, the landm
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
 
 from vio.factors.reprojection import reprojection
 
 from .landmarks import ACTIVE
-from .linalg import inv3, segment_sum
+from .linalg import inv3
 
 # median of a chi-square with 2 degrees of freedom: a frame's (or the window's) residual
 # spread is its median whitened squared error over this (1 when the noise model is right)
@@ -85,7 +86,8 @@ class VisionTerm:
         """Whitened, robustly weighted vision terms at body poses (Rs, ps), extrinsic Tbc,
         time parameters theta and points P (of the observations of the landmarks mask_lm, or
         the observations mask_obs; default all). Returns the robust cost and (with want_jac)
-        the blocks: Hll, gl (per landmark), Bm (pose/global x landmark), Hxx, gx over [pose
+        the blocks: Hll, gl (per landmark), Bt (the pose/global x landmark coupling, (D, 3, L):
+        component-major, so that each component is a contiguous (D, L) plane), Hxx, gx over [pose
         dims of all slots, global dims (n_glob)]."""
         nW = Rs.shape[0]
         sel = slice(None) if mask_lm is None else mask_lm[ob["lm"]]
@@ -135,16 +137,20 @@ class VisionTerm:
         # per observation: J_point' [J_pose | J_glob | J_point | r] (n, 3, K); its landmark sums
         # give Hll, gl and the global coupling; its pose part is the (landmark, slot) block
         OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
+        # the landmark sums as one sparse (landmark x observation) product: 7x faster than
+        # np.add.reduceat over the sorted (n, 3, K) blocks
         order = np.argsort(lm, kind="stable")
         lb = np.searchsorted(lm[order], np.arange(nL + 1))
-        OLs = segment_sum(OL[order], lb)                          # (nL, 3, K)
+        S = scipy.sparse.csr_matrix((np.ones(n), order, lb), shape=(nL, n))
+        K = F.shape[2]
+        OLs = np.asarray(S @ OL.reshape(n, 3 * K)).reshape(nL, 3, K)   # (nL, 3, K)
         il = slice(6 + ng, 9 + ng)
         Hll = OLs[:, :, il]
         gl = -OLs[:, :, 9 + ng]
-        Bm = np.zeros((nL, D, 3))
+        Bt = np.zeros((D, 3, nL))
         rows = (6 * w)[:, None] + np.arange(6)[None]
-        Bm[lm[:, None], rows] = OL[:, :, :6].transpose(0, 2, 1)   # one obs per (lm, slot)
-        Bm[:, 6 * nW:] = OLs[:, :, 6:6 + ng].transpose(0, 2, 1)
+        Bt[rows, :, lm[:, None]] = OL[:, :, :6].transpose(0, 2, 1)   # one obs per (lm, slot)
+        Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
         # per keyframe: the normal equations of [J_pose | J_glob | r] by one product per frame
         # (the observations are in keyframe order)
         Hxx = np.zeros((D, D))
@@ -167,7 +173,7 @@ class VisionTerm:
             G += O[6:, 6:]
         Hxx[6 * nW:, 6 * nW:] = G[:ng, :ng]
         gx[6 * nW:] = -G[:ng, ng]
-        return dict(Hll=Hll, gl=gl, Bm=Bm, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
+        return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
 
     @staticmethod
     def with_split_column(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int) -> dict:
@@ -187,26 +193,26 @@ class VisionTerm:
 
     @staticmethod
     def split_kept(vis: dict, kept: np.ndarray):
-        """(the vision blocks of the landmarks to eliminate, the blocks (Hll, gl, Bm) of the
+        """(the vision blocks of the landmarks to eliminate, the blocks (Hll, gl, Bt) of the
         kept ones): a kept landmark is a variable of the dense system (it is in the prior).
         With none kept, vis itself (no copy of the (L, D, 3) coupling block per linearisation)."""
         if not kept.any():
-            return vis, (vis["Hll"][:0], vis["gl"][:0], vis["Bm"][:0])
+            return vis, (vis["Hll"][:0], vis["gl"][:0], vis["Bt"][:, :, :0])
         e = ~kept
-        ve = dict(vis, Hll=vis["Hll"][e], gl=vis["gl"][e], Bm=vis["Bm"][e])
-        return ve, (vis["Hll"][kept], vis["gl"][kept], vis["Bm"][kept])
+        ve = dict(vis, Hll=vis["Hll"][e], gl=vis["gl"][e], Bt=vis["Bt"][:, :, e])
+        return ve, (vis["Hll"][kept], vis["gl"][kept], vis["Bt"][:, :, kept])
 
     @staticmethod
     def add_kept(H: np.ndarray, g: np.ndarray, blocks, vidx: np.ndarray, lrows: np.ndarray):
         """Add the kept landmarks' vision blocks (split_kept) to the dense system (H, g):
         lrows (K, 3) are their rows, vidx the rows of the vision's pose/global dims."""
-        Hll, gl, Bm = blocks
+        Hll, gl, Bt3 = blocks
         if not lrows.shape[0]:
             return
         H[lrows[:, :, None], lrows[:, None, :]] += Hll        # rows distinct: no lost adds
         g[lrows] += gl
         lr = lrows.ravel()
-        Bt = Bm.transpose(1, 0, 2).reshape(Bm.shape[1], -1)   # (D, 3K)
+        Bt = Bt3.transpose(0, 2, 1).reshape(Bt3.shape[0], -1)  # (D, 3K), landmark-major
         H[np.ix_(vidx, lr)] += Bt
         H[np.ix_(lr, vidx)] += Bt.T
 
@@ -225,14 +231,17 @@ class VisionTerm:
         (H, g) over the pose and global dims, and the landmark blocks' inverses."""
         Hll = VisionTerm.damped_landmark_blocks(vis, lam)
         Hinv = inv3(Hll)
-        Bm = vis["Bm"]
-        # batched matmul, not einsum: einsum's generic loop was 3x slower on (150, 61, 3)
-        C_ = np.matmul(Bm, Hinv)                                  # (L,D,3)
-        D = Bm.shape[1]
-        Ct = C_.transpose(1, 0, 2).reshape(D, -1)
-        Bt = Bm.transpose(1, 0, 2).reshape(D, -1)
-        H = vis["Hxx"] - Ct @ Bt.T
-        g = vis["gx"] - Ct @ vis["gl"].ravel()
+        Bt3 = vis["Bt"]                                           # (D,3,L)
+        D = Bt3.shape[0]
+        # C = B Hinv landmark by landmark: each component plane of C is three multiply-adds
+        # of contiguous (D, L) planes, then one product (einsum's generic loop, or a batched
+        # matmul over (L, D, 3) plus the transposes, were 3-5x slower)
+        C_ = np.empty_like(Bt3)
+        for m in range(3):
+            C_[:, m] = Bt3[:, 0] * Hinv[:, 0, m] + Bt3[:, 1] * Hinv[:, 1, m] + Bt3[:, 2] * Hinv[:, 2, m]
+        C_ = C_.reshape(D, -1)
+        H = vis["Hxx"] - C_ @ Bt3.reshape(D, -1).T
+        g = vis["gx"] - C_ @ vis["gl"].T.ravel()
         return H, g, Hinv
 
     @staticmethod
@@ -243,7 +252,8 @@ class VisionTerm:
         was undamped and only this was damped: two different systems, dP off by 0.55 relative
         at lambda = 1, tests/test_reference_gtsam.py. Not damping the landmarks at all instead
         let weakly observed depths jump: 30x the chi-square rejections on a figure-8.)"""
-        rhs = vis["gl"] - dx_vis @ vis["Bm"]                        # (L,3)
+        Bt3 = vis["Bt"]
+        rhs = vis["gl"] - (dx_vis @ Bt3.reshape(Bt3.shape[0], -1)).reshape(3, -1).T   # (L,3)
         Hinv = inv3(VisionTerm.damped_landmark_blocks(vis, lam))
         return np.matmul(Hinv, rhs[:, :, None])[:, :, 0]
 
