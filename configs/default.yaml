@@ -41,6 +41,7 @@ window:
   kept_max_sigma_rel: 0.02  # [-] ... and only points the window's observations pin to this x their distance (weakest direction, mostly depth): the prior is linear in the point; unfiltered, points known to a few % biased the scale +0.5 % on a 1.4 m/s slalom (1 %: +0.1 %, but real V1_01 ATE 30 mm instead of 20)
   max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier)
   max_iterations_td_moving: 6  # [-] ... while td moves by more than td.recut_threshold_ms in the frame
+  max_iterations_not_keyframe: 1  # [-] ... for a newest frame the next one will drop as no keyframe (its observations leave with it; its pose relative to the last keyframe is all that stays). 1 instead of 3: 9 % less CPU, OpenVINS's sequence td RMS 0.029 -> 0.023 ms, ATE 0.078 -> 0.077 m; ATE on five 30 s simulations within +-12 %
   lm_lambda0: 1.0e-4      # [-] initial LM damping (relative to the diagonal)
 
 vision:

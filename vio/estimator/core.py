@@ -265,6 +265,13 @@ class Estimator:
             return
         self._drop(b, a, c)
 
+    def _will_be_dropped(self) -> bool:
+        """Whether select_keyframe will drop the newest frame when the next one arrives."""
+        kc = self.cfg["window"]
+        if len(self.window) < 2 or float(kc["kf_parallax_px"]) <= 0 or self.window[-1].is_keyframe:
+            return False
+        return not keep_as_keyframe(self.window[-2], self.window[-1], kc, self.focal)
+
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
         rel = self.values.atPose3(X(a.id)).between(self.values.atPose3(X(b.id)))
@@ -432,10 +439,17 @@ class Estimator:
         td_start = float(self.theta()[0])
         wc = self.cfg["window"]
 
+        # a newest frame that the next frame will drop as no keyframe (the decision is a
+        # function of it and the keyframe before it, known now) gets fewer iterations: its
+        # observations leave with it, only its pose relative to that keyframe stays
+        passing = self._will_be_dropped()
+
         def max_iterations(x):
             # while td is still moving (convergence, re-cuts) the window gets more iterations
             moving = abs(float(np.asarray(x[0].atVector(T(0)))[0]) - td_start) > self.tm.recut
-            return int(wc["max_iterations_td_moving"] if moving else wc["max_iterations"])
+            if moving:
+                return int(wc["max_iterations_td_moving"])
+            return int(wc["max_iterations_not_keyframe"] if passing else wc["max_iterations"])
 
         (values, P), self.lam, last, n_it = levenberg_marquardt(
             (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N)
