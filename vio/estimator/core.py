@@ -24,7 +24,7 @@ from . import window as win
 from .imu_term import ImuTerm
 from .factor_set import FactorSet
 from .keyframes import StartWindow, keep_as_keyframe
-from .landmarks import PENDING, Landmarks
+from .landmarks import ACTIVE, PENDING, Landmarks
 from .linalg import inv3
 from .prior import Prior, marginal_prior
 from .recut import recut_window
@@ -357,7 +357,8 @@ class Estimator:
         self.counters.obs_rejected_depth += int(near.sum())
         self.counters.obs_rejected_chi2 += int((bad & ~near).sum())
         self._drop_observations(ob, bad)
-        ob = self._build_obs()
+        # the rest, less the chunks that went back to pending (build() again, the same)
+        ob = VisionTerm.subset(ob, ~bad & (self.lmk.state[ob["cid"]] == ACTIVE))
         return ob, self.lmk.P[ob["uniq"]].copy()
 
     def optimise(self) -> StepResult:

@@ -67,8 +67,16 @@ class VisionTerm:
         if self.vc["velocity"] == "predicted" and ws.size and predicted_velocity is not None:
             v = predicted_velocity(ws, lmk.P[uniq][lm])
         return dict(w=ws, cid=cids, lm=lm, uniq=uniq, z=z, v=v, coeff=coeff, s_lin=s_lin,
-                    row=row, t_cam=tcam, track_id=tids,
-                    kf_obs=[(w, js) for w, js, _ in L])
+                    row=row, t_cam=tcam, track_id=tids)
+
+    @staticmethod
+    def subset(ob: dict, keep: np.ndarray) -> dict:
+        """The observations `keep` of ob (a mask), landmarks renumbered: what build() gives
+        once the others have left their chunks, without building again."""
+        sub = {k: ob[k][keep] for k in ("w", "cid", "z", "v", "coeff", "s_lin", "row", "t_cam",
+                                        "track_id")}
+        sub["uniq"], sub["lm"] = np.unique(sub["cid"], return_inverse=True)
+        return sub
 
     def frame_inliers(self, ob: dict, e2: np.ndarray) -> np.ndarray:
         """The observations the clock-step test uses (a mask over ob): in each frame, those
