@@ -203,7 +203,7 @@ class VisionTerm:
     def split_kept(vis: dict, kept: np.ndarray):
         """(the vision blocks of the landmarks to eliminate, the blocks (Hll, gl, Bt) of the
         kept ones): a kept landmark is a variable of the dense system (it is in the prior).
-        With none kept, vis itself (no copy of the (L, D, 3) coupling block per linearisation)."""
+        With none kept, vis itself (no copy of the (D, 3, L) coupling block per linearisation)."""
         if not kept.any():
             return vis, (vis["Hll"][:0], vis["gl"][:0], vis["Bt"][:, :, :0])
         e = ~kept
