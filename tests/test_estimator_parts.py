@@ -303,17 +303,3 @@ def test_split_column_from_stored_rows_equals_a_linearisation_with_its_own_offse
     for k in ("Hll", "gl", "Bt", "Hxx", "gx"):
         assert got[k].shape == ref[k].shape
         np.testing.assert_allclose(got[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
-
-
-def test_a_landmark_step_that_reaches_the_camera_plane_is_held():
-    """landmarks_too_close flags exactly the points some observing frame sees closer than
-    the limit (the LM retract then keeps them in place)."""
-    from vio.estimator.vision import VisionTerm
-    vt, ob, Rs, ps, Tbc, P = _vision_window()
-    P = P.copy()
-    assert not VisionTerm.landmarks_too_close(ob, Rs, ps, Tbc, P, 0.2).any()
-    cam = ps[2] + Rs[2] @ Tbc.translation()
-    ahead = (Rs[2] @ Tbc.rotation().matrix())[:, 2]
-    P[5] = cam + 0.1 * ahead                    # 0.1 m in front of frame 2's camera
-    P[9] = cam - 1.0 * ahead                    # behind it
-    assert np.nonzero(VisionTerm.landmarks_too_close(ob, Rs, ps, Tbc, P, 0.2))[0].tolist() == [5, 9]

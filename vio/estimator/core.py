@@ -415,26 +415,12 @@ class Estimator:
             return (self._vision(ob, values, P, want_jac=False)[0] + self.factors.cost(values)
                     + self._prior_cost(values))
 
-        min_depth = float(self.cfg["vision"]["min_depth_m"])
-
         def retract(x, dx, dP):
             vals = x[0].retract(win.to_vector_values(dx, off))
             P = x[1].copy()
             P[~km] += dP
             for i, key in zip(kept_at, kept_keys):     # kept points: their step is in dx
                 P[i] = vals.atVector(key)
-            # a point the step brings closer than vision.min_depth_m to a camera that sees it
-            # keeps its place (the rest of the step is tried): points of two nearby views
-            # near the focus of expansion have almost no depth information, and their
-            # Gauss-Newton step flips them behind the camera. Without this guard 43 % of the
-            # tries of a 3.4 m/s slalom were refused, nearly all for such points.
-            if ob["w"].size:
-                Rs, ps = win.pose_arrays(vals, self.window)
-                Tbc = vals.atPose3(C(0)) if self.ext else self.T_bc0
-                close = VisionTerm.landmarks_too_close(ob, Rs, ps, Tbc, P, min_depth) & ~km
-                if close.any():
-                    P[close] = x[1][close]
-                    self.counters.landmark_steps_held += int(close.sum())
             return vals, P
 
         td_start = float(self.theta()[0])

@@ -34,7 +34,6 @@ class Counters:
     frames_dropped_not_keyframe: int = 0
     static_intervals: int = 0
     lm_iterations: int = 0
-    landmark_steps_held: int = 0    # LM tries in which a point kept its place (the step put it too close)
     clock_steps: int = 0
 
 

@@ -272,19 +272,6 @@ class VisionTerm:
                            ob["z"], ob["v"], ob["coeff"], ob["s_lin"], theta, want_jacobians=False)
         return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
 
-    @staticmethod
-    def landmarks_too_close(ob, Rs, ps, Tbc, P, min_depth: float) -> np.ndarray:
-        """Per landmark of ob: True when some frame that sees it has it closer than
-        min_depth (or behind) at poses (Rs, ps) and points P. Only the depth is computed
-        (the camera-frame z of each observation's point)."""
-        w = ob["w"]
-        R_wc = Rs[w] @ Tbc.rotation().matrix()                       # (N,3,3)
-        p_wc = ps[w] + Rs[w] @ Tbc.translation()
-        zc = np.einsum("ni,ni->n", R_wc[:, :, 2], P[ob["lm"]] - p_wc)
-        bad = np.zeros(P.shape[0], bool)
-        bad[ob["lm"][zc < min_depth]] = True
-        return bad
-
     def frame_gates(self, ob, e2):
         """Per observation, the chi-square gate scaled by its frame's own residual spread."""
         gate = np.zeros(e2.shape)
