@@ -39,9 +39,9 @@ window:
   kf_max_interval_s: 0.5  # [s] ... or this long has passed since the last keyframe
   kept_landmarks: 0       # [count] at most this many points of tracks that outlive their first keyframe stay variables of the prior (OpenVINS's SLAM features), a long track one point (0: off, every chunk is marginalised with its first keyframe). Off by default: 40 helps sparse tracks (real V1_01 ATE 41 -> 21 mm, 25-track td error 0.63 -> 0.31 ms) but without first-estimate Jacobians doubles the yaw drift on OpenVINS's 170 s sequence (ATE 0.078 -> 0.112 m)
   kept_max_sigma_rel: 0.02  # [-] ... and only points the window's observations pin to this x their distance (weakest direction, mostly depth): the prior is linear in the point; unfiltered, points known to a few % biased the scale +0.5 % on a 1.4 m/s slalom (1 %: +0.1 %, but real V1_01 ATE 30 mm instead of 20)
-  max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier). 2 is 20 % faster and as good on OpenVINS's sequence, but worse on gentle motion: slalom 1.0 m/s |td err| 0.47 -> 0.77 ms, 30 % outliers ATE 0.076 -> 0.078 m (means of 3 seeds)
+  max_iterations: 3       # [-] Levenberg-Marquardt iterations per frame (most frames stop earlier). 2 is 20 % faster but worse on gentle motion (slalom 1.0 m/s |td err| 0.47 -> 0.77 ms, mean of 3 seeds)
   max_iterations_td_moving: 6  # [-] ... while td moves by more than td.recut_threshold_ms in the frame
-  max_iterations_not_keyframe: 1  # [-] ... for a newest frame the next one will drop as no keyframe (its observations leave with it; its pose relative to the last keyframe is all that stays). 1 instead of 3: 9 % less CPU, OpenVINS's sequence td RMS 0.029 -> 0.023 ms, ATE 0.078 -> 0.077 m; slalom 1.0 m/s and 30 % outliers (3 seeds) |td err| 0.46 -> 0.47 and 1.54 -> 1.44 ms, ATE 0.080 -> 0.077 and 0.069 -> 0.076 m
+  max_iterations_not_keyframe: 1  # [-] ... for a newest frame the next one will drop as no keyframe (its observations leave with it; its pose relative to the last keyframe is all that stays). 1 instead of 3: ~10 % less CPU; OpenVINS's sequence td RMS 0.029 -> 0.021 ms, ATE 0.078 m either way; the backend benchmark's 60 s slalom ATE 58.5 -> 54.8 mm
   lm_lambda0: 1.0e-4      # [-] initial LM damping (relative to the diagonal)
 
 vision:
