@@ -95,11 +95,11 @@ def simulate():
     return ImuBuffer(ti, gyro, accel), pts, frames, rng
 
 
-def build(kept_landmarks=0, kept_sigma_rel=1.0):
+def build(kept_landmarks=0, kept_sigma_rel=1.0, fej=False):
     """The estimator's window, through its public construction path (as vio.pipeline)."""
     imu, pts, frames, rng = simulate()
     cfg = load_config(CFG, {"window": {"kept_landmarks": kept_landmarks,
-                                       "kept_max_sigma_rel": kept_sigma_rel}})
+                                       "kept_max_sigma_rel": kept_sigma_rel, "fej": fej}})
     est = Estimator(cfg, imu, ImuCalib(), T_BC.matrix(), FOCAL, [], False, TD_INIT, "online")
     kfs = []
     for k, (tc, ids, z, v) in enumerate(frames):
@@ -217,10 +217,10 @@ def optimise_spied(est):
     return res, calls
 
 
-def solved(kept_landmarks=0, kept_sigma_rel=1.0):
+def solved(kept_landmarks=0, kept_sigma_rel=1.0, fej=False):
     """The window built, and optimise() run once (one Gauss-Newton iteration, see CFG) with
     its reduced system captured at the damped_step call."""
-    est, obs = build(kept_landmarks, kept_sigma_rel)
+    est, obs = build(kept_landmarks, kept_sigma_rel, fej)
     values0 = gtsam.Values(est.values)
     chunk = {j: est.lmk.track_chunk[j] for j in range(N_LMK)}
     P0 = {j: est.lmk.P[c].copy() for j, c in chunk.items()}
@@ -490,3 +490,116 @@ def test_only_points_the_window_pins_are_kept():
         est.marginalise_oldest()
         assert est.counters.landmarks_kept == n_kept and len(est.kept) == n_kept
         assert est.counters.chunks_consumed == N_LMK - N_LATE - n_kept
+
+
+# ---------------------------------------------------------------- first-estimate Jacobians
+def moved_after_marginalising(fej):
+    """The window optimised once and marginalised once, then its states moved off the
+    prior's linearisation point (as later solves move them: 30 mrad, 3 cm, 3 cm/s, points
+    1 cm), and optimise() run at that point with its reduced system captured."""
+    run = solved(fej=fej)
+    est = run["est"]
+    est.marginalise_oldest()
+    rng = np.random.default_rng(3)
+    for kf in est.window:
+        P = est.values.atPose3(X(kf.id))
+        est.values.update(X(kf.id), P.retract(np.r_[rng.normal(0, 0.03, 3), rng.normal(0, 0.03, 3)]))
+        est.values.update(V(kf.id), est.values.atVector(V(kf.id)) + rng.normal(0, 0.03, 3))
+    late = [j for j, c in run["chunk"].items() if est.lmk.state[c] == ACTIVE]
+    for j in late:
+        est.lmk.P[run["chunk"][j]] += rng.normal(0, 0.01, 3)
+    values = gtsam.Values(est.values)
+    P = {j: est.lmk.P[run["chunk"][j]].copy() for j in late}
+    factors = [f for f, _, _ in est.factors.items]
+    est.lam = 0.0
+    res, calls = optimise_spied(est)
+    return dict(run=run, est=est, values=values, P=P, late=late, factors=factors, call=calls[0])
+
+
+@pytest.fixture(scope="module")
+def fej_pair():
+    return {fej: moved_after_marginalising(fej) for fej in (False, True)}
+
+
+def nullspace(est, values, kf_ids):
+    """The unobservable directions of the window in its reduced layout ([pose 6, vel 3,
+    bias 6] per keyframe, theta), at `values`: a global translation (3) and a rotation about
+    gravity through the origin (yaw). GTSAM's pose tangent is [rot, trans] in the body frame."""
+    e = -GRAV / np.linalg.norm(GRAV)
+    N = np.zeros((15 * len(kf_ids) + 1, 4))
+    for w, i in enumerate(kf_ids):
+        Pw = values.atPose3(X(i))
+        R, p, v = Pw.rotation().matrix(), Pw.translation(), np.asarray(values.atVector(V(i)))
+        N[15 * w + 3:15 * w + 6, :3] = R.T                     # translation
+        N[15 * w:15 * w + 3, 3] = R.T @ e                      # yaw
+        N[15 * w + 3:15 * w + 6, 3] = R.T @ np.cross(e, p)
+        N[15 * w + 6:15 * w + 9, 3] = np.cross(e, v)
+    return N
+
+
+def jacobian_point(est, values):
+    """The values at which FEJ takes Jacobians: the prior's variables at its linearisation point."""
+    jv = gtsam.Values(values)
+    for key in est.prior.keys:
+        jv.update(key, est.prior.lin.atPose3(key) if gtsam.Symbol(key).chr() == ord("x")
+                  else est.prior.lin.atConstantBias(key) if gtsam.Symbol(key).chr() == ord("b")
+                  else est.prior.lin.atVector(key))
+    return jv
+
+
+def test_fej_reduced_system_equals_gtsam_jacobians_at_the_first_estimate(fej_pair):
+    """window.fej: the reduced normal equations of the moved window are those of GTSAM's graph
+    (the estimator's factors, CustomFactor reprojections) with every Jacobian taken where the
+    prior has its variables and every residual at the current estimate (A at the first
+    estimate, b at the current), the landmarks (not in the prior) at their current points,
+    plus the prior, landmarks eliminated. Without FEJ the same comparison fails: the
+    Jacobians are at the current estimate."""
+    for fej in (True, False):
+        m = fej_pair[fej]
+        est, run = m["est"], m["run"]
+        ids = [1, 2, 3]
+        keys = state_keys(ids) + [L(j) for j in m["late"]]
+        order = ordering(keys)
+        graph, vals = reference(est, run["obs"], m["P"].__getitem__, m["factors"], set(m["late"]), m["values"])
+        jv = jacobian_point(est, m["values"])
+        jvals = gtsam.Values(jv)
+        for j in m["late"]:
+            jvals.insert(L(j), m["P"][j])
+        A, _ = graph.linearize(jvals).jacobian(order)
+        _, b = graph.linearize(vals).jacobian(order)
+        Lam, eta = A.T @ A, A.T @ b
+        n = 15 * len(ids) + 1
+        Hi = np.linalg.inv(Lam[n:, n:])
+        Hr = Lam[:n, :n] - Lam[:n, n:] @ Hi @ Lam[n:, :n]
+        gr = eta[:n] - Lam[:n, n:] @ Hi @ eta[n:]
+        pr = est.prior
+        dx = pr.dx(m["values"])
+        Hr = Hr + pr.H
+        gr = gr + pr.g - pr.H @ dx
+        H, g = m["call"]["H"], m["call"]["g"]
+        eh, eg = mat_err(H, Hr), vec_err(g, gr, Hr)
+        print(f"fej={fej}: reduced H err {eh:.2e}, g err {eg:.2e}")
+        if fej:
+            assert eh < 1e-6 and eg < 1e-6
+        else:
+            assert eh > 1e-3
+
+
+def test_fej_keeps_the_unobservable_directions_of_the_prior(fej_pair):
+    """The point of FEJ: the new factors carry no information along the directions the
+    prior's own linearisation leaves unobservable (global translation, yaw). With FEJ the
+    window's information minus the prior's along those directions (at the prior's
+    linearisation point) vanishes; without it the relinearised factors claim some - yaw
+    information that no measurement gave."""
+    spur = {}
+    for fej in (True, False):
+        m = fej_pair[fej]
+        est = m["est"]
+        Hn = m["call"]["H"] - est.prior.system(m["values"], est._layout()[0], m["call"]["N"], 1)[0]
+        N = nullspace(est, jacobian_point(est, m["values"]), [1, 2, 3])
+        Nn = N / np.linalg.norm(N, axis=0)
+        # relative to what the factors know about the same states along any direction
+        spur[fej] = float(np.abs(Nn.T @ Hn @ Nn).max() / np.abs(np.linalg.eigvalsh(Hn)).max())
+        print(f"fej={fej}: information along the unobservable directions {spur[fej]:.2e} of the largest")
+    assert spur[True] < 1e-9
+    assert spur[False] > 1e3 * spur[True]

@@ -23,6 +23,8 @@ RUN/cov.npz (written by the estimator when it has marginals):
     pose_cov  (N,6,6)      pose covariance
     order     str          "rot_trans" (default; GTSAM Pose3 tangent order) or "trans_rot"
     frame     str          "body" (default; GTSAM's right perturbation, body axes) or "world"
+    pose      (N,3,4)      (optional) the estimate the covariance belongs to: the newest
+                           keyframe at that frame (trajectory.tum has its final, refined pose)
 Odometry wants (x, y, z, rotX, rotY, rotZ) about world axes (header.frame_id); the
 conversion is C_w = A C_b A^T with A = blockdiag(R_WB, R_WB). Poses without covariance
 carry all zeros. The twist is a central finite difference of the poses, in body axes.

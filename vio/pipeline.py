@@ -35,7 +35,7 @@ from .observations import FrameObservations
 from . import health, preprocess
 
 RESIDUALS_PART = "residuals.part.f64"   # streamed residual rows, turned into residuals.npz at the end
-COV_PART = "cov.part.f64"               # streamed (t, 6x6 pose covariance) rows, into cov.npz
+COV_PART = "cov.part.f64"               # streamed (t, 6x6 pose covariance, 3x4 pose) rows, into cov.npz
 MODEL_NAMES = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutter",
                "frame_drops", "extrinsics", "clock_step")
 THETA_MODELS = ("exposure", "clock_drift", "rolling_shutter")
@@ -460,7 +460,8 @@ class _StreamWriter:
             vals = ",".join(f"{v:.9e},{s:.9e}" for v, s in zip(r.theta, r.theta_sigma))
             self.theta.write(f"{ts:.9f},{vals},{r.status}\n")
         if r.pose_cov is not None:
-            np.r_[r.t_state, np.asarray(r.pose_cov, np.float64).ravel()].tofile(self.cov)
+            np.r_[r.t_state, np.asarray(r.pose_cov, np.float64).ravel(),
+                  np.asarray(r.pose, np.float64)[:3].ravel()].tofile(self.cov)
         self.n_rows += 1
         if self.n_rows % self.FLUSH_EVERY == 0:
             for fh in (self.traj, self.td, self.theta):
@@ -778,9 +779,13 @@ def _write_outputs(out: Path, est, rows: _RunLog, t_ref_ns, cfg):
     and theta.csv are streamed whole)."""
     part = out / COV_PART
     if part.exists() and part.stat().st_size:
-        C = np.fromfile(part, np.float64).reshape(-1, 37)
+        C = np.fromfile(part, np.float64).reshape(-1, 49)
+        # pose: the newest keyframe's estimate at that frame (world from body, top 3 rows of
+        # the 4x4), the one pose_cov is the covariance of - trajectory.tum has the final,
+        # window-refined poses instead (consistency, bench/nees_bench.py)
         np.savez_compressed(out / "cov.npz", t_s=t_ref_ns * 1e-9 + C[:, 0],
-                            pose_cov=C[:, 1:].reshape(-1, 6, 6), order="rot_trans", frame="body")
+                            pose_cov=C[:, 1:37].reshape(-1, 6, 6), order="rot_trans", frame="body",
+                            pose=C[:, 37:].reshape(-1, 3, 4))
         del C
     part.unlink(missing_ok=True)
     part = out / RESIDUALS_PART

@@ -79,6 +79,7 @@ class Estimator:
         self.kept: list[int] = []
         self.max_kept = int(cfg["window"]["kept_landmarks"])
         self.kept_sigma_rel = float(cfg["window"]["kept_max_sigma_rel"])
+        self.fej = bool(cfg["window"]["fej"])
         self.factors = FactorSet()
         self.prior: Prior | None = None
         self.next_id = 0
@@ -318,12 +319,45 @@ class Estimator:
         return predicted_image_velocity(ws, P_w, Rs, ps, vw, om, self.T_bc())
 
     def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None,
-                mask_obs=None):
+                mask_obs=None, jac_at=None):
+        """The vision term at (values, P); jac_at = (values, P) of its Jacobians (_jac_at)."""
         Rs, ps = win.pose_arrays(values, self.window)
         Tbc = values.atPose3(C(0)) if self.ext else self.T_bc0
+        if jac_at is not None and want_jac:
+            jv, jP = jac_at
+            jac_at = (*win.pose_arrays(jv, self.window), jv.atPose3(C(0)) if self.ext else self.T_bc0, jP)
+        else:
+            jac_at = None
         return self.vision.linearise(ob, Rs, ps, Tbc, np.asarray(values.atVector(T(0)), float), P,
                                      self.n_glob if n_glob is None else n_glob, want_jac=want_jac,
-                                     mask_lm=mask_lm, theta_free=theta_free, mask_obs=mask_obs)
+                                     mask_lm=mask_lm, theta_free=theta_free, mask_obs=mask_obs,
+                                     jac_at=jac_at)
+
+    def _jac_at(self, values, P, ob):
+        """Where the Jacobians are taken: with first-estimate Jacobians (window.fej), every
+        variable of the prior at the prior's linearisation point (its first estimate), the
+        others (the newest keyframes, the landmarks not kept) at values; else None (at
+        values). Why: the prior's information was computed with Jacobians at that point; a
+        factor on the same variable linearised elsewhere breaks the unobservable directions
+        (global position and yaw) that the two share, and the window gains yaw information
+        that no measurement gave (OpenVINS, Huang et al. 2010; DSO does the same in a
+        window). Returns (values, P) or None."""
+        if not self.fej or self.prior is None:
+            return None
+        jv = gtsam.Values(values)
+        lin = self.prior.lin
+        for key in self.prior.keys:
+            if jv.exists(key):
+                jv.update(key, win.value_of(lin, key))
+        jP = P
+        if self.kept and ob["uniq"].size:
+            keys = self.lmk.kept_key[ob["uniq"]]
+            at = [i for i in np.nonzero(keys >= 0)[0] if L(int(keys[i])) in self.prior.keys]
+            if at:
+                jP = P.copy()
+                for i in at:
+                    jP[i] = lin.atVector(L(int(keys[i])))
+        return jv, jP
 
     def _whitened_errors(self, ob, P):
         Rs, ps = win.pose_arrays(self.values, self.window)
@@ -383,10 +417,12 @@ class Estimator:
 
         def linearise(x, it):
             values, P = x
-            cost_v, vis = self._vision(ob, values, P, theta_free=True)
+            ja = self._jac_at(values, P, ob)
+            cost_v, vis = self._vision(ob, values, P, theta_free=True, jac_at=ja)
             vis, kept_blocks = VisionTerm.split_kept(vis, km)
             Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
-            Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior")
+            Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior",
+                                                      jac_at=None if ja is None else ja[0])
             Hp, gp, cost_p = self._prior_system(values, off, N)
             # the non-vision part (H_nonvis) holds the kept landmarks' vision too: they are
             # dense variables, not eliminated; the clock-step test gets it without them
@@ -486,7 +522,7 @@ class Estimator:
         n_obs = int(ob["w"].size)
         v_rms = float(np.sqrt(2.0 * last.cost_vision / n_obs)) if n_obs and last is not None else float("nan")
         return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
-                          pose_cov, v_rms)
+                          pose_cov=pose_cov, pose=self.newest_pose().matrix(), vision_rms=v_rms)
 
     # ------------------------------------------------------------------ clock steps
     def _clock_step(self, keep, vis, nonvis) -> bool:
@@ -604,7 +640,9 @@ class Estimator:
         off, N = self._layout()
         vidx = win.vision_rows(len(self.window), self.n_glob)
         sel = self.factors.marginal_selection(kf0.id)
-        Hf, gf, _ = self.factors.system(self.values, off, N, sel=sel)
+        Pall = self.lmk.P[ob["uniq"]]
+        ja = self._jac_at(self.values, Pall, ob)
+        Hf, gf, _ = self.factors.system(self.values, off, N, sel=sel, jac_at=None if ja is None else ja[0])
         Hp, gp, _ = self._prior_system(self.values, off, N)
         H = Hf + Hp
         g = gf + gp
@@ -616,7 +654,8 @@ class Estimator:
             kept = self.lmk.kept_key[ob["uniq"]] >= 0
             consumed = (self.lmk.first[ob["uniq"]] == kf0.id) & ~kept
             if consumed.any():
-                _, vis = self._vision(ob, self.values, P, mask_lm=consumed, theta_free=theta_free)
+                _, vis = self._vision(ob, self.values, P, mask_lm=consumed, theta_free=theta_free,
+                                      jac_at=ja)
                 keep_l = vis["lm_used"]
                 vis["Hll"], vis["gl"], vis["Bt"] = vis["Hll"][keep_l], vis["gl"][keep_l], vis["Bt"][:, :, keep_l]
                 Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
@@ -627,7 +666,8 @@ class Estimator:
             at0 = (ob["w"] == 0) & kept[ob["lm"]]
             if at0.any():
                 km, lrows = self._kept_rows(ob, off)
-                _, vis = self._vision(ob, self.values, P, mask_obs=at0, theta_free=theta_free)
+                _, vis = self._vision(ob, self.values, P, mask_obs=at0, theta_free=theta_free,
+                                      jac_at=ja)
                 H[np.ix_(vidx, vidx)] += vis["Hxx"]
                 g[vidx] += vis["gx"]
                 VisionTerm.add_kept(H, g, VisionTerm.split_kept(vis, km)[1], vidx, lrows)
@@ -640,7 +680,7 @@ class Estimator:
             R0 = c0 = None
         self.lmk.oldest_leaves(kf0, self.window[1].id, R0, c0, self.counters)
         self.prior = marginal_prior(H, g, self.window[1:], self.tm.n, self.ext, self.values,
-                                    [L(k) for k in self.kept])
+                                    [L(k) for k in self.kept], first=self.prior if self.fej else None)
         self._retire_landmarks(self.window[1:])
         if holding:
             # While held, td must not be learnt - not even through its correlation with

@@ -64,26 +64,36 @@ class FactorSet:
             got = self._graphs[ck] = (graph, ordering, keys)
         return got
 
-    def _dense(self, values, off, N, sel=None, tag=None):
+    def _dense(self, values, off, N, sel=None, tag=None, jac_at=None):
         graph, ordering, keys = self._graph(sel, tag, off)
         H = np.zeros((N, N))
         g = np.zeros(N)
         if not keys:
             return H, g, 0.0
+        idx = rows(off, keys)
+        if jac_at is not None:
+            # first-estimate Jacobians: A at jac_at, the whitened residual b at values (two
+            # C++ linearisations; GTSAM has no call for a Jacobian at one point and an error
+            # at another)
+            A, _ = graph.linearize(jac_at).jacobian(ordering)
+            _, b = graph.linearize(values).jacobian(ordering)
+            H[np.ix_(idx, idx)] = A.T @ A
+            g[idx] = A.T @ b
+            return H, g, 0.5 * float(b @ b)
         # one GTSAM call linearises the factors and forms [A b]'[A b] in C++ (a Python loop
         # over the factors' Jacobians was 1.1 ms per linearisation, 8 % of a run)
         Ab = graph.linearize(values).augmentedHessian(ordering)
-        idx = rows(off, keys)
         H[np.ix_(idx, idx)] = Ab[:-1, :-1]
         g[idx] = Ab[:-1, -1]
         return H, g, 0.5 * float(Ab[-1, -1])
 
-    def system(self, values, off, N, sel=None, split_tag=None):
-        """Normal equations (H, g, cost) of the factors (sel: a mask) in the layout off. With
+    def system(self, values, off, N, sel=None, split_tag=None, jac_at=None):
+        """Normal equations (H, g, cost) of the factors (sel: a mask) in the layout off, their
+        Jacobians at jac_at when given (first-estimate Jacobians; residuals at values). With
         split_tag, the Hessian of the factors with that tag is also returned on its own."""
-        H, g, cost = self._dense(values, off, N, sel)
+        H, g, cost = self._dense(values, off, N, sel, jac_at=jac_at)
         if split_tag:
-            return H, g, cost, self._dense(values, off, N, sel, split_tag)[0]
+            return H, g, cost, self._dense(values, off, N, sel, split_tag, jac_at=jac_at)[0]
         return H, g, cost
 
     def cost(self, values) -> float:

@@ -158,11 +158,15 @@ class Prior:
 
 
 def marginal_prior(H: np.ndarray, g: np.ndarray, rest: list, n_theta: int, ext: bool,
-                   values: gtsam.Values, kept: list = ()) -> Prior:
+                   values: gtsam.Values, kept: list = (), first: Prior | None = None) -> Prior:
     """The prior after marginalising the oldest keyframe: (H, g) are the normal equations of
-    everything touching it, in the window's layout (its 15 dims first); the Schur complement
-    of those dims is the prior on the rest of the window (keyframes `rest`, then theta, the
-    extrinsic and the kept landmarks' points, keys `kept`), linearised at values."""
+    everything touching it, in the window's layout (its 15 dims first), at values; the Schur
+    complement of those dims is the prior on the rest of the window (keyframes `rest`, then
+    theta, the extrinsic and the kept landmarks' points, keys `kept`), linearised at values.
+    With `first` (first-estimate Jacobians: the prior before), a key that was already in it
+    keeps its linearisation point there (its first estimate) and g is moved to that point
+    (g + H d, d = values - first estimate in local coordinates, so the prior's gradient at
+    values is the Schur complement's); the others are linearised at values."""
     Hn, gn, _ = schur_eliminate(H, g, np.arange(0, STATE_DIM))
     keys, dims = [], []
     for kf in rest:
@@ -176,4 +180,14 @@ def marginal_prior(H: np.ndarray, g: np.ndarray, rest: list, n_theta: int, ext: 
         dims.append(6)
     keys += list(kept)
     dims += [3] * len(kept)
-    return Prior.at(keys, dims, Hn, gn, values)
+    pr = Prior.at(keys, dims, Hn, gn, values)
+    if first is not None:
+        d = []
+        for key, dim in zip(keys, dims):
+            if key in first.keys:
+                pr.lin.update(key, value_of(first.lin, key))
+                d.append(local_delta(pr.lin, values, key))
+            else:
+                d.append(np.zeros(dim))
+        pr.g = gn + Hn @ np.concatenate(d)
+    return pr

@@ -17,6 +17,8 @@ class StepResult:
     theta: np.ndarray
     theta_sigma: np.ndarray
     pose_cov: np.ndarray | None = None   # (6,6) newest keyframe, [rot, trans], body frame
+    pose: np.ndarray | None = None       # (4,4) the newest keyframe's pose (world from body) that
+                                         # pose_cov belongs to: the estimate at this frame
     vision_rms: float = float("nan")     # whitened (robust) RMS of the window's reprojection
                                          # residuals at the last linearisation (~1 when sane)
 

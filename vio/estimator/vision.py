@@ -90,22 +90,30 @@ class VisionTerm:
 
     # ------------------------------------------------------------------ linearisation
     def linearise(self, ob, Rs, ps, Tbc, theta, P, n_glob: int, want_jac=True, mask_lm=None,
-                  theta_free=True, mask_obs=None):
+                  theta_free=True, mask_obs=None, jac_at=None):
         """Whitened, robustly weighted vision terms at body poses (Rs, ps), extrinsic Tbc,
         time parameters theta and points P (of the observations of the landmarks mask_lm, or
         the observations mask_obs; default all). Returns the robust cost and (with want_jac)
         the blocks: Hll, gl (per landmark), Bt (the pose/global x landmark coupling, (D, 3, L):
         component-major, so that each component is a contiguous (D, L) plane), Hxx, gx over [pose
-        dims of all slots, global dims (n_glob)]."""
+        dims of all slots, global dims (n_glob)]. jac_at = (Rs, ps, Tbc, P): the Jacobians
+        are taken there instead (first-estimate Jacobians), the residuals, robust weights and
+        cost stay those at (Rs, ps, Tbc, theta, P)."""
         nW = Rs.shape[0]
         sel = slice(None) if mask_lm is None else mask_lm[ob["lm"]]
         if mask_obs is not None:
             sel = mask_obs
         w = ob["w"][sel]
         lm = ob["lm"][sel]
-        lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm],
-                           ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel],
-                           theta, want_jacobians=want_jac, want_ext=self.ext)
+        args = (ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel], theta)
+        lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm], *args,
+                           want_jacobians=want_jac and jac_at is None, want_ext=self.ext)
+        if want_jac and jac_at is not None:
+            Rj, pj, Tj, Pj = jac_at
+            lj = reprojection(Rj[w], pj[w], Tj.rotation().matrix(), Tj.translation(), Pj[lm], *args,
+                              want_jacobians=True, want_ext=self.ext)
+            lj.r, lj.depth = lin.r, lin.depth
+            lin = lj
         r = lin.r / self.sigma_n
         e = np.sqrt((r * r).sum(1))
         k = self.huber
