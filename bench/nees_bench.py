@@ -114,15 +114,18 @@ def nees_of_run(seq: Path, run: Path) -> dict:
 
 
 def summarise(runs: list, key_t: str, key: str, dof: int) -> dict:
-    """Mean over frames of the run-averaged NEES (frames common to all runs, on the first
-    run's stamps within 1 ms), the 95 % interval of that average, and the fraction inside."""
+    """Mean over frames of the run-averaged NEES (frames common to all runs: the first run's
+    stamps matched within 20 ms, less than half a frame period - the rows are stamped in IMU
+    time, t_cam + the td estimate, which differs between runs by up to a few ms), the 95 %
+    interval of that average, and the fraction inside."""
     M = len(runs)
     t0 = np.asarray(runs[0][key_t])
     vals = []
     for r in runs:
         t, v = np.asarray(r[key_t]), np.asarray(r[key])
-        j = np.clip(np.searchsorted(t, t0), 0, len(t) - 1)
-        near = np.abs(t[j] - t0) < 1e-3
+        j = np.clip(np.searchsorted(t, t0), 1, len(t) - 1)
+        j = np.where(np.abs(t[j - 1] - t0) < np.abs(t[j] - t0), j - 1, j)
+        near = np.abs(t[j] - t0) < 0.02
         vals.append(np.where(near, v[j], np.nan))
     V = np.array(vals)
     common = ~np.isnan(V).any(axis=0)

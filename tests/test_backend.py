@@ -40,6 +40,11 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
     assert s["td_sigma_s"] < 1e-3
     assert s["status_counts"]["estimating"] > 0.6 * s["frames"]
+    # points with almost no depth information are damped (vision.LANDMARK_LM_FLOOR): few
+    # refused LM tries (without the floor: 384 refused tries for 516 iterations here)
+    c = s["counters"]
+    print("LM iterations", c["lm_iterations"], "refused tries", c["lm_tries_refused"])
+    assert c["lm_tries_refused"] < 0.15 * c["lm_iterations"], c
     # the words: the signed td, its sigma, and "late" by the same number (about the 30 ms
     # injected), exactly as printed
     td_ms, sig_ms = 1e3 * s["td_final_s"], 1e3 * s["td_sigma_s"]

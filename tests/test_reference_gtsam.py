@@ -322,17 +322,18 @@ def test_damped_step_solves_one_damped_system(run):
     # At nonzero damping (lambda = LM_LAMBDA_MAX = 1e-2 and 1, reached after rejected tries)
     # the step (dx, dP) is the exact solution of ONE system: the full Gauss-Newton system with
     # its pose/global block damped by lam x diag(reduced H) and every landmark block by
-    # lam x diag(Hll). (Before the fix the elimination used undamped landmark blocks and only
-    # the back-substitution damped them: dx off by 5e-4, dP by 2e-3 relative at 1e-2, 5e-2
+    # lam x diag(Hll) + LANDMARK_LM_FLOOR. (Before the fix the elimination used undamped
+    # landmark blocks and only the back-substitution damped them: dx off by 5e-4, dP by 2e-3 relative at 1e-2, 5e-2
     # and 0.55 at lambda = 1.)
-    from vio.estimator.solver import LM_DIAG_FLOOR, LM_LAMBDA_MAX, damped_step
+    from vio.estimator.solver import LM_DIAG_FLOOR, LM_LAMBDA_MAX, LM_LAMBDA_MIN, damped_step
+    from vio.estimator.vision import LANDMARK_LM_FLOOR
     c, n = run["call"], NS
     Lam, eta = full_system(run)
     order = np.argsort([run["chunk"][j] for j in range(N_LMK)])
     perm = np.r_[np.arange(n), n + (3 * order[:, None] + np.arange(3)).ravel()]
     Lam, eta = Lam[np.ix_(perm, perm)], eta[perm]
-    for lam in (LM_LAMBDA_MAX, 1.0):
-        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lam * np.diag(Lam)[n:]]
+    for lam in (LM_LAMBDA_MIN, LM_LAMBDA_MAX, 1.0):
+        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lam * np.diag(Lam)[n:] + LANDMARK_LM_FLOOR]
         ref = np.linalg.solve(Lam + np.diag(D), eta)
         dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"],
                              c["H_nonvis"], c["g_nonvis"])

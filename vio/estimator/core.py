@@ -474,9 +474,10 @@ class Estimator:
                 return int(wc["max_iterations_td_moving"])
             return int(wc["max_iterations_not_keyframe"] if passing else wc["max_iterations"])
 
-        (values, P), self.lam, last, n_it = levenberg_marquardt(
+        (values, P), self.lam, last, n_it, n_refused = levenberg_marquardt(
             (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N)
         self.counters.lm_iterations += n_it
+        self.counters.lm_tries_refused += n_refused
         self.values = values
         status = gate["status"]
         self.lmk.P[ob["uniq"]] = P

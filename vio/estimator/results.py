@@ -36,6 +36,7 @@ class Counters:
     frames_dropped_not_keyframe: int = 0
     static_intervals: int = 0
     lm_iterations: int = 0
+    lm_tries_refused: int = 0       # damped steps that raised the cost (lambda x 10, tried again)
     clock_steps: int = 0
 
 

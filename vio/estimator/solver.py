@@ -37,7 +37,7 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
     variable damped by lam times its diagonal: the landmark blocks by lam x diag(Hll) in both
     the elimination and the back-substitution, the pose/global block by lam x the diagonal of
     the undamped reduced system H (its scale: the information each state has after the
-    landmarks). With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
+    landmarks), every landmark block also by vision.LANDMARK_LM_FLOOR. With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
     rebuilt with damped landmarks; without, H is taken as it is (lam = 0: H_nonvis not needed).
     (None, None) when the damped system is not positive definite."""
     if lam and H_nonvis is not None:
@@ -104,8 +104,8 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
     max_iterations(x) linearisations (asked before each: more while td still moves).
     free: the variables the step may move (linearise may change it at iteration 0: the td
     gate). Returns (x, lambda clamped to [LM_LAMBDA_MIN, LM_LAMBDA_MAX], the last
-    Linearised, the number of linearisations)."""
-    last, it = None, 0
+    Linearised, the number of linearisations, the number of refused tries)."""
+    last, it, refused = None, 0, 0
     while it < max_iterations(x):
         lin = linearise(x, it)
         it += 1
@@ -115,6 +115,7 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
             dx, dP = damped_step(lin.H, lin.g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis)
             if dx is None:
                 lam *= 10
+                refused += 1
                 continue
             x_new = retract(x, dx, dP)
             cost1 = cost(x_new)
@@ -125,9 +126,10 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
                 converged = (lin.cost - cost1) < CONVERGED_REL_COST * max(lin.cost, 1.0)
                 break
             lam *= 10
+            refused += 1
         if not accepted or converged or np.abs(dx).max() < MIN_STEP:
             break
-    return x, min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX), last, it
+    return x, min(max(lam, LM_LAMBDA_MIN), LM_LAMBDA_MAX), last, it, refused
 
 
 def newest_marginals(H, free, th0: int, n_theta: int, ext: bool, with_theta: bool, with_velocity: bool):

@@ -29,6 +29,14 @@ LANDMARK_RIDGE = 1e-9
 # a step that puts a landmark behind a camera costs this much per observation: refused
 BEHIND_CAMERA_COST = 1e3
 BEHIND_CAMERA_DEPTH_M = 1e-3
+# Levenberg-Marquardt damping of a landmark block: lam x its diagonal plus this floor [whitened
+# information per m^2: a prior of 10 m sigma] whenever lam > 0. Why: a point seen from two
+# nearby views has almost no depth information (smallest eigenvalue of its block 1e-5..1e-10);
+# lam x diagonal leaves that direction undamped, and its Gauss-Newton step flew tens to
+# thousands of metres: 43 % of the LM tries of a 3.4 m/s slalom were refused (median cost
+# x12) and lambda climbed for every state. Damping changes the path, not the solution; the
+# undamped system (covariances, gate, lam = 0) is unchanged.
+LANDMARK_LM_FLOOR = 1e-2
 
 
 class VisionTerm:
@@ -234,10 +242,12 @@ class VisionTerm:
 
     @staticmethod
     def damped_landmark_blocks(vis: dict, lam: float = 0.0) -> np.ndarray:
-        """The landmark blocks with LM damping lam x their diagonal (and the ridge)."""
+        """The landmark blocks with LM damping lam x their diagonal + LANDMARK_LM_FLOOR (when
+        lam > 0), and the ridge."""
         Hll = vis["Hll"] + LANDMARK_RIDGE * np.eye(3)[None]
         if lam:
-            Hll = Hll + lam * np.einsum("lii->li", vis["Hll"])[:, :, None] * np.eye(3)[None]
+            d = lam * np.einsum("lii->li", vis["Hll"]) + LANDMARK_LM_FLOOR
+            Hll = Hll + d[:, :, None] * np.eye(3)[None]
         return Hll
 
     @staticmethod
