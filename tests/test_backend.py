@@ -58,6 +58,15 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     assert len(t) == s["frames"]
     traj = np.loadtxt(tmp_path / "run" / "trajectory.tum")
     assert traj.shape == (s["frames"], 8)
+    # cov.npz: each frame's pose covariance with the pose it belongs to (the estimate at that
+    # frame); the newest frame's is the trajectory's last pose (nothing refined it since)
+    from scipy.spatial.transform import Rotation
+    z = np.load(tmp_path / "run" / "cov.npz")
+    T = z["pose"]
+    assert T.shape == (len(z["t_s"]), 3, 4) and len(z["t_s"]) > 0.9 * s["frames"]
+    assert np.abs(T[:, :, :3] @ np.transpose(T[:, :, :3], (0, 2, 1)) - np.eye(3)).max() < 1e-9
+    np.testing.assert_allclose(T[-1, :, 3], traj[-1, 1:4], atol=1e-6)
+    np.testing.assert_allclose(Rotation.from_quat(traj[-1, 4:8]).as_matrix(), T[-1, :, :3], atol=1e-6)
 
 
 @pytest.mark.parametrize("td_s, sigma_s, words", [
