@@ -40,11 +40,8 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
     assert s["td_sigma_s"] < 1e-3
     assert s["status_counts"]["estimating"] > 0.6 * s["frames"]
-    # points with almost no depth information are damped (vision.LANDMARK_LM_FLOOR): few
-    # refused LM tries (without the floor: 384 refused tries for 516 iterations here)
-    c = s["counters"]
-    print("LM iterations", c["lm_iterations"], "refused tries", c["lm_tries_refused"])
-    assert c["lm_tries_refused"] < 0.15 * c["lm_iterations"], c
+    c = s["counters"]                     # no floor (default): the flying points' refusals
+    assert c["lm_tries_refused"] > 0.5 * c["lm_iterations"], c
     # the words: the signed td, its sigma, and "late" by the same number (about the 30 ms
     # injected), exactly as printed
     td_ms, sig_ms = 1e3 * s["td_final_s"], 1e3 * s["td_sigma_s"]
@@ -80,6 +77,18 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
 def test_td_words_say_late_for_negative_and_early_for_positive(td_s, sigma_s, words):
     from vio.datasets.timefmt import td_words
     assert td_words(td_s, sigma_s) == words
+
+
+def test_landmark_damping_floor_stops_refused_lm_tries(slalom_late, tmp_path):
+    """window.landmark_damping_floor: points with almost no depth information get a damped
+    step, and the LM tries that a flying point made fail mostly go (without the floor, the
+    default, 384 refused tries for 516 iterations on this sequence; with 1e-2, 34)."""
+    s = run_sequence(slalom_late, tmp_path / "run", td_mode="online", td_init_ms=0.0, progress=False,
+                     window={"landmark_damping_floor": 1e-2})
+    c = s["counters"]
+    print("LM iterations", c["lm_iterations"], "refused tries", c["lm_tries_refused"])
+    assert c["lm_tries_refused"] < 0.15 * c["lm_iterations"], c
+    assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
 
 
 def test_fixed_mode_leaves_td_at_its_value(slalom_late, tmp_path):

@@ -204,8 +204,8 @@ def optimise_spied(est):
     calls = []
     orig = solver_mod.damped_step
 
-    def spy(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
-        out = orig(H, g, vis, free, lam, vidx, N, H_nonvis, g_nonvis)
+    def spy(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, landmark_floor=0.0):
+        out = orig(H, g, vis, free, lam, vidx, N, H_nonvis, g_nonvis, landmark_floor)
         calls.append(dict(H=H.copy(), g=g.copy(), vis=vis, free=free.copy(), lam=lam, vidx=vidx, N=N,
                           H_nonvis=H_nonvis.copy(), g_nonvis=g_nonvis.copy(), dx=out[0], dP=out[1]))
         return out
@@ -322,21 +322,21 @@ def test_damped_step_solves_one_damped_system(run):
     # At nonzero damping (lambda = LM_LAMBDA_MAX = 1e-2 and 1, reached after rejected tries)
     # the step (dx, dP) is the exact solution of ONE system: the full Gauss-Newton system with
     # its pose/global block damped by lam x diag(reduced H) and every landmark block by
-    # lam x diag(Hll) + LANDMARK_LM_FLOOR. (Before the fix the elimination used undamped
+    # lam x diag(Hll) + the floor. (Before the fix the elimination used undamped
     # landmark blocks and only the back-substitution damped them: dx off by 5e-4, dP by 2e-3 relative at 1e-2, 5e-2
     # and 0.55 at lambda = 1.)
     from vio.estimator.solver import LM_DIAG_FLOOR, LM_LAMBDA_MAX, LM_LAMBDA_MIN, damped_step
-    from vio.estimator.vision import LANDMARK_LM_FLOOR
+    floor = 1e-2                              # window.landmark_damping_floor
     c, n = run["call"], NS
     Lam, eta = full_system(run)
     order = np.argsort([run["chunk"][j] for j in range(N_LMK)])
     perm = np.r_[np.arange(n), n + (3 * order[:, None] + np.arange(3)).ravel()]
     Lam, eta = Lam[np.ix_(perm, perm)], eta[perm]
     for lam in (LM_LAMBDA_MIN, LM_LAMBDA_MAX, 1.0):
-        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lam * np.diag(Lam)[n:] + LANDMARK_LM_FLOOR]
+        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lam * np.diag(Lam)[n:] + floor]
         ref = np.linalg.solve(Lam + np.diag(D), eta)
         dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"],
-                             c["H_nonvis"], c["g_nonvis"])
+                             c["H_nonvis"], c["g_nonvis"], floor)
         assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
         assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
 

@@ -475,7 +475,8 @@ class Estimator:
             return int(wc["max_iterations_not_keyframe"] if passing else wc["max_iterations"])
 
         (values, P), self.lam, last, n_it, n_refused = levenberg_marquardt(
-            (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N)
+            (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N,
+            float(wc["landmark_damping_floor"]))
         self.counters.lm_iterations += n_it
         self.counters.lm_tries_refused += n_refused
         self.values = values

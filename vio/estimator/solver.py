@@ -32,16 +32,16 @@ MIN_STEP = 1e-7
 COV_RIDGE = 1e-12
 
 
-def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
+def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, landmark_floor=0.0):
     """One Levenberg-Marquardt step of the full system (poses, globals and landmarks), every
     variable damped by lam times its diagonal: the landmark blocks by lam x diag(Hll) in both
     the elimination and the back-substitution, the pose/global block by lam x the diagonal of
     the undamped reduced system H (its scale: the information each state has after the
-    landmarks), every landmark block also by vision.LANDMARK_LM_FLOOR. With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
+    landmarks), every landmark block also by landmark_floor (window.landmark_damping_floor). With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
     rebuilt with damped landmarks; without, H is taken as it is (lam = 0: H_nonvis not needed).
     (None, None) when the damped system is not positive definite."""
     if lam and H_nonvis is not None:
-        Hv, gv, _ = VisionTerm.eliminate_landmarks(vis, lam)
+        Hv, gv, _ = VisionTerm.eliminate_landmarks(vis, lam, landmark_floor)
         Hl, gl = H_nonvis.copy(), g_nonvis.copy()
         Hl[np.ix_(vidx, vidx)] += Hv
         gl[vidx] += gv
@@ -55,7 +55,7 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None):
         return None, None
     dx = np.zeros(N)
     dx[fi] = scipy.linalg.cho_solve(cf, gl[fi], check_finite=False)
-    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if H_nonvis is not None else 0.0)
+    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if H_nonvis is not None else 0.0, landmark_floor)
 
 
 def marginal_cov(H, free, want_rows):
@@ -96,12 +96,13 @@ class Linearised:
             self.H_factors, self.g_factors = self.H_nonvis, self.g_nonvis
 
 
-def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, vidx, N):
+def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, vidx, N, landmark_floor=0.0):
     """Iterate: linearise(x, it) -> Linearised; up to LM_TRIES damped steps (lambda x 10 after
     each rejected one, / 10 after an accepted one); a step is accepted when cost(retract(x,
     dx, dP)) does not exceed the linearised cost. Stops when no step is accepted, when the
     cost decrease is below CONVERGED_REL_COST, when the step is below MIN_STEP, or after
     max_iterations(x) linearisations (asked before each: more while td still moves).
+    landmark_floor: added to every landmark block's damping (damped_step).
     free: the variables the step may move (linearise may change it at iteration 0: the td
     gate). Returns (x, lambda clamped to [LM_LAMBDA_MIN, LM_LAMBDA_MAX], the last
     Linearised, the number of linearisations, the number of refused tries)."""
@@ -112,7 +113,8 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
         last = lin
         accepted = converged = False
         for _ in range(LM_TRIES):
-            dx, dP = damped_step(lin.H, lin.g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis)
+            dx, dP = damped_step(lin.H, lin.g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis,
+                                 landmark_floor)
             if dx is None:
                 lam *= 10
                 refused += 1

@@ -29,14 +29,6 @@ LANDMARK_RIDGE = 1e-9
 # a step that puts a landmark behind a camera costs this much per observation: refused
 BEHIND_CAMERA_COST = 1e3
 BEHIND_CAMERA_DEPTH_M = 1e-3
-# Levenberg-Marquardt damping of a landmark block: lam x its diagonal plus this floor [whitened
-# information per m^2: a prior of 10 m sigma] whenever lam > 0. Why: a point seen from two
-# nearby views has almost no depth information (smallest eigenvalue of its block 1e-5..1e-10);
-# lam x diagonal leaves that direction undamped, and its Gauss-Newton step flew tens to
-# thousands of metres: 43 % of the LM tries of a 3.4 m/s slalom were refused (median cost
-# x12) and lambda climbed for every state. Damping changes the path, not the solution; the
-# undamped system (covariances, gate, lam = 0) is unchanged.
-LANDMARK_LM_FLOOR = 1e-2
 
 
 class VisionTerm:
@@ -241,21 +233,21 @@ class VisionTerm:
         H[np.ix_(lr, vidx)] += Bt.T
 
     @staticmethod
-    def damped_landmark_blocks(vis: dict, lam: float = 0.0) -> np.ndarray:
-        """The landmark blocks with LM damping lam x their diagonal + LANDMARK_LM_FLOOR (when
-        lam > 0), and the ridge."""
+    def damped_landmark_blocks(vis: dict, lam: float = 0.0, floor: float = 0.0) -> np.ndarray:
+        """The landmark blocks with LM damping lam x their diagonal + floor (when lam > 0;
+        window.landmark_damping_floor), and the ridge."""
         Hll = vis["Hll"] + LANDMARK_RIDGE * np.eye(3)[None]
         if lam:
-            d = lam * np.einsum("lii->li", vis["Hll"]) + LANDMARK_LM_FLOOR
+            d = lam * np.einsum("lii->li", vis["Hll"]) + floor
             Hll = Hll + d[:, :, None] * np.eye(3)[None]
         return Hll
 
     @staticmethod
-    def eliminate_landmarks(vis: dict, lam: float = 0.0):
+    def eliminate_landmarks(vis: dict, lam: float = 0.0, floor: float = 0.0):
         """Schur complement of the landmark blocks (damped by lam x their diagonal: the same
         damping back_substitute uses, so an LM step solves ONE damped system): the reduced
         (H, g) over the pose and global dims, and the landmark blocks' inverses."""
-        Hll = VisionTerm.damped_landmark_blocks(vis, lam)
+        Hll = VisionTerm.damped_landmark_blocks(vis, lam, floor)
         Hinv = inv3(Hll)
         Bt3 = vis["Bt"]                                           # (D,3,L)
         D = Bt3.shape[0]
@@ -271,7 +263,7 @@ class VisionTerm:
         return H, g, Hinv
 
     @staticmethod
-    def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float = 0.0) -> np.ndarray:
+    def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float = 0.0, floor: float = 0.0) -> np.ndarray:
         """Landmark steps for the pose/global step dx_vis: dP = Hll(lam)^-1 (gl - B' dx), with
         the landmark blocks damped exactly as the elimination damped them (eliminate_landmarks
         at the same lam), so that (dx, dP) solve one damped system. (Before, the elimination
@@ -280,7 +272,7 @@ class VisionTerm:
         let weakly observed depths jump: 30x the chi-square rejections on a figure-8.)"""
         Bt3 = vis["Bt"]
         rhs = vis["gl"] - (dx_vis @ Bt3.reshape(Bt3.shape[0], -1)).reshape(3, -1).T   # (L,3)
-        Hinv = inv3(VisionTerm.damped_landmark_blocks(vis, lam))
+        Hinv = inv3(VisionTerm.damped_landmark_blocks(vis, lam, floor))
         return np.matmul(Hinv, rhs[:, :, None])[:, :, 0]
 
     # ------------------------------------------------------------------ residuals and gates
