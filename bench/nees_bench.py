@@ -1,8 +1,8 @@
 """Consistency benchmark (issue 14, item 3): the td NEES and the pose NEES (position, yaw)
 over many seeds of a simulated sequence, against their 95 % chi-square bounds.
 
-Each seed: `vio simulate` (default: figure-8 at 2.0 m/s, 30 s, camera stamps 12 ms late:
-td = -12 ms), `vio run` from td_init = 0, then per frame:
+Each seed: `vio simulate` (default: figure-8 at 2.0 m/s, 1 px track noise as the estimator
+assumes, 30 s, camera stamps 12 ms late: td = -12 ms), `vio run` from td_init = 0, then per frame:
 - td NEES = (td - td_true)^2 / sigma^2 from td.csv (1 dof; every frame with sigma > 0,
   estimating or held: a held td's sigma must cover its error too);
 - pose NEES of the newest keyframe's estimate at that frame against its marginal covariance
@@ -22,6 +22,7 @@ Nothing asserted. OMP_NUM_THREADS=1.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shlex
@@ -38,7 +39,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 TD_MS = -12.0
-SIM = "--route figure8 --speed 2.0"
+# the track noise the estimator assumes (vision.pixel_sigma_px, 1 px; the simulator's default
+# is 0.7 px): a NEES test needs the model's noise to be the data's
+SIM = "--route figure8 --speed 2.0 --pixel-noise 1.0"
 
 
 def seeds_of(text: str) -> list:
@@ -51,7 +54,8 @@ def seeds_of(text: str) -> list:
 def run_seed(job) -> dict:
     seed, out, duration, sim, config, tag = job
     vio = str(Path(sys.executable).with_name("vio"))
-    seq = out / f"nees_s{seed}_{duration:g}s"
+    # the simulate arguments are in the name: a sequence is reused only for the same ones
+    seq = out / f"nees_{hashlib.sha1(sim.encode()).hexdigest()[:8]}_s{seed}_{duration:g}s"
     if not seq.with_name(seq.name + ".truth.json").exists():      # written last by simulate
         cmd = [vio, "simulate", *shlex.split(sim), "--duration", str(duration), "--seed", str(seed),
                "--effect", f"time_offset:td_ms={TD_MS:g}", "--out", str(seq), "--force"]

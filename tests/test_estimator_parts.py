@@ -173,15 +173,31 @@ def test_start_window_only_after_a_motion_start_and_ends_when_the_speed_is_pinne
     assert sw.size(8.5) == 10 and sw.lasted_s == 8.0    # the span ran out
 
 
-def test_park_anchor_is_one_pose_for_the_whole_park():
+def test_park_anchor_is_one_keyframe_for_the_whole_park():
+    """Every static keyframe of a park is held to ONE keyframe's pose variable (a relative
+    factor, not a prior on its value); a new park takes a new anchor; an anchor that left the
+    window hands over to the oldest static keyframe still in it."""
     st = Stillness(CFG["static"])
-    p1, p2 = gtsam.Pose3(), gtsam.Pose3(gtsam.Rot3(), np.array([0.3, 0.0, 0.0]))
-    f1 = st.factors(1, p1, True)
-    f2 = st.factors(2, p2, True)                          # still the first pose
-    assert [t for _, t in f1] == ["zupt", "still"]
-    assert f2[1][0].prior().equals(p1, 1e-12)
-    assert st.factors(3, p2, False) == [] and st.anchor is None
-    assert st.factors(4, p2, True)[1][0].prior().equals(p2, 1e-12)   # a new park, a new anchor
+    f1 = st.factors(1, 0, True, {0}, [])
+    f2 = st.factors(2, 1, True, {0, 1}, [1])                  # still keyframe 0
+    assert [t for _, _, t in f1] == ["zupt", "still"]
+    for f, k in ((f1, 1), (f2, 2)):
+        fac, kids, _ = f[1]
+        assert isinstance(fac, gtsam.BetweenFactorPose3) and kids == {0, k}
+        assert list(fac.keys()) == [X(0), X(k)] and fac.measured().equals(gtsam.Pose3(), 1e-12)
+    # the factor measures relative motion only: the same error wherever the pair is
+    p = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1.0, 2.0, 0.5]))
+    d = gtsam.Pose3(gtsam.Rot3.Rx(1e-3), np.array([0.002, 0.0, 0.0]))
+    errs = []
+    for base in (gtsam.Pose3(), p):
+        v = gtsam.Values()
+        v.insert(X(0), base)
+        v.insert(X(2), base.compose(d))
+        errs.append(f2[1][0].error(v))
+    assert errs[0] > 0 and abs(errs[0] - errs[1]) < 1e-9 * errs[0]
+    assert st.factors(3, 2, True, {1, 2}, [1, 2])[1][1] == {1, 3}   # 0 left: the oldest static
+    assert st.factors(4, 3, False, {1, 2, 3}, [1, 2, 3]) == [] and st.anchor is None
+    assert st.factors(5, 4, True, {3, 4}, [3])[1][1] == {4, 5}       # a new park, a new anchor
 
 
 def test_factor_set_selection_for_marginalisation():

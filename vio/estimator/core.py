@@ -231,8 +231,15 @@ class Estimator:
         self.factors.add(f, {prev.id, kf.id}, "imu")
         if static:
             self.counters.static_intervals += 1
-        for fs, tag in self.still.factors(kf.id, prev_pose, static):
-            self.factors.add(fs, {kf.id}, tag)
+        others = self.window[:-1]
+        for fs, kids, tag in self.still.factors(kf.id, prev.id, static, {k.id for k in others},
+                                                [k.id for k in others if k.static]):
+            self.factors.add(fs, kids, tag)
+        if static:
+            # the anchor keyframe stays (select_keyframe would drop it with its factors)
+            for k in self.window:
+                if k.id == self.still.anchor and k.is_keyframe is None:
+                    k.is_keyframe = True
         # td random walk between frames, applied to the prior's td entry (covariance form)
         dt = kf.t_cam - prev.t_cam
         if self.prior is not None and self.td_mode == "online" and dt > 0:

@@ -1,7 +1,7 @@
 """Stillness: the constraints of a frame detected static (the detection itself is the
 pipeline's, vio.pipeline, from IMU and image motion).
 
-Owns: the park anchor, the one pose a parked platform is held to. Must not touch: values,
+Owns: the park anchor, the one keyframe a parked platform is held to. Must not touch: values,
 the window (the core adds the factors returned)."""
 from __future__ import annotations
 
@@ -13,18 +13,31 @@ from gtsam.symbol_shorthand import V, X
 class Stillness:
     def __init__(self, cfg_static: dict):
         self.sc = cfg_static
-        self.anchor = None           # pose held while the platform is detected static
+        self.anchor = None           # id of the keyframe a parked platform is held to
 
-    def factors(self, kf_id: int, prev_pose: gtsam.Pose3, static: bool) -> list:
-        """(factor, tag) for keyframe kf_id: a zero velocity and the park anchor when static.
-        A parked platform is anchored to ONE pose, the estimate when the park began:
-        chaining frame-to-frame "no motion" factors still lets the whole window creep
-        (measured: 0.2-0.7 m over a 20 s park after an imperfect drive), an anchor not."""
+    def factors(self, kf_id: int, prev_id: int, static: bool, window_ids, static_ids) -> list:
+        """(factor, keyframe ids, tag) for keyframe kf_id: a zero velocity and "no motion
+        since the anchor" when static. The anchor is the pose VARIABLE of one keyframe, the
+        one before the park began (prev_id then): chaining frame-to-frame "no motion"
+        factors lets the whole window creep (measured: 0.2-0.7 m over a 20 s park after an
+        imperfect drive), one anchor not. A relative factor, not a prior on the anchor's
+        value: that value is an estimate, and N static keyframes each held to it as a
+        constant claimed its tilt to 1 mrad / sqrt(N) (0.5 mrad after a 1 s still start,
+        where an accelerometer bias of 0.02 m/s^2 leaves it uncertain to ~2 mrad; the pose
+        NEES of a 2 m/s figure-8 was 6.5 instead of 3). When the anchor has left the window
+        (window_ids: the window's other keyframes; marginalised, its relations are in the
+        prior), the oldest static keyframe in the window (static_ids, oldest first; else
+        prev_id) takes over."""
         if not static:
             self.anchor = None
             return []
         sc = self.sc
         if self.anchor is None:
-            self.anchor = prev_pose
-        return [(gtsam.PriorFactorVector(V(kf_id), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sc["zupt_sigma_m_s"])), "zupt"),
-                (gtsam.PriorFactorPose3(X(kf_id), self.anchor, gtsam.noiseModel.Isotropic.Sigma(6, sc["still_pose_sigma_m"])), "still")]
+            self.anchor = prev_id
+        elif self.anchor not in window_ids:
+            self.anchor = next(iter(static_ids), prev_id)
+        return [(gtsam.PriorFactorVector(V(kf_id), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sc["zupt_sigma_m_s"])),
+                 {kf_id}, "zupt"),
+                (gtsam.BetweenFactorPose3(X(self.anchor), X(kf_id), gtsam.Pose3(),
+                                          gtsam.noiseModel.Isotropic.Sigma(6, sc["still_pose_sigma_m"])),
+                 {self.anchor, kf_id}, "still")]
