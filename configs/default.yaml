@@ -92,7 +92,7 @@ static:                   # zero-velocity detection (a parked robot must not dri
   max_velocity_m_s: 0.1   # [m/s] only a platform estimated slower than this can be declared static
   image_max_px: 2.0       # [px] max median feature displacement between frames (noise included)
   zupt_sigma_m_s: 0.005   # [m/s] sigma of the zero-velocity constraint
-  still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion pose constraint (rotation: /1 m)
+  still_pose_sigma_m: 0.001   # [m] sigma of the zero-motion constraint between a parked keyframe and the park's anchor keyframe (rotation: /1 m); relative, so it says nothing about the anchor's own tilt or position
 
 init:
   still_s: 0.8            # [s] IMU span looked at for static initialisation

@@ -200,6 +200,28 @@ def test_park_anchor_is_one_keyframe_for_the_whole_park():
     assert st.factors(5, 4, True, {3, 4}, [3])[1][1] == {4, 5}       # a new park, a new anchor
 
 
+def test_park_position_is_held_but_not_its_rotation():
+    """The park's position is held to its value when the park began (a gauge direction:
+    with relative factors alone a parked group slid 8.8 cm), its rotation is left to the
+    data: tilting a parked keyframe costs (almost) nothing, moving it costs."""
+    st = Stillness(CFG["static"])
+    start = gtsam.Pose3(gtsam.Rot3.Rz(0.7), np.array([3.0, -1.0, 0.2]))
+    f = st.factors(8, 7, True, {7}, [], start)
+    assert [t for _, _, t in f] == ["zupt", "still", "still_position"] and f[2][1] == {8}
+    hold = f[2][0]
+
+    def cost(pose):
+        v = gtsam.Values()
+        v.insert(X(8), pose)
+        return hold.error(v)
+    tilted = gtsam.Pose3(start.rotation().compose(gtsam.Rot3.Rx(0.01)), start.translation())
+    moved = gtsam.Pose3(start.rotation(), start.translation() + np.array([0.0, 0.002, 0.0]))
+    s = CFG["static"]["still_pose_sigma_m"]
+    assert cost(tilted) < 1e-9
+    assert abs(cost(moved) - 0.5 * (0.002 / s) ** 2) < 1e-6 * cost(moved)
+    assert st.factors(9, 8, True, {7, 8}, [8], moved)[2][0].prior().equals(start, 1e-12)  # one start
+
+
 def test_factor_set_selection_for_marginalisation():
     fs = FactorSet()
     for kids, tag in (({0, 1}, "imu"), ({1, 2}, "imu"), ({0}, "init"), (set(), "theta_prior")):

@@ -233,7 +233,7 @@ class Estimator:
             self.counters.static_intervals += 1
         others = self.window[:-1]
         for fs, kids, tag in self.still.factors(kf.id, prev.id, static, {k.id for k in others},
-                                                [k.id for k in others if k.static]):
+                                                [k.id for k in others if k.static], prev_pose):
             self.factors.add(fs, kids, tag)
         if static:
             # the anchor keyframe stays (select_keyframe would drop it with its factors)
