@@ -91,6 +91,32 @@ def test_landmark_damping_floor_stops_refused_lm_tries(slalom_late, tmp_path):
     assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
 
 
+def test_parked_tilt_is_as_uncertain_as_the_accelerometer_bias_makes_it(tmp_path):
+    """While still, roll/pitch and the horizontal accelerometer bias are one unknown (the
+    accelerometer measures their sum): the parked keyframes' tilt sigma must be the analytic
+    combination of the tilt prior and the bias prior through gravity,
+    1/sqrt(1/s_rp^2 + g^2/s_ba^2) (8.97 mrad with the defaults). Holding the parked frames
+    to a constant copy of an estimate instead claimed 0.5 mrad (1 mrad/sqrt(N))."""
+    from vio.configs.loader import load_config
+    from vio.estimator.core import GAUGE_SIGMA_ROLL_PITCH_STATIC
+    cfg = load_config(None)
+    s_ba, g = cfg["init"]["bias_accel_sigma"], cfg["imu"]["gravity"]
+    expect = 1.0 / np.sqrt(GAUGE_SIGMA_ROLL_PITCH_STATIC ** -2 + (g / s_ba) ** 2)
+    sim = simulate(route="figure8", speed=2.0, duration=2.0, seed=1, effects=["time_offset:td_ms=-12"])
+    sim.write(tmp_path / "seq")
+    (p0, p1) = sim.truth["still_intervals_ns"][0]            # the still start
+    run_sequence(tmp_path / "seq", tmp_path / "run", td_mode="online", td_init_ms=0.0, progress=False)
+    z = np.load(tmp_path / "run" / "cov.npz")
+    still = (z["t_s"] > p0 * 1e-9 + 0.2) & (z["t_s"] < p1 * 1e-9)
+    assert still.sum() >= 5
+    sig = np.sqrt(z["pose_cov"][still][:, [0, 1], [0, 1]])      # body x/y: level while parked
+    print("parked tilt sigma [mrad]", np.round(sig * 1e3, 2).tolist(), "analytic", round(expect * 1e3, 2))
+    # never more confident than the analytic value, and it once the IMU has related the
+    # parked frames (the first ones still carry the tilt prior alone: 10 mrad)
+    assert np.all(sig > 0.97 * expect), (sig, expect)
+    assert np.all(np.abs(sig[-5:] / expect - 1) < 0.03), (sig, expect)
+
+
 def test_fixed_mode_leaves_td_at_its_value(slalom_late, tmp_path):
     s = run_sequence(slalom_late, tmp_path / "run", td_mode="fixed", td_init_ms=-7.5, progress=False)
     t, td, sig, st = _td_csv(tmp_path / "run")
