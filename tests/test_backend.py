@@ -117,6 +117,66 @@ def test_parked_tilt_is_as_uncertain_as_the_accelerometer_bias_makes_it(tmp_path
     assert np.all(np.abs(sig[-5:] / expect - 1) < 0.03), (sig, expect)
 
 
+def test_frame_left_unsolved_is_the_imu_prediction_with_gtsam_marginal_covariance(tmp_path, monkeypatch):
+    """window.max_iterations_not_keyframe = 0: a frame the next one drops as no keyframe is
+    not solved. Its pose must be the IMU prediction from the keyframe before it, and its
+    pose covariance GTSAM's own marginal (gtsam.Marginals) of a graph holding that
+    keyframe's joint Gaussian [pose, velocity, bias] and the IMU factor between them; its
+    td is the last solve's. With 1, no frame is left unsolved."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+    from vio.estimator import core
+    orig = core.Estimator._propagated
+    checks = []
+
+    def checked(self):
+        a, b = self.window[-2], self.window[-1]
+        res = orig(self)
+        if res is None or len(checks) >= 4:
+            return res
+        f = next(f for f, k, t in self.factors.items if t == "imu" and k == {a.id, b.id})
+        keys = [X(a.id), V(a.id), B(a.id)]
+        U = np.linalg.cholesky(np.linalg.inv(self._newest_cov[1])).T      # info = U'U
+        gauss = gtsam.JacobianFactor(keys[0], U[:, :6], keys[1], U[:, 6:9], keys[2], U[:, 9:],
+                                     np.zeros(15), gtsam.noiseModel.Unit.Create(15))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(gtsam.LinearContainerFactor(gauss, self.values))
+        graph.push_back(f)
+        ref_cov = gtsam.Marginals(graph, self.values).marginalCovariance(X(b.id))
+        pim = f.preintegratedMeasurements()
+        pred = pim.predict(gtsam.NavState(self.values.atPose3(X(a.id)), self.values.atVector(V(a.id))),
+                           self.values.atConstantBias(B(a.id))).pose()
+        checks.append((res, ref_cov, pred.matrix(), float(self.theta()[0])))
+        return res
+
+    monkeypatch.setattr(core.Estimator, "_propagated", checked)
+    sim = simulate(route="figure8", speed=2.0, duration=6.0, seed=2, effects=["time_offset:td_ms=-12"])
+    sim.write(tmp_path / "seq")
+    cfg = {"window": {"max_iterations_not_keyframe": 0}}
+    # td fixed (at its true value): every passing frame can be propagated
+    s = run_sequence(tmp_path / "seq", tmp_path / "run", config=cfg, td_mode="fixed", td_init_ms=-12.0,
+                     progress=False)
+    assert s["counters"]["frames_propagated"] > 0.2 * s["frames"], s["counters"]
+    assert s["counters"]["frames_propagated"] <= s["counters"]["frames_dropped_not_keyframe"] + 1
+    assert len(checks) == 4
+    for res, ref_cov, pred, td in checks:
+        np.testing.assert_allclose(res.pose_cov, ref_cov, rtol=1e-6, atol=1e-14)
+        # the two preintegrations (a -> dropped frame -> b, and a -> b) cut the same samples
+        np.testing.assert_allclose(res.pose[:3, 3], pred[:3, 3], atol=1e-5)
+        np.testing.assert_allclose(res.pose[:3, :3], pred[:3, :3], atol=1e-6)
+        assert res.td == td == -0.012 and res.status == "fixed"
+    # td online: only once td is known to PROPAGATE_MAX_TD_SIGMA_S (not in these 6 s' first
+    # seconds); with 1, never
+    so = run_sequence(tmp_path / "seq", tmp_path / "run_on", config=cfg, td_mode="online", td_init_ms=0.0,
+                      progress=False)
+    s1 = run_sequence(tmp_path / "seq", tmp_path / "run1", config={"window": {"max_iterations_not_keyframe": 1}},
+                      td_mode="online", td_init_ms=0.0, progress=False)
+    assert so["counters"]["frames_propagated"] < 0.5 * s["counters"]["frames_propagated"]
+    assert s1["counters"]["frames_propagated"] == 0
+    print("td final [ms] unsolved frames", 1e3 * so["td_final_s"], "solved", 1e3 * s1["td_final_s"])
+    assert abs(so["td_final_s"] + 0.012) < 1.5e-3 and abs(s1["td_final_s"] + 0.012) < 1.5e-3
+
+
 def test_fixed_mode_leaves_td_at_its_value(slalom_late, tmp_path):
     s = run_sequence(slalom_late, tmp_path / "run", td_mode="fixed", td_init_ms=-7.5, progress=False)
     t, td, sig, st = _td_csv(tmp_path / "run")

@@ -278,7 +278,19 @@ def test_newest_marginals_are_blocks_of_the_dense_inverse_of_the_free_variables(
     np.testing.assert_allclose(m["pose"], C[th0 - 15:th0 - 9, th0 - 15:th0 - 9], rtol=1e-8)
     np.testing.assert_allclose(m["vel"], C[th0 - 9:th0 - 6, th0 - 9:th0 - 6], rtol=1e-8)
     np.testing.assert_allclose(m["ext"], C[th0 + 2:, th0 + 2:], rtol=1e-8)
+    np.testing.assert_allclose(m["state"], C[th0 - 15:th0, th0 - 15:th0], rtol=1e-8)
     assert m["theta"] is None
+    # a bias row held: no joint state block; the pose and velocity blocks stay right
+    f2 = free.copy()
+    f2[th0 - 2] = False
+    fi2 = np.nonzero(f2)[0]
+    C2 = np.zeros((N, N))
+    C2[np.ix_(fi2, fi2)] = np.linalg.inv(H[np.ix_(fi2, fi2)])
+    m2 = newest_marginals(H, f2, th0, n_theta, True, with_theta=False, with_velocity=True)
+    assert m2["state"] is None
+    np.testing.assert_allclose(m2["pose"], C2[th0 - 15:th0 - 9, th0 - 15:th0 - 9], rtol=1e-8)
+    np.testing.assert_allclose(m2["vel"], C2[th0 - 9:th0 - 6, th0 - 9:th0 - 6], rtol=1e-8)
+    np.testing.assert_allclose(m2["ext"], C2[th0 + 2:, th0 + 2:], rtol=1e-8)
     free[th0 + 1] = True
     m = newest_marginals(H, free, th0, n_theta, False, with_theta=True, with_velocity=False)
     np.testing.assert_allclose(m["theta"], np.linalg.inv(H)[th0:th0 + 2, th0:th0 + 2], rtol=1e-8)

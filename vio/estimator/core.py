@@ -48,6 +48,12 @@ GAUGE_SIGMA_ROLL_PITCH_MOTION = 0.02   # [rad]
 MOTION_VELOCITY_SIGMA_FACTOR = 10
 
 
+# a frame is propagated instead of solved (window.max_iterations_not_keyframe = 0) only once
+# td is known to this: a td error of 1 ms moves a feature by 1 ms x its image velocity, 0.3
+# px at 300 px/s, within the pixel noise, so the frame's own solve would hardly move td
+PROPAGATE_MAX_TD_SIGMA_S = 1e-3
+
+
 class Estimator:
     def __init__(self, cfg: dict, imu: ImuBuffer, imu_calib, T_bc: np.ndarray, focal: float,
                  theta_models: list[str], estimate_extrinsics: bool, td_init_s: float,
@@ -100,6 +106,13 @@ class Estimator:
         self.rollback_steps = False
         self.found_step = None           # (onset t_cam, step record) found by the last optimise
         self._step_next = False          # the next solve is the first after a step: td free
+        # frames the next one drops as no keyframe are IMU-propagated, not solved
+        # (window.max_iterations_not_keyframe = 0): the newest solved state's joint
+        # covariance (keyframe id, 15x15 [pose, velocity, bias]) and last result they start from
+        self._newest_cov = None
+        self._last_result: StepResult | None = None
+        self._newest_unsolved = False
+        self._td_settled = False         # the last solve moved td by less than td.recut_threshold_ms
         self.residual_log: list = []
         # where the final residuals of observations leaving the window go (rows of 10
         # floats, VisionTerm.residual_rows): kept in memory unless the caller streams them
@@ -404,6 +417,12 @@ class Estimator:
 
     def optimise(self) -> StepResult:
         t0 = time.perf_counter()
+        prop = self._propagated() if self._may_propagate() else None
+        self._newest_unsolved = prop is not None
+        if prop is not None:
+            self.counters.frames_propagated += 1
+            self.times.linearise_optimise += time.perf_counter() - t0
+            return prop
         self.lmk.triangulate_pending(self.window, *self._camera_poses(), self.vision.sigma_n,
                                      self.vision.residual_scale, self.counters)
         ob = self._build_obs()
@@ -479,12 +498,14 @@ class Estimator:
             moving = abs(float(np.asarray(x[0].atVector(T(0)))[0]) - td_start) > self.tm.recut
             if moving:
                 return int(wc["max_iterations_td_moving"])
-            return int(wc["max_iterations_not_keyframe"] if passing else wc["max_iterations"])
+            # (0 for a passing frame: not solved when it can be propagated; one iteration else)
+            return max(1, int(wc["max_iterations_not_keyframe"] if passing else wc["max_iterations"]))
 
         (values, P), self.lam, last, n_it, n_refused = levenberg_marquardt(
             (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N,
             float(wc["landmark_damping_floor"]))
         self.counters.lm_iterations += n_it
+        self._td_settled = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) <= self.tm.recut
         self.counters.lm_tries_refused += n_refused
         self.values = values
         status = gate["status"]
@@ -504,6 +525,69 @@ class Estimator:
         self.times.linearise_optimise += time.perf_counter() - t0
         return self._report(last, free, th0, status, gate["excitation"], ob)
 
+    # ------------------------------------------------------------------ propagated frames
+    def _may_propagate(self) -> bool:
+        """A newest frame the next one will drop as no keyframe is not solved when
+        window.max_iterations_not_keyframe is 0: its observations leave the window with it and
+        only its pose relative to the keyframe before it stays (written with that keyframe),
+        so solving the window with them only moves the other states by information that is
+        then thrown away. It is the IMU prediction from that keyframe's solved state instead.
+        Not after a clock step (its first solve frees td), nor while td still moves (the
+        last solve moved it by more than td.recut_threshold_ms) or is known to less than
+        PROPAGATE_MAX_TD_SIGMA_S (measured on real V1_01 with the camera 30 ms late: with
+        either guard alone, td swung between -18 and -37 ms after the motion onset and the
+        run diverged, ATE 2.6 m), and only from a keyframe whose joint
+        covariance the last solve left, linked to it by the IMU factor alone."""
+        if int(self.cfg["window"]["max_iterations_not_keyframe"]) > 0 or self._step_next:
+            return False
+        if not self._td_settled or (self._last_result.status != "fixed"
+                                    and not self._last_result.sigma < PROPAGATE_MAX_TD_SIGMA_S):
+            return False
+        if self._last_result is None or self._newest_cov is None or len(self.window) < 2:
+            return False
+        a, b = self.window[-2], self.window[-1]
+        if self._newest_cov[0] != a.id or b.static or not self._will_be_dropped():
+            return False
+        on_b = [(t, k) for _, k, t in self.factors.items if b.id in k]
+        return on_b == [("imu", {a.id, b.id})]
+
+    def _propagated(self) -> StepResult | None:
+        """The result of a frame that is not solved (_may_propagate): its state is the IMU
+        prediction from the keyframe a before it (add_keyframe put it in the values), its pose
+        covariance a's joint covariance [pose, velocity, bias] carried through the IMU factor
+        a -> b: the marginal of b in the information of a's Gaussian plus that factor - what
+        a solve without b's observations gives (b's time shift, sigma_td x speed ~0.1 mm, is
+        left out). td and its sigma are the last solve's (the random walk since added); None
+        when the propagation cannot be factored (the frame is solved then)."""
+        a, b = self.window[-2], self.window[-1]
+        f = next(f for f, k, t in self.factors.items if t == "imu" and k == {a.id, b.id})
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(f)
+        ordering = gtsam.Ordering()
+        for k in (X(a.id), V(a.id), B(a.id), X(b.id), V(b.id), B(b.id)):
+            ordering.push_back(k)
+        # GTSAM's augmented Hessian in [pose (rot, trans), velocity, bias] per state: the
+        # window layout's order and tangent (the gtsam Jacobians themselves, no hand-written
+        # propagation)
+        Lam = graph.linearize(self.values).augmentedHessian(ordering)[:-1, :-1]
+        try:
+            Lam[:STATE_DIM, :STATE_DIM] += np.linalg.inv(self._newest_cov[1])
+            Sb = np.linalg.inv(Lam)[STATE_DIM:, STATE_DIM:]
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(Sb)):
+            return None
+        last = self._last_result
+        th = self.theta()
+        sig = np.array(last.theta_sigma, float).copy()
+        if last.status != "fixed" and sig.size:
+            sig[0] = np.sqrt(sig[0] ** 2 + self.tm.rw_var_per_s * max(b.t_cam - a.t_cam, 0.0))
+        self.tm.record(b.t_cam, th, 4 * self.W)
+        res = StepResult(b.t_state, float(th[0]), float(sig[0]), float(last.excitation), last.status, th, sig,
+                         pose_cov=0.5 * (Sb[:6, :6] + Sb[:6, :6].T), pose=self.newest_pose().matrix(),
+                         vision_rms=last.vision_rms)
+        return res
+
     def _report(self, last, free, th0, status, excitation, ob) -> StepResult:
         """Marginal covariances of the newest pose (GTSAM tangent [rot, trans], body frame)
         and, when estimating, of the time parameters (when held they come from the prior
@@ -512,6 +596,7 @@ class Estimator:
         est_theta = status in ("estimating", "step")
         m = newest_marginals(last.H, free, th0, self.tm.n, self.ext, est_theta, self.start.open)
         pose_cov = m["pose"]
+        self._newest_cov = None if m["state"] is None else (self.window[-1].id, m["state"])
         if m["ext"] is not None:
             self.ext_sigma = np.sqrt(np.clip(np.diag(m["ext"]), 0, None))
         if m["vel"] is not None:
@@ -530,8 +615,10 @@ class Estimator:
         self._maybe_recut()
         n_obs = int(ob["w"].size)
         v_rms = float(np.sqrt(2.0 * last.cost_vision / n_obs)) if n_obs and last is not None else float("nan")
-        return StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation), status, th, sig,
-                          pose_cov=pose_cov, pose=self.newest_pose().matrix(), vision_rms=v_rms)
+        self._last_result = StepResult(self.window[-1].t_state, float(th[0]), float(sig[0]), float(excitation),
+                                       status, th, sig, pose_cov=pose_cov, pose=self.newest_pose().matrix(),
+                                       vision_rms=v_rms)
+        return self._last_result
 
     # ------------------------------------------------------------------ clock steps
     def _clock_step(self, keep, vis, nonvis) -> bool:
@@ -586,7 +673,8 @@ class Estimator:
     # what a frame changes (the rest is configuration, the IMU, or kept across a rollback:
     # the stage times and the residual sink)
     _STATE = ("tm", "clock", "lmk", "still", "start", "window", "kept", "next_id", "counters",
-              "status", "ext_sigma", "lam")
+              "status", "ext_sigma", "lam", "_newest_cov", "_last_result", "_newest_unsolved",
+              "_td_settled")
 
     def snapshot(self) -> dict:
         """The estimator's state between two frames, for restore(): a copy that later frames do
@@ -634,7 +722,9 @@ class Estimator:
         return self.start.lasted_s
 
     def window_full(self) -> bool:
-        return len(self.window) > self.window_size()
+        # an unsolved newest frame (propagated) leaves with the next frame: the window is not
+        # marginalised at a state no solve has seen
+        return len(self.window) > self.window_size() + (1 if self._newest_unsolved else 0)
 
     def marginalise_oldest(self):
         """The exact Schur complement of the linearised factors touching the oldest keyframe

@@ -34,6 +34,7 @@ class Counters:
     landmarks_retired: int = 0      # ... and left the prior once no window frame saw them
     recuts: int = 0
     frames_dropped_not_keyframe: int = 0
+    frames_propagated: int = 0      # ... of them not solved, IMU-propagated (window.max_iterations_not_keyframe 0)
     static_intervals: int = 0
     lm_iterations: int = 0
     lm_tries_refused: int = 0       # damped steps that raised the cost (lambda x 10, tried again)

@@ -138,30 +138,39 @@ def newest_marginals(H, free, th0: int, n_theta: int, ext: bool, with_theta: boo
     """Marginal covariances from the window's information H (free variables only) of: the
     newest pose (GTSAM tangent [rot, trans], body frame; rows th0-15 .. th0-9), the time
     parameters (rows th0.., when with_theta), the extrinsic (when a free state) and the
-    newest velocity (when with_velocity and free). Returns a dict of those blocks (None
-    when not asked or when H cannot be factored; 'pose' is NaN then) and 'cov', the whole
-    block of what was asked."""
-    want = list(range(th0 - STATE_DIM, th0 - STATE_DIM + 6))
+    newest velocity (when with_velocity and free), and 'state', the joint block of the
+    newest state [pose, velocity, bias] (rows th0-15 .. th0, when all free: what an IMU
+    propagation from it starts from). Returns a dict of those blocks (None when not asked,
+    not free or when H cannot be factored; 'pose' is NaN then) and 'cov', the whole block of
+    what was asked."""
+    st_idx = list(range(th0 - STATE_DIM, th0))
+    st_free = all(free[i] for i in st_idx)
+    want = list(st_idx) if st_free else list(range(th0 - STATE_DIM, th0 - STATE_DIM + 6))
+    n_base = len(want)
     if with_theta:
         want += list(range(th0, th0 + n_theta))
-    n_th = len(want) - 6
+    n_th = len(want) - n_base
     ext_idx = [th0 + n_theta + j for j in range(6)] if ext else []
     n_ext = 6 if ext_idx and all(free[i] for i in ext_idx) else 0
     if n_ext:
         want += ext_idx
     vel_idx = list(range(th0 - 9, th0 - 6))
     watch_v = with_velocity and all(free[i] for i in vel_idx)
-    if watch_v:
-        want += vel_idx
     C_ = marginal_cov(H, free, want)
-    out = {"cov": C_, "pose": np.full((6, 6), np.nan), "theta": None, "ext": None, "vel": None}
+    out = {"cov": C_, "pose": np.full((6, 6), np.nan), "theta": None, "ext": None, "vel": None,
+           "state": None}
     if C_ is None:
         return out
     out["pose"] = C_[:6, :6]
+    if st_free:
+        out["state"] = C_[:STATE_DIM, :STATE_DIM]
     if with_theta:
-        out["theta"] = C_[6:6 + n_th, 6:6 + n_th]
+        out["theta"] = C_[n_base:n_base + n_th, n_base:n_base + n_th]
     if n_ext:
-        out["ext"] = C_[6 + n_th:6 + n_th + 6, 6 + n_th:6 + n_th + 6]
+        out["ext"] = C_[n_base + n_th:n_base + n_th + 6, n_base + n_th:n_base + n_th + 6]
     if watch_v:
-        out["vel"] = C_[-3:, -3:]
+        if st_free:
+            out["vel"] = C_[6:9, 6:9]
+        else:
+            out["vel"] = marginal_cov(H, free, vel_idx)
     return out
