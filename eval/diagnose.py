@@ -60,7 +60,8 @@ EFFECTS = ("time_offset", "exposure", "clock_drift", "imu_batch", "rolling_shutt
            "clock_step")
 PROBE_MODELS = ("exposure", "clock_drift", "rolling_shutter", "extrinsics")
 # The probes of the timing parameters (not extrinsics) keep up to this many long tracks'
-# points as states (window.kept_landmarks; the user's runs default to 0): a probe measures
+# points as states (window.kept_landmarks, whatever the track count: the user's runs keep
+# them only for sparse tracks, window.kept_landmarks_max_tracks): a probe measures
 # one parameter, and on gentle motion most of the timing information is in the identity of
 # tracks that outlive the window (a 1.2 m/s, 60 s figure-8 with an 80 ppm drift: -73 +- 25
 # ppm, 2.9 sigma, with the default window; -80 +- 18 ppm, 4.4 sigma, with 40 kept points).
@@ -168,7 +169,7 @@ def _probe_with_fix_config(probes: dict, models: list, effect: str) -> str | Non
     pr = probes.get(effect if effect in PROBE_MODELS else "td") or {}   # input-side models are in probe_td
     if pr.get("error") or pr.get("self") or not pr.get("dir") or sorted(pr.get("models") or []) != want:
         return None
-    if pr.get("kept_landmarks"):      # a timing probe: its estimator keeps points, the fix's not
+    if pr.get("kept_landmarks"):      # a timing probe: it keeps points whatever the track count, the fix only for sparse tracks
         return None
     return pr["dir"]
 
@@ -197,7 +198,8 @@ def run_probe(sequence: str, run_dir: Path, key: str, models: list, td_init_ms: 
         try:
             summ = run_sequence(sequence, pdir, td_mode="online", td_init_ms=td_init_ms, models=models,
                                 progress=progress, output={"mcap": False, "progress": progress},
-                                **({"window": {"kept_landmarks": kept}} if kept else {}))
+                                **({"window": {"kept_landmarks": kept, "kept_landmarks_max_tracks": 0}}
+                                   if kept else {}))
         except VioError as err:
             return {"error": f"the probe run with td online and {', '.join(models) or 'no other model'} failed: {err}",
                     "models": models, "dir": str(pdir), "kept_landmarks": kept}

@@ -40,6 +40,9 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     assert abs(s["td_final_s"] - (-0.030)) < 1.5e-3
     assert s["td_sigma_s"] < 1e-3
     assert s["status_counts"]["estimating"] > 0.6 * s["frames"]
+    # 150 tracks a frame: no kept landmarks (window.kept_landmarks_max_tracks)
+    assert s["kept_landmarks"] == 0 and s["median_tracks_per_frame"] > 60
+    assert s["counters"]["landmarks_kept"] == 0
     c = s["counters"]                     # no floor (default): the flying points' refusals
     assert c["lm_tries_refused"] > 0.5 * c["lm_iterations"], c
     # the words: the signed td, its sigma, and "late" by the same number (about the 30 ms
@@ -248,6 +251,12 @@ def test_kept_landmarks_end_to_end(tmp_path, monkeypatch):
                             output={"mcap": False, "progress": False}, window={"kept_landmarks": k})
             for k in (0, 40)}
     kept = runs[40]
+    assert kept["kept_landmarks"] == 40 and kept["median_tracks_per_frame"] <= 30
+    # the same, with kept points allowed only up to 20 tracks a frame: none kept
+    few = run_sequence(seq, tmp_path / "run_few", progress=False, td_init_ms=0.0,
+                       output={"mcap": False, "progress": False},
+                       window={"kept_landmarks": 40, "kept_landmarks_max_tracks": 20})
+    assert few["kept_landmarks"] == 0 and few["counters"]["landmarks_kept"] == 0
     c = kept["counters"]
     assert c["landmarks_kept"] > 20 and c["landmarks_retired"] > 10
     assert runs[0]["counters"]["landmarks_kept"] == 0

@@ -353,3 +353,23 @@ def test_split_column_from_stored_rows_equals_a_linearisation_with_its_own_offse
     for k in ("Hll", "gl", "Bt", "Hxx", "gx"):
         assert got[k].shape == ref[k].shape
         np.testing.assert_allclose(got[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
+
+
+def test_frame_gates_are_each_frames_median_scaled_gate():
+    """The chi-square gate of every observation is chi2_gate x max(1, its frame's median
+    whitened error / 1.386) (1 for a frame with a NaN error), frames in any order."""
+    from vio.estimator.vision import CHI2_2DOF_MEDIAN, VisionTerm
+    vt = VisionTerm(CFG["vision"], 400.0, ["td"], False)
+    rng = np.random.default_rng(4)
+    w = rng.integers(0, 6, 301)                       # unsorted, uneven frames (one may be empty)
+    e2 = rng.chisquare(2, w.size) * np.where(w == 2, 9.0, 1.0)
+    e2[np.nonzero(w == 4)[0][:1]] = np.nan
+    got = vt.frame_gates({"w": w}, e2)
+    k = CFG["vision"]["chi2_gate"]
+    for f in np.unique(w):
+        m = w == f
+        med = np.median(e2[m])
+        want = k if np.isnan(med) else k * max(1.0, med / CHI2_2DOF_MEDIAN)
+        np.testing.assert_allclose(got[m], want, rtol=1e-12)
+    assert got[w == 2].min() > 3 * k                  # the noisy frame's gate widened
+    assert vt.frame_gates({"w": np.zeros(0, int)}, np.zeros(0)).shape == (0,)

@@ -37,6 +37,10 @@ class FrameObservations:
     def __len__(self) -> int:
         return int(self._t.shape[0])
 
+    def tracks_per_frame(self) -> np.ndarray:
+        """How many tracks each frame observes (no undistortion, no copy of the tracks)."""
+        return np.diff(self._bounds)
+
     def _rows(self, f: int):
         a, b = self._bounds[f], self._bounds[f + 1]
         return self._ids[a:b].astype(np.int64), self._uv[a:b].astype(np.float64)

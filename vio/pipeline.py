@@ -240,6 +240,12 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     if "exposure" in models and seq.frames.exposure_ns is None:
         raise VioError("model 'exposure' needs cam0/exposure.csv, which this sequence does not have")
     theta_models = [m for m in THETA_MODELS if m in models]
+    # kept landmarks only for sparse tracks (window.kept_landmarks_max_tracks)
+    tpf = obs.tracks_per_frame()
+    median_tracks = float(np.median(tpf[tpf > 0])) if (tpf > 0).any() else 0.0
+    max_tracks = float(cfg["window"]["kept_landmarks_max_tracks"])
+    if max_tracks > 0 and median_tracks > max_tracks:
+        cfg["window"]["kept_landmarks"] = 0
     est = Estimator(cfg, imu, seq.imu_calib, seq.cam.T_BS, cam.focal, theta_models,
                     "extrinsics" in models, td_init_ms * 1e-3, td_mode,
                     t_drift_ref=float(cam_t[0]))
@@ -275,7 +281,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
                 for part in (RESIDUALS_PART, COV_PART):
                     (out / part).unlink(missing_ok=True)
             info = _RunInfo(source, seq, td_mode, models, td_init_ms, td_init_from, calib_report,
-                            frontend, pre_report, cfg, t_wall0, t_cpu0, t_io)
+                            frontend, pre_report, cfg, t_wall0, t_cpu0, t_io, median_tracks)
             summary = _build_summary(info, est, initer, st, rows, cam_t, t_ref_ns)
             summary.update(complete=False, stopped_because=reason,
                            stopped_at_s=(float(cam_t[min(st.f, n - 1)] - cam_t[0]) if n else 0.0))
@@ -297,7 +303,7 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     _write_outputs(out, est, rows, t_ref_ns, cfg)
     t_io += time.perf_counter() - t_w0
     info = _RunInfo(source, seq, td_mode, models, td_init_ms, td_init_from, calib_report, frontend,
-                    pre_report, cfg, t_wall0, t_cpu0, t_io)
+                    pre_report, cfg, t_wall0, t_cpu0, t_io, median_tracks)
     summary = _build_summary(info, est, initer, st, rows, cam_t, t_ref_ns)
     summary["complete"] = True
     _write_summary(out, summary)
@@ -342,6 +348,7 @@ class _RunInfo:
     t_wall0: float
     t_cpu0: float
     t_io: float
+    median_tracks: float = 0.0       # tracks per frame (window.kept_landmarks_max_tracks)
 
 
 class _RunLog:
@@ -761,7 +768,8 @@ def _build_summary(info: _RunInfo, est, initer, st: _RunState, rows: _RunLog, ca
         "counters": counters,
         "preprocess": info.pre_report,
         "window": cfg["window"]["size"],
-        "kept_landmarks": cfg["window"]["kept_landmarks"],
+        "kept_landmarks": cfg["window"]["kept_landmarks"],          # as used (see median_tracks_per_frame)
+        "median_tracks_per_frame": info.median_tracks,
     }
     if "clock_drift" in est.theta_models and len(rows):
         k = est.theta_models.index("clock_drift")

@@ -755,7 +755,7 @@ class Estimator:
             if consumed.any():
                 _, vis = self._vision(ob, self.values, P, mask_lm=consumed, theta_free=theta_free,
                                       jac_at=ja)
-                keep_l = vis["lm_used"]
+                keep_l = np.unique(vis["rows"][2])          # the landmarks of those observations
                 vis["Hll"], vis["gl"], vis["Bt"] = vis["Hll"][keep_l], vis["gl"][keep_l], vis["Bt"][:, :, keep_l]
                 Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
                 H[np.ix_(vidx, vidx)] += Hv

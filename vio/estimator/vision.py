@@ -189,7 +189,7 @@ class VisionTerm:
             G += O[6:, 6:]
         Hxx[6 * nW:, 6 * nW:] = G[:ng, :ng]
         gx[6 * nW:] = -G[:ng, ng]
-        return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx, lm_used=np.unique(lm))
+        return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
 
     @staticmethod
     def with_split_column(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int) -> dict:
@@ -283,11 +283,22 @@ class VisionTerm:
         return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
 
     def frame_gates(self, ob, e2):
-        """Per observation, the chi-square gate scaled by its frame's own residual spread."""
-        gate = np.zeros(e2.shape)
-        for w in np.unique(ob["w"]):
-            m = ob["w"] == w
-            gate[m] = self.vc["chi2_gate"] * max(1.0, float(np.median(e2[m])) / CHI2_2DOF_MEDIAN)
+        """Per observation, the chi-square gate scaled by its frame's own residual spread
+        (its median over CHI2_2DOF_MEDIAN, at least 1; a frame with a NaN error: 1). All
+        frames' medians from one sort (a loop of np.median per frame was 3 % of a run)."""
+        w = np.asarray(ob["w"])
+        if not w.size:
+            return np.zeros(e2.shape)
+        order = np.lexsort((e2, w))
+        ws, es = w[order], e2[order]
+        starts = np.flatnonzero(np.r_[True, ws[1:] != ws[:-1]])
+        counts = np.diff(np.r_[starts, ws.size])
+        med = 0.5 * (es[starts + (counts - 1) // 2] + es[starts + counts // 2])
+        spread = med / CHI2_2DOF_MEDIAN
+        spread = np.where(spread > 1.0, spread, 1.0)        # NaN -> 1, as max(1.0, nan)
+        spread[np.add.reduceat(np.isnan(es), starts) > 0] = 1.0
+        gate = np.empty(e2.shape)
+        gate[order] = np.repeat(self.vc["chi2_gate"] * spread, counts)
         return gate
 
     def presolve_rejects(self, ob, e2, depth):
