@@ -43,6 +43,7 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     # 150 tracks a frame: no kept landmarks (window.kept_landmarks_max_tracks)
     assert s["kept_landmarks"] == 0 and s["median_tracks_per_frame"] > 60
     assert s["counters"]["landmarks_kept"] == 0
+    assert s["counters"]["frames_propagated"] == 0          # every frame solved (default)
     c = s["counters"]                     # no floor (default): the flying points' refusals
     assert c["lm_tries_refused"] > 0.5 * c["lm_iterations"], c
     # the words: the signed td, its sigma, and "late" by the same number (about the 30 ms
@@ -125,7 +126,7 @@ def test_frame_left_unsolved_is_the_imu_prediction_with_gtsam_marginal_covarianc
     not solved. Its pose must be the IMU prediction from the keyframe before it, and its
     pose covariance GTSAM's own marginal (gtsam.Marginals) of a graph holding that
     keyframe's joint Gaussian [pose, velocity, bias] and the IMU factor between them; its
-    td is the last solve's. With 1, no frame is left unsolved."""
+    td is the last solve's."""
     import gtsam
     from gtsam.symbol_shorthand import B, V, X
     from vio.estimator import core
@@ -169,15 +170,11 @@ def test_frame_left_unsolved_is_the_imu_prediction_with_gtsam_marginal_covarianc
         np.testing.assert_allclose(res.pose[:3, :3], pred[:3, :3], atol=1e-6)
         assert res.td == td == -0.012 and res.status == "fixed"
     # td online: only once td is known to PROPAGATE_MAX_TD_SIGMA_S (not in these 6 s' first
-    # seconds); with 1, never
+    # seconds), and td is still found (the default, 1, never propagates: every other test)
     so = run_sequence(tmp_path / "seq", tmp_path / "run_on", config=cfg, td_mode="online", td_init_ms=0.0,
                       progress=False)
-    s1 = run_sequence(tmp_path / "seq", tmp_path / "run1", config={"window": {"max_iterations_not_keyframe": 1}},
-                      td_mode="online", td_init_ms=0.0, progress=False)
     assert so["counters"]["frames_propagated"] < 0.5 * s["counters"]["frames_propagated"]
-    assert s1["counters"]["frames_propagated"] == 0
-    print("td final [ms] unsolved frames", 1e3 * so["td_final_s"], "solved", 1e3 * s1["td_final_s"])
-    assert abs(so["td_final_s"] + 0.012) < 1.5e-3 and abs(s1["td_final_s"] + 0.012) < 1.5e-3
+    assert abs(so["td_final_s"] + 0.012) < 1.5e-3, so["td_final_words"]
 
 
 def test_fixed_mode_leaves_td_at_its_value(slalom_late, tmp_path):
