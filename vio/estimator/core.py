@@ -540,10 +540,10 @@ class Estimator:
         covariance the last solve left, linked to it by the IMU factor alone."""
         if int(self.cfg["window"]["max_iterations_not_keyframe"]) > 0 or self._step_next:
             return False
+        if self._last_result is None or self._newest_cov is None or len(self.window) < 2:
+            return False
         if not self._td_settled or (self._last_result.status != "fixed"
                                     and not self._last_result.sigma < PROPAGATE_MAX_TD_SIGMA_S):
-            return False
-        if self._last_result is None or self._newest_cov is None or len(self.window) < 2:
             return False
         a, b = self.window[-2], self.window[-1]
         if self._newest_cov[0] != a.id or b.static or not self._will_be_dropped():
