@@ -29,7 +29,7 @@ from .linalg import inv3
 from .prior import Prior, marginal_prior
 from .recut import recut_window
 from .results import Counters, StageTimes, StepResult
-from .solver import Linearised, levenberg_marquardt, newest_marginals
+from .solver import Linearised, levenberg_marquardt, marginal_cov, newest_marginals
 from .stillness import Stillness
 from .steps import ClockSteps, freeze_before, split_td
 from .timemodel import TimeModel, window_td_sigma
@@ -560,22 +560,17 @@ class Estimator:
         left out). td and its sigma are the last solve's (the random walk since added); None
         when the propagation cannot be factored (the frame is solved then)."""
         a, b = self.window[-2], self.window[-1]
-        f = next(f for f, k, t in self.factors.items if t == "imu" and k == {a.id, b.id})
-        graph = gtsam.NonlinearFactorGraph()
-        graph.push_back(f)
-        ordering = gtsam.Ordering()
-        for k in (X(a.id), V(a.id), B(a.id), X(b.id), V(b.id), B(b.id)):
-            ordering.push_back(k)
-        # GTSAM's augmented Hessian in [pose (rot, trans), velocity, bias] per state: the
-        # window layout's order and tangent (the gtsam Jacobians themselves, no hand-written
-        # propagation)
-        Lam = graph.linearize(self.values).augmentedHessian(ordering)[:-1, :-1]
+        # the IMU factor's normal equations over [a, b] ([pose, velocity, bias] each, the
+        # window layout's tangent: GTSAM's own Jacobians, no hand-written propagation)
+        off, n = win.layout([a, b], 0, False)
+        sel = [t == "imu" and k == {a.id, b.id} for _, k, t in self.factors.items]
+        Lam = self.factors.system(self.values, off, n, sel=sel)[0]
         try:
             Lam[:STATE_DIM, :STATE_DIM] += np.linalg.inv(self._newest_cov[1])
-            Sb = np.linalg.inv(Lam)[STATE_DIM:, STATE_DIM:]
         except np.linalg.LinAlgError:
             return None
-        if not np.all(np.isfinite(Sb)):
+        Sb = marginal_cov(Lam, np.ones(2 * STATE_DIM, bool), range(STATE_DIM, 2 * STATE_DIM))
+        if Sb is None or not np.all(np.isfinite(Sb)):
             return None
         last = self._last_result
         th = self.theta()

@@ -156,6 +156,8 @@ def newest_marginals(H, free, th0: int, n_theta: int, ext: bool, with_theta: boo
         want += ext_idx
     vel_idx = list(range(th0 - 9, th0 - 6))
     watch_v = with_velocity and all(free[i] for i in vel_idx)
+    if watch_v and not st_free:
+        want += vel_idx                  # (in the joint state block otherwise)
     C_ = marginal_cov(H, free, want)
     out = {"cov": C_, "pose": np.full((6, 6), np.nan), "theta": None, "ext": None, "vel": None,
            "state": None}
@@ -169,8 +171,5 @@ def newest_marginals(H, free, th0: int, n_theta: int, ext: bool, with_theta: boo
     if n_ext:
         out["ext"] = C_[n_base + n_th:n_base + n_th + 6, n_base + n_th:n_base + n_th + 6]
     if watch_v:
-        if st_free:
-            out["vel"] = C_[6:9, 6:9]
-        else:
-            out["vel"] = marginal_cov(H, free, vel_idx)
+        out["vel"] = C_[6:9, 6:9] if st_free else C_[-3:, -3:]
     return out
