@@ -22,7 +22,10 @@ from vio.pipeline import run_sequence
 from vio.datasets.timefmt import td_words
 from vio.eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
 
-SIM = dict(route="figure8", speed=3.0, duration=12.0, seed=3, still_start_s=1.0)
+SIM = dict(route="figure8", speed=3.0, duration=8.0, seed=3, still_start_s=1.0)
+# a drift shows as td changing over the run: 8 s pins 800 ppm to only ~100 ppm (measured
+# -553 +- 98), 12 s to tens of ppm; the other effects are found and fixed on 8 s (CI time)
+DURATION_S = {"clock_drift": 12.0}
 CASES = {
     "exposure": ["exposure:latency_ms=2"],
     "clock_drift": ["clock_drift:ppm=800"],
@@ -70,7 +73,7 @@ def _case(work: Path, name: str) -> dict:
     from vio.eval.diagnose import diagnose_run
     c = {"name": name}
     seq = work / name
-    sim = simulate(effects=CASES.get(name, []), **SIM)
+    sim = simulate(effects=CASES.get(name, []), **(SIM | {"duration": DURATION_S.get(name, SIM["duration"])}))
     sim.write(seq)
     c["seq"], c["truth"] = seq, sim.truth
     run = work / f"{name}_run"
@@ -212,7 +215,7 @@ def _summary(c):
     return json.loads((c["fix_run"] / "summary.json").read_text())
 
 
-# measured on this sequence (12 s figure8 at 3 m/s); see the reasons
+# measured on these sequences (8 s figure8 at 3 m/s, 12 s for the drift); see the reasons
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", ["exposure", "clock_drift", "rolling_shutter", "extrinsics", "time_offset",
                                     "frame_drops", "imu_batch"])

@@ -209,9 +209,10 @@ def test_clock_step_is_applied_at_its_onset_not_where_it_was_found(tmp_path):
 def test_bad_matches_raise_no_false_clock_step(tmp_path):
     # 30 % bad matches (displaced, or id switches that stay on the wrong feature for frames)
     # once pulled the newest frames' own td 18-51 ms away twice in a row: a false clock step
-    # at 8 s, td 4.8 ms off and ATE 0.32 m on this sequence. The step test now uses each
-    # frame's inliers against that frame's own residual spread.
-    sim = sim_core.simulate(route="slalom", speed=1.4, duration=30.0, still_start_s=0.0,
+    # at 8 s, td 4.8 ms off and ATE 0.32 m on this sequence (30 s then; 16 s now, for CI time,
+    # still past that 8 s). The step test now uses each frame's inliers against that frame's
+    # own residual spread.
+    sim = sim_core.simulate(route="slalom", speed=1.4, duration=16.0, still_start_s=0.0,
                             seed=1, outliers=0.3, effects=["time_offset:td_ms=-12"])
     d = sim.write(tmp_path / "seq")
     s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
