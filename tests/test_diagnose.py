@@ -22,10 +22,9 @@ from vio.pipeline import run_sequence
 from vio.datasets.timefmt import td_words
 from vio.eval.diagnose import EFFECTS, INPUT_MODELS, PROBE_MODELS, VERDICT_ORDER
 
-SIM = dict(route="figure8", speed=3.0, duration=8.0, seed=3, still_start_s=1.0)
-# a drift shows as td changing over the run: 8 s pins 800 ppm to only ~100 ppm (measured
-# -553 +- 98), 12 s to tens of ppm; the other effects are found and fixed on 8 s (CI time)
-DURATION_S = {"clock_drift": 12.0}
+# a 10 Hz camera (as OpenVINS's simulation): the same 12 s of motion in half the frames, so the
+# diagnosis's runs cost ~55 % of 20 Hz (CI time), and a drift still has the 12 s to show in
+SIM = dict(route="figure8", speed=3.0, duration=12.0, seed=3, still_start_s=1.0, camera_rate_hz=10.0)
 CASES = {
     "exposure": ["exposure:latency_ms=2"],
     "clock_drift": ["clock_drift:ppm=800"],
@@ -73,7 +72,7 @@ def _case(work: Path, name: str) -> dict:
     from vio.eval.diagnose import diagnose_run
     c = {"name": name}
     seq = work / name
-    sim = simulate(effects=CASES.get(name, []), **(SIM | {"duration": DURATION_S.get(name, SIM["duration"])}))
+    sim = simulate(effects=CASES.get(name, []), **SIM)
     sim.write(seq)
     c["seq"], c["truth"] = seq, sim.truth
     run = work / f"{name}_run"
@@ -215,7 +214,7 @@ def _summary(c):
     return json.loads((c["fix_run"] / "summary.json").read_text())
 
 
-# measured on these sequences (8 s figure8 at 3 m/s, 12 s for the drift); see the reasons
+# measured on these sequences (12 s figure8 at 3 m/s, 10 Hz camera); see the reasons
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", ["exposure", "clock_drift", "rolling_shutter", "extrinsics", "time_offset",
                                     "frame_drops", "imu_batch"])
@@ -232,7 +231,8 @@ def test_fix_recovers_the_parameter(work, effect, request):
         ppm = s["clock_drift_ppm"]["value"]
         truth = tm["drift_s_per_s"] * 1e6
         sig = s["clock_drift_ppm"]["sigma"]
-        # a 12 s run pins the drift to tens of ppm (measured -798.5 +- 48.1 for -800): the
+        # a 12 s run pins the drift to tens of ppm (measured -783.2 +- 41.0 for -800 at 10 Hz,
+        # -798.5 +- 48.1 at 20 Hz; 8 s at 20 Hz: -553 +- 98): the
         # test is consistency with its sigma, and a sigma within 10 % of the drift's size
         ok, msg = (abs(ppm - truth) < 3 * sig and sig < 0.1 * abs(truth),
                    f"drift {ppm:+.1f} +- {sig:.1f} ppm vs truth {truth:+.1f}")
