@@ -59,6 +59,35 @@ def test_prior_marginalise_is_the_marginal_of_the_gaussian():
     np.testing.assert_allclose(np.linalg.solve(pr.H, pr.g), mean[15:], rtol=1e-7, atol=1e-12)
 
 
+def test_prior_system_places_its_blocks_where_the_layout_puts_its_keys():
+    # the prior's keys in another order than the layout's, with a gap (window slot 1 is not
+    # in the prior) and theta at the end: its H and g must land on the layout's rows (block
+    # copies of the contiguous runs), as one fancy-indexed scatter puts them
+    win = [_kf(2, 0.0), _kf(5, 0.1), _kf(9, 0.2)]
+    off, N = layout(win, 1, ext=False)
+    keys = [B(9), X(2), V(2), B(2), T(0), X(9), V(9)]
+    dims = [6, 6, 3, 6, 1, 6, 3]
+    n = sum(dims)
+    H, g = _spd(n, 7), np.random.default_rng(8).normal(size=n)
+    vals = gtsam.Values()
+    for kf in (2, 9):
+        vals.insert(X(kf), gtsam.Pose3())
+        vals.insert(V(kf), np.zeros(3))
+        vals.insert(B(kf), gtsam.imuBias.ConstantBias())
+    vals.insert(T(0), np.zeros(1))
+    pr = Prior.at(keys, dims, H.copy(), g.copy(), vals)
+    Hl, gl, cost = pr.system(vals, off, N, 1)
+    idx = rows(off, keys)
+    want = np.zeros((N, N))
+    want[np.ix_(idx, idx)] = H
+    np.testing.assert_array_equal(Hl, want)
+    want_g = np.zeros(N)
+    want_g[idx] = g
+    np.testing.assert_array_equal(gl, want_g)
+    assert cost == 0.0
+    assert not Hl[15:30].any() and not Hl[:, 15:30].any()          # slot 1: not in the prior
+
+
 def test_prior_reopen_td_leaves_td_independent_with_the_given_variance():
     n = 16
     H, g = _spd(n, 2), np.random.default_rng(3).normal(size=n)

@@ -387,13 +387,26 @@ class Estimator:
         self.lmk.drop_observations(self.window, ob, bad)
 
     # ------------------------------------------------------------------ the prior
-    def _prior_system(self, values, off, N, drop_theta=False):
+    def _prior_system(self, values, off, N, drop_theta=False, memo=None):
         if self.prior is None:
             return np.zeros((N, N)), np.zeros(N), 0.0
-        return self.prior.system(values, off, N, self.tm.n, drop_theta=drop_theta)
+        dx = None if drop_theta else self._prior_dx(values, memo)
+        return self.prior.system(values, off, N, self.tm.n, drop_theta=drop_theta, dx=dx)
 
-    def _prior_cost(self, values):
-        return 0.0 if self.prior is None else self.prior.cost(values)
+    def _prior_cost(self, values, memo=None):
+        return 0.0 if self.prior is None else self.prior.cost(values, self._prior_dx(values, memo))
+
+    def _prior_dx(self, values, memo):
+        """The prior's dx at values, computed once per values object within one solve (memo:
+        {id: (values, dx)}; the solve's values are never changed in place, and holding them
+        keeps their ids from being reused): a try's cost and the next linearisation are at
+        the same values."""
+        if memo is None:
+            return self.prior.dx(values)
+        hit = memo.get(id(values))
+        if hit is None or hit[0] is not values:
+            hit = memo[id(values)] = (values, self.prior.dx(values))
+        return hit[1]
 
     def _prior_theta_cov(self):
         cov = None if self.prior is None else self.prior.theta_cov(self.tm.n)
@@ -440,6 +453,7 @@ class Estimator:
         km, lrows = self._kept_rows(ob, off)
         kept_at = np.nonzero(km)[0]
         kept_keys = [L(int(k)) for k in self.lmk.kept_key[ob["uniq"][kept_at]]]
+        dx_memo: dict = {}
 
         def linearise(x, it):
             values, P = x
@@ -449,7 +463,7 @@ class Estimator:
             Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
             Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior",
                                                       jac_at=None if ja is None else ja[0])
-            Hp, gp, cost_p = self._prior_system(values, off, N)
+            Hp, gp, cost_p = self._prior_system(values, off, N, memo=dx_memo)
             # the non-vision part (H_nonvis) holds the kept landmarks' vision too: they are
             # dense variables, not eliminated; the clock-step test gets it without them
             Hn, gn = Hf + Hp, gf + gp
@@ -475,7 +489,7 @@ class Estimator:
         def cost(x):
             values, P = x
             return (self._vision(ob, values, P, want_jac=False)[0] + self.factors.cost(values)
-                    + self._prior_cost(values))
+                    + self._prior_cost(values, dx_memo))
 
         def retract(x, dx, dP):
             vals = x[0].retract(win.to_vector_values(dx, off))

@@ -8,6 +8,7 @@ a clock step, td's covariance from it. Must not touch: the window's values or fa
 caller passes values in and builds a new Prior at each marginalisation)."""
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import gtsam
@@ -53,18 +54,17 @@ class Prior:
     def dx(self, values: gtsam.Values) -> np.ndarray:
         return np.concatenate([local_delta(self.lin, values, k) for k in self.keys])
 
-    def cost(self, values: gtsam.Values) -> float:
-        dx = self.dx(values)
+    def cost(self, values: gtsam.Values, dx=None) -> float:
+        dx = self.dx(values) if dx is None else dx
         return 0.5 * float(dx @ self.H @ dx) - float(self.g @ dx)
 
-    def system(self, values: gtsam.Values, off: dict, N: int, n_theta: int, drop_theta=False):
+    def system(self, values: gtsam.Values, off: dict, N: int, n_theta: int, drop_theta=False, dx=None):
         """The prior's normal equations (H, g) in the window's layout `off` (size N) and its
-        cost at values. With drop_theta: only its information about the states (theta
-        marginalised out, g left zero): the window-alone td sigma must not see the prior's td.
+        cost at values (dx: self.dx(values) when the caller has it). With drop_theta: only
+        its information about the states (theta marginalised out, g left zero, cost 0): the
+        window-alone td sigma must not see the prior's td.
         H is the same read-only array for every call with the same layout until the prior
         changes (it does not depend on values): a solve asks for it 4-5 times a frame."""
-        dx = self.dx(values)
-        cost = 0.5 * float(dx @ self.H @ dx) - float(self.g @ dx)
         g = np.zeros(N)
         cache = self.__dict__.setdefault("_cache", {})
         ck = (tuple(off.items()), N, drop_theta)
@@ -72,9 +72,11 @@ class Prior:
             cache[ck] = (self._layout_H(off, N, n_theta, drop_theta), rows(off, self.keys))
         H, idx = cache[ck]
         if drop_theta and T(0) in self.keys:
-            return H, g, cost
+            return H, g, 0.0
+        if dx is None:
+            dx = self.dx(values)
         g[idx] += self.g - self.H @ dx
-        return H, g, cost
+        return H, g, self.cost(values, dx)
 
     def _layout_H(self, off: dict, N: int, n_theta: int, drop_theta: bool) -> np.ndarray:
         H = np.zeros((N, N))
@@ -86,9 +88,9 @@ class Prior:
             keep = np.setdiff1d(np.arange(Hp.shape[0]), th)
             Htt = Hp[np.ix_(th, th)] + THETA_RIDGE * np.eye(len(th))
             Hk = Hp[np.ix_(keep, keep)] - Hp[np.ix_(keep, th)] @ np.linalg.solve(Htt, Hp[np.ix_(th, keep)])
-            H[np.ix_(idx[keep], idx[keep])] += Hk
+            _place(H, idx[keep], Hk)
         else:
-            H[np.ix_(idx, idx)] += Hp
+            _place(H, idx, Hp)
         H.flags.writeable = False
         return H
 
@@ -155,6 +157,18 @@ class Prior:
         E = np.zeros((n, n_theta))
         E[o:o + n_theta] = np.eye(n_theta)
         return np.linalg.solve(self.H + COV_RIDGE * np.eye(n), E)[o:o + n_theta]
+
+
+def _place(H: np.ndarray, idx: np.ndarray, M: np.ndarray):
+    """H[idx, idx] = M for distinct rows idx of a zero H, as block copies of idx's contiguous
+    runs (a prior's rows are a few runs of the layout: its keyframes, theta, ...), not one
+    fancy-indexed scatter of the whole block (~4x faster for 10 keyframes)."""
+    cut = np.nonzero(np.diff(idx) != 1)[0] + 1
+    starts = np.concatenate([[0], cut]).astype(int)
+    ends = np.concatenate([cut, [idx.size]]).astype(int)
+    runs = [(int(idx[a]), int(a), int(b - a)) for a, b in zip(starts, ends)]
+    for (r0, p0, n), (c0, q0, m) in itertools.product(runs, repeat=2):
+        H[r0:r0 + n, c0:c0 + m] = M[p0:p0 + n, q0:q0 + m]
 
 
 def marginal_prior(H: np.ndarray, g: np.ndarray, rest: list, n_theta: int, ext: bool,
