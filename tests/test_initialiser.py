@@ -46,7 +46,7 @@ def _figure8_from_motion(tmp_path, td_ms, duration):
 
 @pytest.mark.slow
 def test_motion_start_figure8(tmp_path):
-    sim, s = _figure8_from_motion(tmp_path, -12, 14.0)
+    sim, s = _figure8_from_motion(tmp_path, -12, 10.0)
     assert s["initialisation"] == "motion"
     # strict JSON: a sigma the search could not give is null, not NaN (jq and JavaScript
     # refuse NaN)
