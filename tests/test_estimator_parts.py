@@ -384,6 +384,37 @@ def test_split_column_from_stored_rows_equals_a_linearisation_with_its_own_offse
         np.testing.assert_allclose(got[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
 
 
+@pytest.mark.parametrize("ext", [False, True])
+@pytest.mark.parametrize("drop", [0.0, 0.2])
+def test_clock_step_system_from_the_stored_schur_complement_equals_eliminating_afresh(ext, drop):
+    """The clock-step test's reduced vision (split_column_eliminated: from the Schur
+    complement the linearisation formed, plus the extra column's row, with the landmarks
+    that lost rows to the frame gate swapped) equals eliminating the landmarks of
+    with_split_column's blocks afresh; without a stored complement it is that."""
+    from vio.estimator.vision import VisionTerm
+    vt, ob, Rs, ps, Tbc, P = _vision_window(ext=ext)
+    ng = 1 + (6 if ext else 0)
+    _, vis = vt.linearise(ob, Rs, ps, Tbc, np.array([0.004]), P, ng)
+    keep = np.random.default_rng(2).random(ob["w"].size) >= drop
+    keep[ob["lm"] == 5] = False                 # a landmark without a row left
+    if drop == 0.0:
+        keep[:] = True
+    newest = np.zeros(Rs.shape[0], bool)
+    newest[-2:] = True
+    Hr, gr, _ = VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, keep, newest, 1))
+    direct = VisionTerm.split_column_eliminated(vis, keep, newest, 1)       # no complement stored
+    Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
+    vis["schur"] = (Hv, gv, C_, Hinv)
+    Hs, gs = VisionTerm.split_column_eliminated(vis, keep, newest, 1)
+    scale = np.abs(Hr).max()
+    for H, g in (direct, (Hs, gs)):
+        assert H.shape == Hr.shape == (6 * Rs.shape[0] + ng + 1,) * 2
+        np.testing.assert_allclose(H, Hr, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(g, gr, rtol=0, atol=1e-9 * np.abs(gr).max())
+    d = 6 * Rs.shape[0] + 1                     # the extra column's row is not zero
+    assert np.abs(Hs[d]).max() > 1e-3 * scale
+
+
 def test_frame_gates_are_each_frames_median_scaled_gate():
     """The chi-square gate of every observation is chi2_gate x max(1, its frame's median
     whitened error / 1.386) (1 for a frame with a NaN error), frames in any order."""

@@ -460,7 +460,10 @@ class Estimator:
             ja = self._jac_at(values, P, ob)
             cost_v, vis = self._vision(ob, values, P, theta_free=True, jac_at=ja)
             vis, kept_blocks = VisionTerm.split_kept(vis, km)
-            Hv, gv, _ = VisionTerm.eliminate_landmarks(vis)
+            Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
+            if not kept_at.size:
+                # every landmark eliminated: the clock-step test reuses this complement
+                vis["schur"] = (Hv, gv, C_, Hinv)
             Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior",
                                                       jac_at=None if ja is None else ja[0])
             Hp, gp, cost_p = self._prior_system(values, off, N, memo=dx_memo)
@@ -643,7 +646,7 @@ class Estimator:
         # the vision of the frame inliers (keep) with one more global dim: the newest frames'
         # own td change (every landmark eliminated, kept ones too: nonvis holds only their
         # prior information)
-        vision = lambda newest: VisionTerm.with_split_column(vis, keep, newest, self.tm.n)  # noqa: E731
+        vision = lambda newest: VisionTerm.split_column_eliminated(vis, keep, newest, self.tm.n)  # noqa: E731
         found = self.clock.detect(lambda k: split_td(vision, k, nonvis, len(self.window), N, vidx, self.tm.n),
                                   self.window, self.W)
         if found is None:

@@ -13,7 +13,6 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import T
 
-from .vision import VisionTerm
 
 # ridge (relative to the mean diagonal) of the clock-step test's solve
 STEP_RIDGE = 1e-9
@@ -22,8 +21,9 @@ STEP_RIDGE = 1e-9
 def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
     """Test of a td change inside the window: the newest k frames get a td of their own,
     td + delta, and delta is estimated with everything else (poses, landmarks, td, the
-    prior) free, from the window's last linearisation: vision(newest) -> its vision blocks
-    with one more global dim, the newest slots' td change (VisionTerm.with_split_column),
+    prior) free, from the window's last linearisation: vision(newest) -> its reduced vision
+    system (landmarks eliminated) with one more global dim, the newest slots' td change
+    (VisionTerm.split_column_eliminated),
     and nonvis = (H, g), the IMU/static factors and the prior in the layout of size N.
     Linearised one step before the converged state, the test solves for delta at the minimum
     of that linear model, which is the converged state's to first order (and re-linearising
@@ -35,7 +35,7 @@ def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
         return 0.0, np.inf
     newest = np.zeros(nW, bool)
     newest[-k:] = True
-    Hv, gv, _ = VisionTerm.eliminate_landmarks(vision(newest))
+    Hv, gv = vision(newest)
     # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
     nv = Hv.shape[0]
     d_pos = 6 * nW + n_theta

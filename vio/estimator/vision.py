@@ -208,6 +208,49 @@ class VisionTerm:
         return VisionTerm.normal_equations(F2, w, lm, uniq.size, newest.size, ng + 1)
 
     @staticmethod
+    def split_column_eliminated(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int):
+        """eliminate_landmarks(with_split_column(vis, keep, newest, n_theta))[:2], the
+        clock-step test's reduced vision system, from the Schur complement the linearisation
+        already formed (vis["schur"] = (H, g, C = B Hll^-1, Hll^-1) over every landmark;
+        without it, the direct way). The extra column's blocks are one pass over the rows
+        and one product with C (not the (D+1)^2 x 3L elimination again: 8 % of a run); the
+        landmarks with a row outside keep are swapped for their keep rows, each landmark's
+        share of the Schur complement being its own."""
+        if "schur" not in vis:
+            return VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, keep, newest, n_theta))[:2]
+        F, w, lm, nL = vis["rows"]
+        Hv, gv, C_, Hinv = vis["schur"]
+        ng = F.shape[2] - 10
+        nW = newest.size
+        D = Hv.shape[0]
+        c = F[:, :, 6] * newest[w][:, None]                 # td's whitened column, newest slots
+        hx = np.empty(D)
+        hp = np.einsum("nkj,nk->nj", F[:, :, :6], c)
+        hx[:6 * nW] = np.bincount((6 * w[:, None] + np.arange(6)).ravel(), weights=hp.ravel(),
+                                  minlength=6 * nW)
+        hx[6 * nW:] = np.einsum("nkj,nk->j", F[:, :, 6:6 + ng], c)
+        bl_o = np.einsum("nkj,nk->nj", F[:, :, 6 + ng:9 + ng], c)
+        bl = np.stack([np.bincount(lm, weights=bl_o[:, m], minlength=nL) for m in range(3)])   # (3, L)
+        Hb = np.einsum("lij,jl->li", Hinv, bl)              # Hll^-1 b per landmark (L, 3)
+        big = np.empty((D + 1, D + 1))
+        big[:D, :D] = Hv
+        big[D, :D] = big[:D, D] = hx - C_ @ bl.ravel()
+        big[D, D] = float((c * c).sum() - (bl.T * Hb).sum())
+        gbig = np.r_[gv, -float((c * F[:, :, 9 + ng]).sum()) - float((Hb * vis["gl"]).sum())]
+        d_pos = 6 * nW + n_theta                            # [poses, theta, delta, ext]
+        perm = np.r_[0:d_pos, D, d_pos:D]
+        H, g = big[np.ix_(perm, perm)], gbig[perm]
+        if not keep.all():
+            # landmarks with rows outside keep: their share from all rows out, from keep in
+            aff = np.isin(lm, np.unique(lm[~keep]))
+            for mask, sign in ((aff, -1.0), (aff & keep, 1.0)):
+                if mask.any():
+                    Hs, gs, _ = VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, mask, newest, n_theta))
+                    H += sign * Hs
+                    g += sign * gs
+        return H, g
+
+    @staticmethod
     def split_kept(vis: dict, kept: np.ndarray):
         """(the vision blocks of the landmarks to eliminate, the blocks (Hll, gl, Bt) of the
         kept ones): a kept landmark is a variable of the dense system (it is in the prior).
@@ -243,10 +286,11 @@ class VisionTerm:
         return Hll
 
     @staticmethod
-    def eliminate_landmarks(vis: dict, lam: float = 0.0, floor: float = 0.0):
+    def eliminate_landmarks(vis: dict, lam: float = 0.0, floor: float = 0.0, want_c: bool = False):
         """Schur complement of the landmark blocks (damped by lam x their diagonal: the same
         damping back_substitute uses, so an LM step solves ONE damped system): the reduced
-        (H, g) over the pose and global dims, and the landmark blocks' inverses."""
+        (H, g) over the pose and global dims, and the landmark blocks' inverses (and with
+        want_c, C = B Hll^-1, (D, 3L) component-major)."""
         Hll = VisionTerm.damped_landmark_blocks(vis, lam, floor)
         Hinv = inv3(Hll)
         Bt3 = vis["Bt"]                                           # (D,3,L)
@@ -260,7 +304,7 @@ class VisionTerm:
         C_ = C_.reshape(D, -1)
         H = vis["Hxx"] - C_ @ Bt3.reshape(D, -1).T
         g = vis["gx"] - C_ @ vis["gl"].T.ravel()
-        return H, g, Hinv
+        return (H, g, Hinv, C_) if want_c else (H, g, Hinv)
 
     @staticmethod
     def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float = 0.0, floor: float = 0.0) -> np.ndarray:
