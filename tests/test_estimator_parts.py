@@ -12,7 +12,7 @@ from gtsam.symbol_shorthand import B, T, V, X
 
 from vio.configs.loader import load_config
 from vio.estimator.factor_set import FactorSet
-from vio.estimator.keyframes import StartWindow, keep_as_keyframe
+from vio.estimator.keyframes import TD_WINDOW_EXIT, StartWindow, TdWindow, keep_as_keyframe
 from vio.estimator.landmarks import ACTIVE, PENDING, Landmarks
 from vio.estimator.prior import Prior
 from vio.estimator.stillness import Stillness
@@ -200,6 +200,31 @@ def test_start_window_only_after_a_motion_start_and_ends_when_the_speed_is_pinne
     assert not sw.open and sw.lasted_s == 2.5 and sw.size(2.6) == 10
     sw.begin(0.0, moving=True)
     assert sw.size(8.5) == 10 and sw.lasted_s == 8.0    # the span ran out
+
+
+def test_td_window_keeps_more_keyframes_while_td_is_poorly_known_with_hysteresis():
+    """td estimated online with a sigma above td_window_sigma_ms: td_size keyframes (or the
+    start window's, if larger); off once the sigma is below TD_WINDOW_EXIT x that, not before;
+    a held td changes nothing; fixed td (not online) or td_size 0: never."""
+    wc = dict(CFG["window"], td_size=12, td_window_sigma_ms=0.1)
+    tw = TdWindow(wc, online=True)
+    assert tw.size(10) == 12 and tw.size(30) == 30          # before any solve: td unknown
+    tw.update("estimating", 0.5e-3)
+    assert tw.size(10) == 12
+    tw.update("estimating", 0.5 * (1 + TD_WINDOW_EXIT) * 0.1e-3)   # between exit and entry
+    assert tw.size(10) == 12
+    tw.update("estimating", 0.9 * TD_WINDOW_EXIT * 0.1e-3)
+    assert tw.size(10) == 10
+    tw.update("estimating", 0.09e-3)                        # below entry: stays off
+    tw.update("held", 5e-3)                                 # held: unchanged
+    assert tw.size(10) == 10
+    tw.update("estimating", 0.2e-3)                         # td re-opened (a clock step)
+    assert tw.size(10) == 12
+    tw.update("held", 1e-6)
+    assert tw.size(10) == 12
+    for off in (TdWindow(wc, online=False), TdWindow(dict(wc, td_size=0), online=True)):
+        off.update("estimating", 1e-3)
+        assert off.size(10) == 10
 
 
 def test_park_anchor_is_one_keyframe_for_the_whole_park():

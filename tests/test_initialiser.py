@@ -65,6 +65,8 @@ def test_motion_start_figure8(tmp_path):
     # the start window (after a motion start) ends once the velocity, and so the scale, is
     # pinned: a 2 m/s figure-8 does not need its full window.start_span_s
     assert s["start_window_s"] is not None and s["start_window_s"] < 6.0, s["start_window_s"]
+    # td is known to ~0.3 ms here, above window.td_window_sigma_ms: the td window holds
+    assert s["counters"]["frames_td_window"] > 0.5 * s["frames"], s["counters"]
     ate = _ate_m(sim.seq, tmp_path / "run")
     assert ate < 0.15, ate
     assert abs(s["td_final_s"] - (-0.012)) < max(1.5e-3, 3 * s["td_sigma_s"])

@@ -23,7 +23,7 @@ from vio.factors.imu import ImuBuffer
 from . import window as win
 from .imu_term import ImuTerm
 from .factor_set import FactorSet
-from .keyframes import StartWindow, keep_as_keyframe
+from .keyframes import StartWindow, TdWindow, keep_as_keyframe
 from .landmarks import ACTIVE, PENDING, Landmarks
 from .linalg import inv3
 from .prior import Prior, marginal_prior
@@ -74,6 +74,7 @@ class Estimator:
         self.focal = focal
         self.W = int(cfg["window"]["size"])
         self.start = StartWindow(cfg["window"])
+        self.tdwin = TdWindow(cfg["window"], td_mode == "online")
 
         self.values = gtsam.Values()
         self.values.insert(T(0), self.tm.initial(td_init_s))
@@ -623,6 +624,8 @@ class Estimator:
         if status == "fixed":
             sig[0] = 0.0
         self.status = status
+        self.tdwin.update(status, float(sig[0]))
+        self.counters.frames_td_window += int(self.tdwin.on and self.tdwin.n > self.W)
         self.tm.record(self.window[-1].t_cam, th, 4 * self.W)
         self._maybe_recut()
         n_obs = int(ob["w"].size)
@@ -684,7 +687,7 @@ class Estimator:
     # ------------------------------------------------------------------ rolling back
     # what a frame changes (the rest is configuration, the IMU, or kept across a rollback:
     # the stage times and the residual sink)
-    _STATE = ("tm", "clock", "lmk", "still", "start", "window", "kept", "next_id", "counters",
+    _STATE = ("tm", "clock", "lmk", "still", "start", "tdwin", "window", "kept", "next_id", "counters",
               "status", "ext_sigma", "lam", "_newest_cov", "_last_result", "_newest_unsolved",
               "_td_settled")
 
@@ -725,8 +728,8 @@ class Estimator:
 
     # ------------------------------------------------------------------ marginalisation
     def window_size(self) -> int:
-        """Keyframes the window keeps now (vio.estimator.keyframes.StartWindow)."""
-        return self.start.size(self.window[-1].t_state if self.window else None)
+        """Keyframes the window keeps now (vio.estimator.keyframes: StartWindow, TdWindow)."""
+        return self.tdwin.size(self.start.size(self.window[-1].t_state if self.window else None))
 
     @property
     def start_window_s(self):

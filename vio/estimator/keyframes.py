@@ -72,3 +72,37 @@ class StartWindow:
         if rel < float(wc["start_exit_rel_sigma"]):
             self.lasted_s = float(t_newest - self.t_start)
             self.t_start = None
+
+
+# the td window ends when td is known to this fraction of window.td_window_sigma_ms
+# (hysteresis: a sigma hovering at the threshold must not toggle the window every frame)
+TD_WINDOW_EXIT = 0.75
+
+
+class TdWindow:
+    """How many keyframes the window keeps while td is poorly known: at least
+    window.td_size while the last solve estimated td online with a sigma above
+    window.td_window_sigma_ms (until it falls below TD_WINDOW_EXIT x that). Why: td's
+    information is what survives the elimination of each track's landmark, and a track
+    seen over more keyframes keeps more of it; on gentle motion that information is scarce
+    (a 1.4 m/s slalom started in motion: sigma 0.70 ms after 30 s with 10 keyframes, 0.60
+    with 12; 10 seeds: mean |td error| 0.53 -> 0.35 ms, ATE 0.058 -> 0.050 m), while on
+    fast motion td is pinned within seconds and the extra keyframes would only cost CPU
+    (td known to 0.1 ms is 0.3 mm of pose error at 3 m/s). Fixed td: no td window; while
+    held it stays as it was."""
+
+    def __init__(self, cfg_window: dict, online: bool):
+        self.n = int(cfg_window["td_size"]) if online else 0
+        self.sigma_s = float(cfg_window["td_window_sigma_ms"]) * 1e-3
+        self.on = self.n > 0
+
+    def update(self, status: str, sigma_s: float):
+        if self.n <= 0 or status != "estimating":
+            return                  # a held td keeps the window it had (no toggling)
+        if sigma_s > self.sigma_s:
+            self.on = True
+        elif sigma_s < TD_WINDOW_EXIT * self.sigma_s:
+            self.on = False
+
+    def size(self, n: int) -> int:
+        return max(n, self.n) if self.on else n

@@ -36,6 +36,7 @@ class Counters:
     frames_dropped_not_keyframe: int = 0
     frames_propagated: int = 0      # ... of them not solved, IMU-propagated (window.max_iterations_not_keyframe 0)
     static_intervals: int = 0
+    frames_td_window: int = 0       # solves after which the window kept window.td_size keyframes (td poorly known)
     lm_iterations: int = 0
     lm_tries_refused: int = 0       # damped steps that raised the cost (lambda x 10, tried again)
     clock_steps: int = 0
