@@ -205,8 +205,8 @@ def test_start_window_only_after_a_motion_start_and_ends_when_the_speed_is_pinne
 def test_td_window_keeps_more_keyframes_while_td_is_poorly_known_with_hysteresis():
     """td estimated online with a sigma above td_window_sigma_ms: td_size keyframes (or the
     start window's, if larger); off once the sigma is below TD_WINDOW_EXIT x that, not before;
-    a held td changes nothing; fixed td (not online) or td_size 0: never."""
-    wc = dict(CFG["window"], td_size=12, td_window_sigma_ms=0.1)
+    a held td changes nothing; fixed td (not online), td_size 0 or kept landmarks: never."""
+    wc = dict(CFG["window"], td_size=12, td_window_sigma_ms=0.1, kept_landmarks=0)
     tw = TdWindow(wc, online=True)
     assert tw.size(10) == 12 and tw.size(30) == 30          # before any solve: td unknown
     tw.update("estimating", 0.5e-3)
@@ -222,7 +222,8 @@ def test_td_window_keeps_more_keyframes_while_td_is_poorly_known_with_hysteresis
     assert tw.size(10) == 12
     tw.update("held", 1e-6)
     assert tw.size(10) == 12
-    for off in (TdWindow(wc, online=False), TdWindow(dict(wc, td_size=0), online=True)):
+    for off in (TdWindow(wc, online=False), TdWindow(dict(wc, td_size=0), online=True),
+                TdWindow(dict(wc, kept_landmarks=40), online=True)):    # sparse tracks
         off.update("estimating", 1e-3)
         assert off.size(10) == 10
 

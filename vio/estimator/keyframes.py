@@ -88,11 +88,14 @@ class TdWindow:
     (a 1.4 m/s slalom started in motion: sigma 0.70 ms after 30 s with 10 keyframes, 0.60
     with 12; 10 seeds: mean |td error| 0.53 -> 0.35 ms, ATE 0.058 -> 0.050 m), while on
     fast motion td is pinned within seconds and the extra keyframes would only cost CPU
-    (td known to 0.1 ms is 0.3 mm of pose error at 3 m/s). Fixed td: no td window; while
-    held it stays as it was."""
+    (td known to 0.1 ms is 0.3 mm of pose error at 3 m/s). Fixed td or kept landmarks: no
+    td window; while held it stays as it was."""
 
     def __init__(self, cfg_window: dict, online: bool):
-        self.n = int(cfg_window["td_size"]) if online else 0
+        # not with kept landmarks (sparse tracks): they keep the long tracks' points as states
+        # already, and the two together cost: real V1_01 with the camera 30 ms late moved td
+        # by 30.12 ms instead of 30.00, V1_01-like motion starts |td err| 0.35 -> 0.41 ms
+        self.n = int(cfg_window["td_size"]) if online and int(cfg_window["kept_landmarks"]) == 0 else 0
         self.sigma_s = float(cfg_window["td_window_sigma_ms"]) * 1e-3
         self.on = self.n > 0
 
