@@ -103,21 +103,23 @@ class Landmarks:
         must fit the rays it was made from (presolve_gate_factor x chi2_gate)."""
         vc = self.vc
         # vectorised over the pending chunks (a Python loop per chunk was 9 % of a run)
-        cs, ws, xs = [], [], []
+        cs, ws, xs, jss = [], [], [], []
         for w, kf in enumerate(window):
             m = (kf.chunk >= 0) & (self.state[np.maximum(kf.chunk, 0)] == PENDING)
             js = np.nonzero(m)[0]
             cs.append(kf.chunk[js])
             ws.append(np.full(js.size, w))
             xs.append(kf.xy[js])
+            jss.append(js)
         c_all = np.concatenate(cs)
         if not c_all.size:
             return
         w_all = np.concatenate(ws)
         xy_all = np.concatenate(xs)
+        j_all = np.concatenate(jss)
         # group the observations by chunk, in window order within a chunk
         order = np.argsort(c_all, kind="stable")
-        c_all, w_all, xy_all = c_all[order], w_all[order], xy_all[order]
+        c_all, w_all, xy_all, j_all = c_all[order], w_all[order], xy_all[order], j_all[order]
         chunks, start, count = np.unique(c_all, return_index=True, return_counts=True)
         init = self.has_init[chunks]
         # a chunk needs 2 observations with an initial point, 3 without
@@ -177,9 +179,36 @@ class Landmarks:
         fail = ok & bad
         self.has_init[chunks[fail & init]] = False                 # retry from scratch
         counters.chunks_rejected_depth += int((fail & ~init).sum())
+        # ... and one that does not fit its rays (a bad match pulls the point, so that often
+        # no ray fits: not only a point too far or behind the cameras) loses its worst
+        misfit = np.zeros(chunks.size, bool)
+        np.logical_or.at(misfit, ci, ~(e2 <= gross))
+        self._drop_worst(fail & ~init & (count > 3) & misfit, ci, e2, bad_obs, window, w_all, j_all, counters)
         good = ok & ~bad
         self.P[chunks[good]] = P[good]
         self.state[chunks[good]] = ACTIVE
+
+    @staticmethod
+    def _drop_worst(which: np.ndarray, ci, e2, bad_obs, window, w_all, j_all, counters):
+        """A new triangulation (the chunks `which`) that does not fit its rays loses its worst
+        observation (the largest reprojection error, a point behind the camera first) when at
+        least 3 stay;
+        the chunk stays pending and is triangulated again at the next frame. Why: a chunk is
+        refused if any one of its observations is a bad match, and stays refused while that
+        observation is in the window; with 30 % displaced matches 70 % of the chunks never
+        entered (a 1.4 m/s slalom: 610 chunks used instead of 2043, td sigma 1.4 ms instead
+        of 0.7)."""
+        if not which.any():
+            return
+        score = np.where(bad_obs, np.where(np.isfinite(e2), e2, np.inf), -1.0)
+        score = np.where(which[ci], score, -np.inf)
+        order = np.lexsort((score, ci))                 # by chunk, worst last
+        last = np.r_[ci[order][1:] != ci[order][:-1], True]
+        worst = order[last]
+        worst = worst[which[ci[worst]] & bad_obs[worst]]
+        for n in worst:
+            window[int(w_all[n])].chunk[int(j_all[n])] = -1
+        counters.obs_rejected_triangulation += int(worst.size)
 
     def drop_observations(self, window: list, ob: dict, bad: np.ndarray):
         """Take the observations `bad` of `ob` out of their chunks for good; chunks left with

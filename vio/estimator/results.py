@@ -29,6 +29,7 @@ class Counters:
     obs_rejected_depth: int = 0     # before the solve: the landmark is at or behind the camera plane
     obs_unused_pending: int = 0
     chunks_rejected_depth: int = 0
+    obs_rejected_triangulation: int = 0   # the worst observation of a new point that did not fit its rays (then triangulated again)
     chunks_consumed: int = 0
     landmarks_kept: int = 0         # chunks that outlived their first keyframe (window.kept_landmarks)
     landmarks_retired: int = 0      # ... and left the prior once no window frame saw them
