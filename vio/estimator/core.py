@@ -625,7 +625,7 @@ class Estimator:
             sig[0] = 0.0
         self.status = status
         self.tdwin.update(status, float(sig[0]))
-        self.counters.frames_td_window += int(self.tdwin.on and self.tdwin.n > self.W)
+        self.counters.frames_td_window += int(self.tdwin.size(self.W) > self.W)
         self.tm.record(self.window[-1].t_cam, th, 4 * self.W)
         self._maybe_recut()
         n_obs = int(ob["w"].size)

@@ -183,29 +183,26 @@ class Landmarks:
         # no ray fits: not only a point too far or behind the cameras) loses its worst
         misfit = np.zeros(chunks.size, bool)
         np.logical_or.at(misfit, ci, ~(e2 <= gross))
-        self._drop_worst(fail & ~init & (count > 3) & misfit, ci, e2, bad_obs, window, w_all, j_all, counters)
+        self._drop_worst(fail & ~init & (count > 3) & misfit, ci, e2, window, w_all, j_all, counters)
         good = ok & ~bad
         self.P[chunks[good]] = P[good]
         self.state[chunks[good]] = ACTIVE
 
     @staticmethod
-    def _drop_worst(which: np.ndarray, ci, e2, bad_obs, window, w_all, j_all, counters):
-        """A new triangulation (the chunks `which`) that does not fit its rays loses its worst
-        observation (the largest reprojection error, a point behind the camera first) when at
-        least 3 stay;
-        the chunk stays pending and is triangulated again at the next frame. Why: a chunk is
-        refused if any one of its observations is a bad match, and stays refused while that
-        observation is in the window; with 30 % displaced matches 70 % of the chunks never
-        entered (a 1.4 m/s slalom: 610 chunks used instead of 2043, td sigma 1.4 ms instead
-        of 0.7)."""
-        if not which.any():
+    def _drop_worst(which: np.ndarray, ci, e2, window, w_all, j_all, counters):
+        """Each chunk of `which` (new triangulations with a ray they do not fit, at least 4
+        observations) loses its worst observation, the largest reprojection error (a
+        non-finite one: behind the camera plane); it stays pending and is triangulated again
+        at the next frame from the rest. Why: a chunk is refused if any one of its
+        observations is a bad match, and stays refused while that observation is in the
+        window; with 30 % displaced matches 70 % of the chunks never entered (a 1.4 m/s
+        slalom: 610 chunks used instead of 2043, td sigma 1.4 ms instead of 0.7)."""
+        rows = np.nonzero(which[ci])[0]
+        if not rows.size:
             return
-        score = np.where(bad_obs, np.where(np.isfinite(e2), e2, np.inf), -1.0)
-        score = np.where(which[ci], score, -np.inf)
-        order = np.lexsort((score, ci))                 # by chunk, worst last
-        last = np.r_[ci[order][1:] != ci[order][:-1], True]
-        worst = order[last]
-        worst = worst[which[ci[worst]] & bad_obs[worst]]
+        score = np.where(np.isfinite(e2[rows]), e2[rows], np.inf)
+        order = rows[np.lexsort((score, ci[rows]))]               # by chunk, worst last
+        worst = order[np.r_[ci[order][1:] != ci[order][:-1], True]]
         for n in worst:
             window[int(w_all[n])].chunk[int(j_all[n])] = -1
         counters.obs_rejected_triangulation += int(worst.size)
