@@ -183,6 +183,23 @@ def test_keyframe_policy_parallax_interval_and_thinning():
     assert keep_as_keyframe(a, thin, wc, f)
     small.static = True
     assert keep_as_keyframe(a, small, wc, f)
+    # a minimum interval (the start window's) drops a frame that moved enough but too soon,
+    # not one whose tracks thinned out, nor a parked one
+    assert keep_as_keyframe(a, big, wc, f, min_interval_s=0.04)
+    assert not keep_as_keyframe(a, big, wc, f, min_interval_s=0.25)
+    assert keep_as_keyframe(a, thin, wc, f, min_interval_s=0.25)
+    assert keep_as_keyframe(a, small, wc, f, min_interval_s=0.25)
+
+
+def test_start_window_spaces_its_keyframes_only_while_open():
+    wc = dict(CFG["window"], size=10, start_size=30, start_span_s=8.0, start_kf_min_interval_s=0.25)
+    sw = StartWindow(wc)
+    sw.begin(0.0, moving=False)
+    assert sw.min_interval_s() == 0.0                   # a static start: no start window
+    sw.begin(0.0, moving=True)
+    assert sw.min_interval_s() == 0.25
+    sw.size(8.5)                                        # the span ran out
+    assert sw.min_interval_s() == 0.0
 
 
 def test_start_window_only_after_a_motion_start_and_ends_when_the_speed_is_pinned():

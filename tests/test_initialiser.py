@@ -222,3 +222,29 @@ def test_slow_motion_start_with_a_150ms_late_camera_starts_at_the_right_td(tmp_p
     assert abs(s["init_details"]["td_from_rotations_s"] + 0.150) < 0.010, s["init_details"]
     assert abs(s["td_final_s"] + 0.150) < max(1.5e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
     assert _ate_m(sim.seq, tmp_path / "run") < 0.10
+
+
+@pytest.mark.slow
+def test_a_gentle_motion_start_writes_its_first_seconds_at_the_right_scale(tmp_path):
+    # a V1_01-like 1.2 m/s figure-8 (25 tracks, 5 % outliers, vibration, 0.08 rad/s gyro bias)
+    # started in motion: the initialisation knows the scale to ~20 %, and by parallax alone
+    # the start window's 30 keyframes were only 3.6 s, so the first 3 s left the window before
+    # the accelerations had pinned the scale: written 17.5 % short (this seed; 10-17 % on 4 of
+    # 10 seeds, ATE up to 0.22 m over 30 s). Spaced window.start_kf_min_interval_s apart, the
+    # start window's keyframes span its start_span_s (measured: 0.997)
+    sim = sim_core.simulate(route="figure8", speed=1.2, duration=12.0, still_start_s=0.0, seed=8,
+                            preset="v101like", effects=["time_offset:td_ms=-12"])
+    d = sim.write(tmp_path / "seq")
+    s = run_sequence(d, tmp_path / "run", progress=False, td_init_ms=0.0, **NO_OUT)
+    assert s["initialisation"] == "motion" and s["start_window_s"] == pytest.approx(8.0)
+    est = np.loadtxt(tmp_path / "run" / "trajectory.tum", comments="#")
+    tg = sim.seq.gt.t_ns * 1e-9
+    P = np.stack([np.interp(est[:, 0], tg, sim.seq.gt.p[:, k]) for k in range(3)], 1)
+    first = est[:, 0] < est[0, 0] + 3.0
+
+    def length(X):
+        return float(np.sum(np.linalg.norm(np.diff(X, axis=0), axis=1)))
+    ratio = length(est[first, 1:4]) / length(P[first])
+    assert abs(ratio - 1.0) < 0.05, ratio
+    # fewer keyframes, not more: the window is no more expensive (118 -> 161 of 228 dropped)
+    assert s["counters"]["frames_dropped_not_keyframe"] > 0.6 * s["frames"], s["counters"]

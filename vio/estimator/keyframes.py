@@ -11,19 +11,24 @@ import numpy as np
 KEEP_WHEN_TRACKS_BELOW = 0.5
 
 
-def keep_as_keyframe(a, b, cfg_window: dict, focal: float) -> bool:
+def keep_as_keyframe(a, b, cfg_window: dict, focal: float, min_interval_s: float = 0.0) -> bool:
     """Keep b (the second newest; a: the keyframe before it) only if it moved enough from a
     (median feature displacement >= kf_parallax_px), or too long has passed, or the tracks
     thinned out; otherwise drop it (VINS-Mono's second-newest marginalisation, here without
     its visual measurements). At low speed this spreads the window over more baseline, which
     scale and triangulation need. Parked frames stay: their zero-velocity anchors hold the
     platform, and the window then leaves the drive behind within size/20 Hz, so a park is
-    `held` promptly."""
+    `held` promptly. A frame less than min_interval_s after a is dropped unless the tracks
+    thinned out (the start window: its keyframes must span seconds, see StartWindow)."""
     common, ia, ib = np.intersect1d(a.track_ids, b.track_ids, return_indices=True)
+    thinned = common.size < KEEP_WHEN_TRACKS_BELOW * max(1, a.track_ids.size)
+    if b.static or thinned:
+        return True
+    dt = b.t_cam - a.t_cam
+    if dt < min_interval_s:
+        return False
     par = float(np.median(np.linalg.norm(a.xy[ia] - b.xy[ib], axis=1))) * focal if common.size else np.inf
-    return bool(b.static or par >= cfg_window["kf_parallax_px"]
-                or b.t_cam - a.t_cam >= cfg_window["kf_max_interval_s"]
-                or common.size < KEEP_WHEN_TRACKS_BELOW * max(1, a.track_ids.size))
+    return bool(par >= cfg_window["kf_parallax_px"] or dt >= cfg_window["kf_max_interval_s"])
 
 
 class StartWindow:
@@ -43,6 +48,13 @@ class StartWindow:
         self.W = int(cfg_window["size"])
         self.t_start = None              # first state of this initialisation
         self.lasted_s = None             # how long the last start window lasted (summary)
+
+    def min_interval_s(self) -> float:
+        """Keyframes of an open start window are at least window.start_kf_min_interval_s
+        apart, so that its start_size keyframes span the start_span_s the scale needs
+        (by parallax alone a 1.2 m/s figure-8 keyframes ~8 times a second: 30 keyframes
+        are 3.6 s, and the first seconds left the window with their scale 10-17 % short)."""
+        return float(self.wc.get("start_kf_min_interval_s", 0.0)) if self.open else 0.0
 
     def begin(self, t_state: float, moving: bool):
         self.t_start = t_state if moving else None
