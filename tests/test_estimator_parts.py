@@ -191,15 +191,23 @@ def test_keyframe_policy_parallax_interval_and_thinning():
     assert keep_as_keyframe(a, small, wc, f, min_interval_s=0.25)
 
 
-def test_start_window_spaces_its_keyframes_only_while_open():
-    wc = dict(CFG["window"], size=10, start_size=30, start_span_s=8.0, start_kf_min_interval_s=0.25)
+def test_start_window_spreads_its_free_keyframe_slots_over_the_rest_of_its_span():
+    wc = dict(CFG["window"], size=10, start_size=30, start_span_s=8.0, kf_max_interval_s=0.5,
+              start_kf_spread=True)
     sw = StartWindow(wc)
     sw.begin(0.0, moving=False)
-    assert sw.min_interval_s() == 0.0                   # a static start: no start window
+    assert sw.min_interval_s(12, 1.0) == 0.0            # a static start: no start window
     sw.begin(0.0, moving=True)
-    assert sw.min_interval_s() == 0.25
+    assert sw.min_interval_s(10, 4.0) == pytest.approx(4.0 / 20)   # 20 slots for the last 4 s
+    assert sw.min_interval_s(26, 6.0) == pytest.approx(0.5)        # 2 s / 4: kf_max_interval_s
+    assert sw.min_interval_s(2, 1.0) == pytest.approx(7.0 / 28)
+    assert sw.min_interval_s(30, 7.9) == pytest.approx(0.1)        # full: what is left
+    off = StartWindow(dict(wc, start_kf_spread=False))
+    off.begin(0.0, moving=True)
+    assert off.open and off.min_interval_s(10, 4.0) == 0.0
+    sw.begin(0.0, moving=True)
     sw.size(8.5)                                        # the span ran out
-    assert sw.min_interval_s() == 0.0
+    assert sw.min_interval_s(10, 8.5) == 0.0
 
 
 def test_start_window_only_after_a_motion_start_and_ends_when_the_speed_is_pinned():

@@ -230,8 +230,9 @@ def test_a_gentle_motion_start_writes_its_first_seconds_at_the_right_scale(tmp_p
     # started in motion: the initialisation knows the scale to ~20 %, and by parallax alone
     # the start window's 30 keyframes were only 3.6 s, so the first 3 s left the window before
     # the accelerations had pinned the scale: written 17.5 % short (this seed; 10-17 % on 4 of
-    # 10 seeds, ATE up to 0.22 m over 30 s). Spaced window.start_kf_min_interval_s apart, the
-    # start window's keyframes span its start_span_s (measured: 0.997)
+    # 10 seeds, ATE up to 0.22 m over 30 s). With its free keyframe slots spread over the rest
+    # of its span (window.start_kf_spread), the start window spans its start_span_s (measured:
+    # 0.971; 0.997 with the keyframes 0.25 s apart from the start)
     sim = sim_core.simulate(route="figure8", speed=1.2, duration=12.0, still_start_s=0.0, seed=8,
                             preset="v101like", effects=["time_offset:td_ms=-12"])
     d = sim.write(tmp_path / "seq")
@@ -246,5 +247,5 @@ def test_a_gentle_motion_start_writes_its_first_seconds_at_the_right_scale(tmp_p
         return float(np.sum(np.linalg.norm(np.diff(X, axis=0), axis=1)))
     ratio = length(est[first, 1:4]) / length(P[first])
     assert abs(ratio - 1.0) < 0.05, ratio
-    # fewer keyframes, not more: the window is no more expensive (118 -> 161 of 228 dropped)
+    # fewer keyframes, not more: the window is no more expensive (118 -> 168 of 228 dropped)
     assert s["counters"]["frames_dropped_not_keyframe"] > 0.6 * s["frames"], s["counters"]

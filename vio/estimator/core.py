@@ -282,7 +282,7 @@ class Estimator:
         a, b, c = self.window[-3], self.window[-2], self.window[-1]
         if b.is_keyframe is not None:
             return
-        if keep_as_keyframe(a, b, kc, self.focal, self.start.min_interval_s()):
+        if keep_as_keyframe(a, b, kc, self.focal, self.start.min_interval_s(len(self.window), b.t_state)):
             b.is_keyframe = True
             return
         self._drop(b, a, c)
@@ -293,7 +293,7 @@ class Estimator:
         if len(self.window) < 2 or float(kc["kf_parallax_px"]) <= 0 or self.window[-1].is_keyframe:
             return False
         return not keep_as_keyframe(self.window[-2], self.window[-1], kc, self.focal,
-                                    self.start.min_interval_s())
+                                    self.start.min_interval_s(len(self.window) + 1, self.window[-1].t_state))
 
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1

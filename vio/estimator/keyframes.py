@@ -49,12 +49,22 @@ class StartWindow:
         self.t_start = None              # first state of this initialisation
         self.lasted_s = None             # how long the last start window lasted (summary)
 
-    def min_interval_s(self) -> float:
-        """Keyframes of an open start window are at least window.start_kf_min_interval_s
-        apart, so that its start_size keyframes span the start_span_s the scale needs
-        (by parallax alone a 1.2 m/s figure-8 keyframes ~8 times a second: 30 keyframes
-        are 3.6 s, and the first seconds left the window with their scale 10-17 % short)."""
-        return float(self.wc.get("start_kf_min_interval_s", 0.0)) if self.open else 0.0
+    def min_interval_s(self, n_window: int, t_b: float) -> float:
+        """How far apart keyframes of an open start window must be (0: closed): its free
+        keyframe slots spread over the rest of its span, so that the start_size keyframes
+        span start_span_s, at most kf_max_interval_s (then the window may fill first). By
+        parallax alone a 1.2 m/s figure-8 keyframes ~8 times a second: 30 keyframes were
+        3.6 s, and the first 3 s left the window with their scale 10-17 % short. Spaced
+        evenly from the start, the first seconds kept too few views per track: with 30 %
+        bad matches td was pulled 20-30 ms off in the first solves (6 seeds: mean |td err|
+        0.77 -> 1.32 ms); spread as the window fills, the first seconds keyframe as before."""
+        if not self.open or not self.wc.get("start_kf_spread", True):
+            return 0.0
+        rem = self.t_start + float(self.wc["start_span_s"]) - t_b
+        free = int(self.wc["start_size"]) - n_window
+        if rem <= 0:
+            return 0.0
+        return min(rem / max(free, 1), float(self.wc["kf_max_interval_s"]))
 
     def begin(self, t_state: float, moving: bool):
         self.t_start = t_state if moving else None
