@@ -521,3 +521,15 @@ def test_frame_gates_are_each_frames_median_scaled_gate():
         np.testing.assert_allclose(got[m], want, rtol=1e-12)
     assert got[w == 2].min() > 3 * k                  # the noisy frame's gate widened
     assert vt.frame_gates({"w": np.zeros(0, int)}, np.zeros(0)).shape == (0,)
+
+
+def test_a_dropped_frame_is_bent_by_its_time_fraction_of_how_the_next_frame_moved():
+    from vio.estimator.keyframes import bend_dropped
+    Pb = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([1.0, 0.0, 0.0]))
+    Pc_then = gtsam.Pose3(gtsam.Rot3.Rz(0.2), np.array([2.0, 0.0, 0.0]))
+    Pc_now = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([2.2, 0.4, 0.0]))
+    assert bend_dropped(Pb, Pc_then, Pc_now, 0.0).equals(Pb, 1e-12)        # at its keyframe
+    assert bend_dropped(Pc_then, Pc_then, Pc_now, 1.0).equals(Pc_now, 1e-12)  # at c: c now
+    half = bend_dropped(Pb, Pc_then, Pc_now, 0.5)
+    np.testing.assert_allclose(half.translation(), [1.1, 0.2, 0.0], atol=1e-12)
+    np.testing.assert_allclose(gtsam.Rot3.Logmap(half.rotation()), [0, 0, 0.15], atol=1e-12)

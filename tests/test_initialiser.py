@@ -232,7 +232,7 @@ def test_a_gentle_motion_start_writes_its_first_seconds_at_the_right_scale(tmp_p
     # the accelerations had pinned the scale: written 17.5 % short (this seed; 10-17 % on 4 of
     # 10 seeds, ATE up to 0.22 m over 30 s). With its free keyframe slots spread over the rest
     # of its span (window.start_kf_spread), the start window spans its start_span_s (measured:
-    # 0.971; 0.997 with the keyframes 0.25 s apart from the start)
+    # 0.986; 0.997 with the keyframes 0.25 s apart from the start)
     sim = sim_core.simulate(route="figure8", speed=1.2, duration=12.0, still_start_s=0.0, seed=8,
                             preset="v101like", effects=["time_offset:td_ms=-12"])
     d = sim.write(tmp_path / "seq")
@@ -247,5 +247,12 @@ def test_a_gentle_motion_start_writes_its_first_seconds_at_the_right_scale(tmp_p
         return float(np.sum(np.linalg.norm(np.diff(X, axis=0), axis=1)))
     ratio = length(est[first, 1:4]) / length(P[first])
     assert abs(ratio - 1.0) < 0.05, ratio
+    # no sawtooth: a dropped frame hangs on its keyframe, bent towards where the frame after
+    # it ended (vio.estimator.keyframes.bend_dropped); carried by its keyframe alone, a 0.5 s
+    # run of dropped frames ended 0.16 m from the next keyframe (measured here: step length
+    # against the truth's off by up to 157 mm, median 10 mm; bent: 26 mm, 0.7 mm)
+    step = np.abs(np.linalg.norm(np.diff(est[:, 1:4], axis=0), axis=1)
+                  - np.linalg.norm(np.diff(P, axis=0), axis=1))
+    assert np.median(step) < 3e-3 and step.max() < 0.06, (np.median(step), step.max())
     # fewer keyframes, not more: the window is no more expensive (118 -> 168 of 228 dropped)
     assert s["counters"]["frames_dropped_not_keyframe"] > 0.6 * s["frames"], s["counters"]

@@ -23,7 +23,7 @@ from vio.factors.imu import ImuBuffer
 from . import window as win
 from .imu_term import ImuTerm
 from .factor_set import FactorSet
-from .keyframes import StartWindow, TdWindow, keep_as_keyframe
+from .keyframes import StartWindow, TdWindow, bend_dropped, keep_as_keyframe
 from .landmarks import ACTIVE, PENDING, Landmarks
 from .linalg import inv3
 from .prior import Prior, marginal_prior
@@ -99,7 +99,10 @@ class Estimator:
         # that keyframe is final, so the trajectory is one consistent estimate, not a mix of
         # 1-frame-old poses (dropped) and window-refined ones (keyframes): a sawtooth of
         # several cm between neighbours when the window corrects a drift
-        self._dropped_rel: dict = {}     # keyframe id -> [(t_cam, coeff, Pose3 relative to it)]
+        # (and bent, when written, to where the frame after them is by then: _finish)
+        self._pending_dropped = None     # (final pose, entries) of the keyframe finished last
+        self._dropped_rel: dict = {}     # keyframe id -> [(t_cam, coeff, Pose3 relative to it,
+                                         #   the next frame's then, its id, time fraction, own id)]
         self.lam = cfg["window"]["lm_lambda0"]
         # clock steps: when the caller can roll the window back (snapshot/restore), a step
         # found is only reported (found_step) and applied at its onset (apply_step) on a
@@ -192,6 +195,7 @@ class Estimator:
         vio.health) and start from td_s, ready for initialise(). What the run has produced
         stays: finished poses, counters, stage times, residual records, clock steps. The
         keyframes still in the window are not written (they are the failed estimate)."""
+        self._write_dropped({}, bend=False)   # the frames before the last finished keyframe
         keep = {k: getattr(self, k) for k in ("counters", "times", "finished_poses", "residual_log",
                                              "residual_sink", "next_id")}
         steps = self.clock.steps
@@ -297,8 +301,11 @@ class Estimator:
 
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
-        rel = self.values.atPose3(X(a.id)).between(self.values.atPose3(X(b.id)))
-        self._dropped_rel.setdefault(a.id, []).append((b.t_cam, b.coeff, rel))
+        Pa = self.values.atPose3(X(a.id))
+        rel = Pa.between(self.values.atPose3(X(b.id)))
+        rel_c = Pa.between(self.values.atPose3(X(c.id)))
+        frac = (b.t_cam - a.t_cam) / max(c.t_cam - a.t_cam, 1e-9)
+        self._dropped_rel.setdefault(a.id, []).append((b.t_cam, b.coeff, rel, rel_c, c.id, frac, b.id))
         self.factors.drop_touching(b.id)
         if self.prior is not None and X(b.id) in self.prior.keys:
             self.prior.marginalise([X(b.id), V(b.id), B(b.id)])
@@ -677,7 +684,8 @@ class Estimator:
         self.counters.clock_steps += 1
         th_pre = self.tm.before(onset, self.theta())
         step["td_before_s"] = float(th_pre[0])
-        freeze_before(self.window, self._dropped_rel, onset, th_pre)
+        pending = {} if self._pending_dropped is None else {None: self._pending_dropped[1]}
+        freeze_before(self.window, {**self._dropped_rel, **pending}, onset, th_pre)
         if self.prior is not None:
             self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2,
                                  float(self.theta()[0]))
@@ -705,6 +713,8 @@ class Estimator:
         snap["prior"] = None if pr is None else Prior(list(pr.keys), list(pr.dims), pr.H.copy(), pr.g.copy(),
                                                       gtsam.Values(pr.lin))
         snap["_dropped_rel"] = {k: list(v) for k, v in self._dropped_rel.items()}
+        pd = self._pending_dropped
+        snap["_pending_dropped"] = None if pd is None else (pd[0], list(pd[1]))
         snap["residual_scale"] = self.vision.residual_scale
         return snap
 
@@ -868,15 +878,42 @@ class Estimator:
         self.residual_sink(self.vision.residual_rows(ob, sel, Rs, ps, self.T_bc(), self.theta(), P))
 
     def _finish(self, kf: Keyframe):
-        """kf's pose is final: write it and the dropped frames that hang on it."""
+        """kf's pose is final: write the dropped frames between the keyframe finished before
+        it and kf, then kf; kf's own dropped frames wait for the next keyframe's final pose.
+        A dropped frame b is its keyframe's pose composed with b's pose relative to it when b
+        was dropped, bent by its time fraction of where the frame after b (c, newest then: the
+        next keyframe, or the next dropped frame as written) ended against where that solve
+        had it (vio.estimator.keyframes.bend_dropped): the window refines both keyframes
+        after b left. Why: after a motion start the scale moves by 10-20 % while frames are
+        dropped, and a 0.5 s run of dropped frames on a 1.0 m/s slalom ended 0.16 m from the
+        keyframe after it (a sawtooth at every keyframe)."""
         P = self.values.atPose3(X(kf.id))
+        self._write_dropped({kf.id: P})
         self.finished_poses.append((kf.t_state, P))
+        self._pending_dropped = (P, self._dropped_rel.pop(kf.id, []))
+
+    def _write_dropped(self, final: dict, bend: bool = True):
+        """Write the pending dropped frames (see _finish); final: keyframe id -> final pose
+        (a c not there is taken from the values if it is still in them, else not bent;
+        bend False: none is, the window failed)."""
+        if self._pending_dropped is None:
+            return
+        P, entries = self._pending_dropped
+        self._pending_dropped = None
         th = self.theta()
-        for t_cam, coeff, rel in self._dropped_rel.pop(kf.id, []):
+        out = {}                     # dropped frame id -> its pose as written
+        for t_cam, coeff, rel, rel_c, c_id, frac, b_id in reversed(entries):
+            Pb = P.compose(rel)
+            Pc = out.get(c_id, final.get(c_id)) if bend else None
+            if Pc is None and bend and self.values.exists(X(c_id)):
+                Pc = self.values.atPose3(X(c_id))
+            out[b_id] = Pb if Pc is None else bend_dropped(Pb, P.compose(rel_c), Pc, frac)
+        for t_cam, coeff, *_, b_id in entries:
             # its instant with the time parameters as they are now (td may have moved since)
-            self.finished_poses.append((t_cam + float(coeff @ th), P.compose(rel)))
+            self.finished_poses.append((t_cam + float(coeff @ th), out[b_id]))
 
     def flush(self):
         for kf in self.window:
             self._finish(kf)
+        self._write_dropped({})
         self.window = []

@@ -4,6 +4,7 @@ Owns: the decision only (a pure function of three frames and the window settings
 core drops a frame that is no keyframe (its states marginalised, its observations out)."""
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 
 # a frame stays a keyframe when fewer than this fraction of the last keyframe's tracks
@@ -29,6 +30,19 @@ def keep_as_keyframe(a, b, cfg_window: dict, focal: float, min_interval_s: float
         return False
     par = float(np.median(np.linalg.norm(a.xy[ia] - b.xy[ib], axis=1))) * focal if common.size else np.inf
     return bool(par >= cfg_window["kf_parallax_px"] or dt >= cfg_window["kf_max_interval_s"])
+
+
+def bend_dropped(Pb: gtsam.Pose3, Pc_then: gtsam.Pose3, Pc_now: gtsam.Pose3, frac: float) -> gtsam.Pose3:
+    """A dropped frame's pose Pb (carried by its keyframe) moved by frac (its time fraction
+    from the keyframe to the frame c after it) of how c moved from where the dropping solve
+    had it (Pc_then, carried by the same keyframe) to where it is now (Pc_now): position
+    linearly in the world frame, rotation by frac of the world-frame rotation Pc_now Pc_then^-1.
+    frac 0 leaves the keyframe's end untouched, frac 1 would put b on c: the written
+    trajectory is continuous at both keyframes."""
+    dR = Pc_now.rotation().compose(Pc_then.rotation().inverse())
+    R = gtsam.Rot3.Expmap(frac * gtsam.Rot3.Logmap(dR)).compose(Pb.rotation())
+    t = Pb.translation() + frac * (Pc_now.translation() - Pc_then.translation())
+    return gtsam.Pose3(R, t)
 
 
 class StartWindow:
