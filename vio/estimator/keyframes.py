@@ -68,10 +68,11 @@ class StartWindow:
         keyframe slots spread over the rest of its span, so that the start_size keyframes
         span start_span_s, at most kf_max_interval_s (then the window may fill first). By
         parallax alone a 1.2 m/s figure-8 keyframes ~8 times a second: 30 keyframes were
-        3.6 s, and the first 3 s left the window with their scale 10-17 % short. Spaced
-        evenly from the start, the first seconds kept too few views per track: with 30 %
-        bad matches td was pulled 20-30 ms off in the first solves (6 seeds: mean |td err|
-        0.77 -> 1.32 ms); spread as the window fills, the first seconds keyframe as before."""
+        3.6 s, and the first 3 s left the window with their scale 10-17 % short. The window
+        starts with a few frames, so this is ~0.29 s from the start (8 s over ~27 slots) and
+        adapts when frames are kept for thinned tracks or the window fills. A fixed 0.25 s did
+        as well on average; with 30 % bad matches single seeds are sensitive to the keyframe
+        instants either way (one seed ended +3.2 ms off with 0.25 s, +0.15 ms with this)."""
         if not self.open or not self.wc.get("start_kf_spread", True):
             return 0.0
         rem = self.t_start + float(self.wc["start_span_s"]) - t_b
