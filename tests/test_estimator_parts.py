@@ -12,7 +12,7 @@ from gtsam.symbol_shorthand import B, T, V, X
 
 from vio.configs.loader import load_config
 from vio.estimator.factor_set import FactorSet
-from vio.estimator.keyframes import TD_WINDOW_EXIT, StartWindow, TdWindow, keep_as_keyframe
+from vio.estimator.keyframes import TD_WINDOW_EXIT, DroppedFrame, StartWindow, TdWindow, keep_as_keyframe
 from vio.estimator.landmarks import ACTIVE, PENDING, Landmarks
 from vio.estimator.prior import Prior
 from vio.estimator.stillness import Stillness
@@ -145,7 +145,7 @@ def test_freeze_before_bakes_the_old_offset_into_the_pre_step_frames():
     a, b = _kf(0, 1.00), _kf(1, 1.05)
     a.coeff = b.coeff = np.array([1.0, 0.02])                           # td, exposure 20 ms
     a.s_lin = b.s_lin = -0.012
-    dropped = {0: [(1.02, np.array([1.0, 0.02]), gtsam.Pose3())]}
+    dropped = {0: [DroppedFrame(1.02, np.array([1.0, 0.02]), gtsam.Pose3(), gtsam.Pose3(), 1, 0.4, 2)]}
     th = np.array([-0.012, 0.5])
     freeze_before([a, b], dropped, 1.03, th)
     assert a.t_cam == pytest.approx(1.00 - 0.012 + 0.01) and not a.coeff.any()

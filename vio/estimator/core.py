@@ -23,7 +23,7 @@ from vio.factors.imu import ImuBuffer
 from . import window as win
 from .imu_term import ImuTerm
 from .factor_set import FactorSet
-from .keyframes import StartWindow, TdWindow, bend_dropped, keep_as_keyframe
+from .keyframes import DroppedFrame, StartWindow, TdWindow, bend_dropped, keep_as_keyframe
 from .landmarks import ACTIVE, PENDING, Landmarks
 from .linalg import inv3
 from .prior import Prior, marginal_prior
@@ -101,8 +101,7 @@ class Estimator:
         # several cm between neighbours when the window corrects a drift
         # (and bent, when written, to where the frame after them is by then: _finish)
         self._pending_dropped = None     # (final pose, entries) of the keyframe finished last
-        self._dropped_rel: dict = {}     # keyframe id -> [(t_cam, coeff, Pose3 relative to it,
-                                         #   the next frame's then, its id, time fraction, own id)]
+        self._dropped_rel: dict = {}     # keyframe id -> [DroppedFrame] hanging on it
         self.lam = cfg["window"]["lm_lambda0"]
         # clock steps: when the caller can roll the window back (snapshot/restore), a step
         # found is only reported (found_step) and applied at its onset (apply_step) on a
@@ -305,7 +304,7 @@ class Estimator:
         rel = Pa.between(self.values.atPose3(X(b.id)))
         rel_c = Pa.between(self.values.atPose3(X(c.id)))
         frac = (b.t_cam - a.t_cam) / max(c.t_cam - a.t_cam, 1e-9)
-        self._dropped_rel.setdefault(a.id, []).append((b.t_cam, b.coeff, rel, rel_c, c.id, frac, b.id))
+        self._dropped_rel.setdefault(a.id, []).append(DroppedFrame(b.t_cam, b.coeff, rel, rel_c, c.id, frac, b.id))
         self.factors.drop_touching(b.id)
         if self.prior is not None and X(b.id) in self.prior.keys:
             self.prior.marginalise([X(b.id), V(b.id), B(b.id)])
@@ -902,15 +901,17 @@ class Estimator:
         self._pending_dropped = None
         th = self.theta()
         out = {}                     # dropped frame id -> its pose as written
-        for t_cam, coeff, rel, rel_c, c_id, frac, b_id in reversed(entries):
-            Pb = P.compose(rel)
-            Pc = out.get(c_id, final.get(c_id)) if bend else None
-            if Pc is None and bend and self.values.exists(X(c_id)):
-                Pc = self.values.atPose3(X(c_id))
-            out[b_id] = Pb if Pc is None else bend_dropped(Pb, P.compose(rel_c), Pc, frac)
-        for t_cam, coeff, *_, b_id in entries:
+        for d in reversed(entries):  # c, the frame after d, first
+            Pc = None
+            if bend:
+                Pc = out.get(d.c_id, final.get(d.c_id))
+                if Pc is None and self.values.exists(X(d.c_id)):
+                    Pc = self.values.atPose3(X(d.c_id))
+            Pb = P.compose(d.rel)
+            out[d.id] = Pb if Pc is None else bend_dropped(Pb, P.compose(d.rel_c), Pc, d.frac)
+        for d in entries:
             # its instant with the time parameters as they are now (td may have moved since)
-            self.finished_poses.append((t_cam + float(coeff @ th), out[b_id]))
+            self.finished_poses.append((d.t_cam + float(d.coeff @ th), out[d.id]))
 
     def flush(self):
         for kf in self.window:

@@ -4,6 +4,8 @@ Owns: the decision only (a pure function of three frames and the window settings
 core drops a frame that is no keyframe (its states marginalised, its observations out)."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import gtsam
 import numpy as np
 
@@ -30,6 +32,19 @@ def keep_as_keyframe(a, b, cfg_window: dict, focal: float, min_interval_s: float
         return False
     par = float(np.median(np.linalg.norm(a.xy[ia] - b.xy[ib], axis=1))) * focal if common.size else np.inf
     return bool(par >= cfg_window["kf_parallax_px"] or dt >= cfg_window["kf_max_interval_s"])
+
+
+class DroppedFrame(NamedTuple):
+    """A frame that left the window as no keyframe, as kept until it is written (core
+    _finish): its pose relative to the keyframe a before it, and the newest frame c's then,
+    both from the solve that dropped it."""
+    t_cam: float              # its camera stamp (+ coeff . time parameters: its instant)
+    coeff: np.ndarray
+    rel: gtsam.Pose3          # a -> b
+    rel_c: gtsam.Pose3        # a -> c
+    c_id: int
+    frac: float               # (t_b - t_a) / (t_c - t_a)
+    id: int
 
 
 def bend_dropped(Pb: gtsam.Pose3, Pc_then: gtsam.Pose3, Pc_now: gtsam.Pose3, frac: float) -> gtsam.Pose3:
@@ -73,7 +88,7 @@ class StartWindow:
         adapts when frames are kept for thinned tracks or the window fills. A fixed 0.25 s did
         as well on average; with 30 % bad matches single seeds are sensitive to the keyframe
         instants either way (one seed ended +3.2 ms off with 0.25 s, +0.15 ms with this)."""
-        if not self.open or not self.wc.get("start_kf_spread", True):
+        if not self.open or not self.wc["start_kf_spread"]:
             return 0.0
         rem = self.t_start + float(self.wc["start_span_s"]) - t_b
         free = int(self.wc["start_size"]) - n_window

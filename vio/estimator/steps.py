@@ -152,6 +152,6 @@ def freeze_before(window: list, dropped_rel: dict, t_cam_onset: float, th: np.nd
             kf.s_lin = kf.s_lin - target     # t_state unchanged until the re-cut
             kf.coeff = np.zeros_like(kf.coeff)
     for lst in dropped_rel.values():
-        for i, (t_cam, coeff, *rest) in enumerate(lst):
-            if t_cam < t_cam_onset - 1e-9:
-                lst[i] = (t_cam + float(coeff @ th), np.zeros_like(coeff), *rest)
+        for i, d in enumerate(lst):           # keyframes.DroppedFrame
+            if d.t_cam < t_cam_onset - 1e-9:
+                lst[i] = d._replace(t_cam=d.t_cam + float(d.coeff @ th), coeff=np.zeros_like(d.coeff))
