@@ -6,11 +6,16 @@ state after the first frame, and the newest frame the decision used), the final 
 and the ATE (SE3, evo-style) against the simulator's ground truth. Nothing asserted.
 
     python bench/init_bench.py [--cases f8_1.2,slalom_1.4] [--seeds 0,1] [--jobs 2]
-                               [--config my.yaml] [--out /tmp/init_bench]
+                               [--config my.yaml] [--out /tmp/init_bench] [--bound]
 
 --config is passed to every `vio run` (to compare configurations on the same sequences:
 sequences already simulated under --out are reused). With several seeds the last rows give,
 per case, the mean |td error| and the mean ATE over the seeds.
+
+--bound adds, per run, the Cramer-Rao bound of td on the sequence (vio.eval.td_bound: a batch
+over every frame and whole tracks at the ground truth, the configuration's pixel sigma) and
+the run's information efficiency (bound / its final sigma)^2; the mean |td error| an
+efficient estimator would reach is ~0.8 x the bound.
 
 CPU seconds are per case (process time of the run), OMP_NUM_THREADS=1.
 """
@@ -46,7 +51,7 @@ CASES = {
 
 
 def run_case(job) -> dict:
-    name, seed, out, duration, config, tag = job
+    name, seed, out, duration, config, tag, bound = job
     vio = str(Path(sys.executable).with_name("vio"))
     seq = out / f"{name}_s{seed}_{duration:g}s"
     if not seq.with_name(seq.name + ".truth.json").exists():    # written last by simulate
@@ -66,12 +71,23 @@ def run_case(job) -> dict:
     r = subprocess.run([vio, "eval", str(run)], capture_output=True, text=True)
     s = json.loads((run / "summary.json").read_text())
     e = json.loads((run / "eval.json").read_text()) if (run / "eval.json").exists() else {}
-    cpu = s.get("cpu_time_s")
-    return {"case": name, "seed": seed, "init": s.get("initialisation"), "init_time_s": s.get("init_time_s"),
+    res = {"case": name, "seed": seed, "init": s.get("initialisation"), "init_time_s": s.get("init_time_s"),
             "decided_s": s.get("init_decided_at_s"),
             "td_err_ms": (s["td_final_s"] - TD_MS * 1e-3) * 1e3, "td_sigma_ms": s["td_sigma_s"] * 1e3,
             "ate_m": e.get("ate_rmse_m"), "rt_per_cpu": s.get("realtime_per_cpu_s"),
             "parked_drift_m": park_drift(seq, run)}
+    if bound:
+        res["td_bound_ms"] = td_bound_ms(seq, config)
+    return res
+
+
+def td_bound_ms(seq: Path, config) -> float:
+    """The Cramer-Rao bound of td on seq [ms] (vio.eval.td_bound) under the run's config."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from vio.configs.loader import load_config
+    from vio.datasets.io import load_sequence
+    from vio.eval.td_bound import td_bound
+    return td_bound(load_sequence(seq, repair=True), load_config(config), TD_MS * 1e-3)["sigma_td_bound_s"] * 1e3
 
 
 def park_drift(seq: Path, run: Path):
@@ -103,6 +119,7 @@ def main():
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--config", default=None, help="YAML overlaid on the default config of every run")
     ap.add_argument("--out", default="/tmp/init_bench")
+    ap.add_argument("--bound", action="store_true", help="also the Cramer-Rao bound of td and the efficiency")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,7 +130,7 @@ def main():
     seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
     config = str(Path(a.config).resolve()) if a.config else None
     tag = "_" + Path(config).stem if config else ""
-    jobs = [(n, sd, out, a.duration, config, tag) for n in names for sd in seeds]
+    jobs = [(n, sd, out, a.duration, config, tag, a.bound) for n in names for sd in seeds]
     with ProcessPoolExecutor(a.jobs) as ex:
         res = list(ex.map(run_case, jobs))
     print(f"config: {config or 'default'}; seeds {seeds}; {a.duration:g} s; td = {TD_MS:g} ms "
@@ -127,7 +144,9 @@ def main():
         f = lambda v, fmt: (fmt % v) if v is not None else "-"
         print(f"{r['case']:16s} {r['seed']:4d} {r['init']:7s} {f(r['init_time_s'], '%6.2f')} {f(r['decided_s'], '%6.2f')} "
               f"{r['td_err_ms']:+7.2f}±{r['td_sigma_ms']:.2f} {f(r['ate_m'], '%7.3f')} "
-              f"{f(r['parked_drift_m'], '%8.3f')} {f(r['rt_per_cpu'], '%8.2f')}")
+              f"{f(r['parked_drift_m'], '%8.3f')} {f(r['rt_per_cpu'], '%8.2f')}"
+              + (f"  bound {r['td_bound_ms']:.2f} ms, efficiency {100 * (r['td_bound_ms'] / r['td_sigma_ms']) ** 2:3.0f} %"
+                 if "td_bound_ms" in r else ""))
     if len(seeds) > 1:
         print("mean over seeds (failed runs count as such):")
         for n in names:
@@ -137,8 +156,12 @@ def main():
                 print(f"  {n:16s} all failed")
                 continue
             m = lambda k: float(np.mean([abs(r[k]) for r in rr if r[k] is not None] or [np.nan]))
+            eff = ""
+            if all("td_bound_ms" in r for r in rr):
+                e = [100 * (r["td_bound_ms"] / r["td_sigma_ms"]) ** 2 for r in rr]
+                eff = f"  bound {m('td_bound_ms'):.2f} ms  sigma {m('td_sigma_ms'):.2f} ms  efficiency {np.mean(e):.0f} %"
             print(f"  {n:16s} init {m('init_time_s'):5.2f} s  |td err| {m('td_err_ms'):5.2f} ms  "
-                  f"ATE {m('ate_m'):6.3f} m  failed {nf}")
+                  f"ATE {m('ate_m'):6.3f} m  failed {nf}{eff}")
     (out / f"init_bench{tag}.json").write_text(json.dumps(res, indent=2))
 
 

@@ -195,3 +195,19 @@ def plot_sweep(groups, path, title="Sweep: error vs speed across runs"):
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(title + "\nslope of e = m*v + b is a time offset; " + TD_SIGN, fontsize=9)
     return _save(fig, path)
+
+
+def td_bound_figure(path, t_s: np.ndarray, sigma_s: np.ndarray, bound_pts) -> Path:
+    """The run's td sigma over time against the Cramer-Rao bound of the data up to each
+    instant (vio.eval.td_bound): the gap is the information the window did not keep."""
+    fig, ax = _new()
+    a = ax[0, 0]
+    a.semilogy(t_s, np.where(sigma_s > 0, sigma_s, np.nan) * 1e3, color=_COLORS[0], label="run: td sigma")
+    tb, sb = np.array(bound_pts, float).T
+    a.semilogy(tb, sb * 1e3, "o-", color=_COLORS[3], label="Cramer-Rao bound (batch, every frame, whole tracks)")
+    a.set_xlabel("time since the first frame [s]")
+    a.set_ylabel("td sigma [ms]")
+    a.set_title("How much of the recording's td information the run keeps\n" + TD_SIGN, fontsize=9)
+    a.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=8)
+    return _save(fig, path)

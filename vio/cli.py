@@ -16,6 +16,7 @@ COMMANDS = {
     "compare": ("vio.eval.compare", "run a sequence with td fixed and online and compare"),
     "sweep": ("vio.eval.sweep", "many runs over a grid, aggregated (fleet regression)"),
     "diagnose": ("vio.eval.diagnose", "which effect a run's model is missing (RUN), or what a sequence's inputs show (SEQ)"),
+    "bound": ("vio.eval.td_bound", "how well a recording with ground truth can pin td at all (Cramer-Rao bound), and how much of it a run keeps"),
     "report": ("vio.eval.report", "one self-contained page of a run: RUN/report.html (findings, fixes, figures)"),
     "calib-td": ("vio.calib.cli", "offline td by gyro/camera rotation-rate cross-correlation"),
     "convert": ("vio.datasets.convert", "convert a ROS1/ROS2 bag or MCAP into a sequence folder"),
