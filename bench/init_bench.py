@@ -14,8 +14,9 @@ per case, the mean |td error| and the mean ATE over the seeds.
 
 --bound adds, per run, the Cramer-Rao bound of td on the sequence (vio.eval.td_bound: a batch
 over every frame and whole tracks at the ground truth, the configuration's pixel sigma) and
-the run's information efficiency (bound / its final sigma)^2; the mean |td error| an
-efficient estimator would reach is ~0.8 x the bound.
+the run's information efficiency (bound / its final sigma)^2, and that batch's own td error
+on the same noise draw (what an efficient estimator would have got here); the mean |td error|
+an efficient estimator reaches is ~0.8 x the bound.
 
 CPU seconds are per case (process time of the run), OMP_NUM_THREADS=1.
 """
@@ -77,17 +78,19 @@ def run_case(job) -> dict:
             "ate_m": e.get("ate_rmse_m"), "rt_per_cpu": s.get("realtime_per_cpu_s"),
             "parked_drift_m": park_drift(seq, run)}
     if bound:
-        res["td_bound_ms"] = td_bound_ms(seq, config)
+        res["td_bound_ms"], res["td_batch_err_ms"] = td_bound_ms(seq, config)
     return res
 
 
-def td_bound_ms(seq: Path, config) -> float:
-    """The Cramer-Rao bound of td on seq [ms] (vio.eval.td_bound) under the run's config."""
+def td_bound_ms(seq: Path, config) -> tuple:
+    """(the Cramer-Rao bound of td on seq, the batch's own td error there) [ms]
+    (vio.eval.td_bound) under the run's config."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from vio.configs.loader import load_config
     from vio.datasets.io import load_sequence
     from vio.eval.td_bound import td_bound
-    return td_bound(load_sequence(seq, repair=True), load_config(config), TD_MS * 1e-3)["sigma_td_bound_s"] * 1e3
+    b = td_bound(load_sequence(seq, repair=True), load_config(config), TD_MS * 1e-3)
+    return b["sigma_td_bound_s"] * 1e3, b["td_batch_error_s"] * 1e3
 
 
 def park_drift(seq: Path, run: Path):
@@ -145,7 +148,8 @@ def main():
         print(f"{r['case']:16s} {r['seed']:4d} {r['init']:7s} {f(r['init_time_s'], '%6.2f')} {f(r['decided_s'], '%6.2f')} "
               f"{r['td_err_ms']:+7.2f}±{r['td_sigma_ms']:.2f} {f(r['ate_m'], '%7.3f')} "
               f"{f(r['parked_drift_m'], '%8.3f')} {f(r['rt_per_cpu'], '%8.2f')}"
-              + (f"  bound {r['td_bound_ms']:.2f} ms, efficiency {100 * (r['td_bound_ms'] / r['td_sigma_ms']) ** 2:3.0f} %"
+              + (f"  bound {r['td_bound_ms']:.2f} ms, efficiency {100 * (r['td_bound_ms'] / r['td_sigma_ms']) ** 2:3.0f} %, "
+                 f"batch td err {r['td_batch_err_ms']:+.2f} ms"
                  if "td_bound_ms" in r else ""))
     if len(seeds) > 1:
         print("mean over seeds (failed runs count as such):")
@@ -159,7 +163,8 @@ def main():
             eff = ""
             if all("td_bound_ms" in r for r in rr):
                 e = [100 * (r["td_bound_ms"] / r["td_sigma_ms"]) ** 2 for r in rr]
-                eff = f"  bound {m('td_bound_ms'):.2f} ms  sigma {m('td_sigma_ms'):.2f} ms  efficiency {np.mean(e):.0f} %"
+                eff = (f"  bound {m('td_bound_ms'):.2f} ms  sigma {m('td_sigma_ms'):.2f} ms  efficiency {np.mean(e):.0f} %"
+                       f"  batch |td err| {m('td_batch_err_ms'):.2f} ms")
             print(f"  {n:16s} init {m('init_time_s'):5.2f} s  |td err| {m('td_err_ms'):5.2f} ms  "
                   f"ATE {m('ate_m'):6.3f} m  failed {nf}{eff}")
     (out / f"init_bench{tag}.json").write_text(json.dumps(res, indent=2))

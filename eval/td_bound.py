@@ -13,7 +13,10 @@ outliers rejected), gives
 
     sigma_td^2 >= 1 / (H_tt - h^T H_ss^-1 h)        (s: every other variable)
 
-for any unbiased estimator that uses the same measurements with the same noise model. So the
+for any unbiased estimator that uses the same measurements with the same noise model.
+td_batch_error_s is that batch's own estimate less td_s (one Gauss-Newton step from the
+truth): with td_s the truth, the td error an efficient estimator makes on this very noise
+draw, to hold a run's error against (is it the data or the estimator?). So the
 estimator's own final sigma over this bound is its information efficiency: (bound / sigma)^2
 is the share of the recording's td information the window keeps (the rest is lost to
 marginalisation with linearised, cut landmarks, to dropped non-keyframes and to rejected
@@ -148,12 +151,17 @@ def _refine_points(P, Rwc, pwc, xy, ci, starts):
 
 
 def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
-             span_s: float | None = None, at_s=(), progress: bool = False) -> dict:
+             span_s: float | None = None, at_s=(), progress: bool = False,
+             frame_stride: int = 1, track_cut_s: float | None = None) -> dict:
     """The Cramer-Rao bound of td for `seq` (a loaded vio.datasets Sequence with ground truth
     and cam0/tracks.csv), its states at t_cam + td_s (the true td, t_imu = t_cam + td).
     pixel_sigma_px: the observation noise (default: the configuration's, the estimator's own
     assumption); span_s: only the first span_s seconds of frames; at_s: also the bound with
-    the data up to each of these seconds after the first frame. Returns a dict (seconds)."""
+    the data up to each of these seconds after the first frame. Returns a dict (seconds).
+    What a sliding window gives up, measured on the batch: frame_stride k keeps every k-th
+    frame only (its observations and state; the IMU still spans the gaps), as keyframes
+    ~k frames apart do; track_cut_s cuts every track into independent landmarks at
+    multiples of that many seconds, as chunks marginalised with their first keyframe do."""
     from tqdm import tqdm
     if seq.gt is None:
         raise VioError("the td bound needs the sequence's ground truth (mav0/state_groundtruth_estimate0)")
@@ -175,6 +183,7 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     fr = np.nonzero(inside)[0]
     if span_s is not None:
         fr = fr[(frame_t_ns[fr] - frame_t_ns[fr[0]]) * 1e-9 <= span_s + 1e-9]
+    fr = fr[::max(1, int(frame_stride))]
     if fr.size < 3:
         raise VioError("the td bound needs at least 3 frames inside the ground truth and the IMU")
     F = fr.size
@@ -195,6 +204,9 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     w = np.concatenate(ws)
     tid = np.concatenate(tids)
     xy = np.concatenate(xys)
+    if track_cut_s:
+        t_rel = (frame_t_ns[fr] - frame_t_ns[fr[0]]) * 1e-9
+        tid = tid * 1_000_000 + np.floor(t_rel[w] / float(track_cut_s)).astype(np.int64)
     order = np.lexsort((w, tid))
     w, tid, xy = w[order], tid[order], xy[order]
     uniq, starts, counts = np.unique(tid, return_index=True, return_counts=True)
@@ -257,20 +269,21 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
         vals.insert(V(k), v[k])
         vals.insert(B(k), gtsam.imuBias.ConstantBias(ba[k], bg[k]))
     cols = lambda k: np.arange(STATE * k, STATE * k + 15)       # noqa: E731  [X 6, V 3, B 6]
-    imu_idx, imu_H = [], []
+    imu_idx, imu_H, imu_g = [], [], []
     for k in tqdm(range(F - 1), desc="td bound: IMU", unit="frame", disable=not progress, leave=False):
         gap = imu.gap_within(ts[k], ts[k + 1])
         prm = params if gap <= 0 else imu_term.gap_params(gap)
         pim = imu.preintegrate(prm, gtsam.imuBias.ConstantBias(ba[k], bg[k]), ts[k], ts[k + 1])
         fct = gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)
-        A, _ = fct.linearize(vals).jacobian()
+        A, b_ = fct.linearize(vals).jacobian()
         # the factor's keys in its own order, each the matching part of its state's 15 rows
         part = {X(j): slice(0, 6) for j in (k, k + 1)} | {V(j): slice(6, 9) for j in (k, k + 1)} \
             | {B(j): slice(9, 15) for j in (k, k + 1)}
         frame = {X(k): k, V(k): k, B(k): k, X(k + 1): k + 1, V(k + 1): k + 1, B(k + 1): k + 1}
         imu_idx.append(np.concatenate([cols(frame[key])[part[key]] for key in fct.keys()]))
         imu_H.append(A.T @ A)
-    imu_idx, imu_H = np.array(imu_idx), np.array(imu_H)
+        imu_g.append(A.T @ b_)           # GTSAM's linear factor is |A dx - b|^2: dx = H^-1 A'b
+    imu_idx, imu_H, imu_g = np.array(imu_idx), np.array(imu_H), np.array(imu_g)
     # priors of the first state: gauge (position, and yaw: the rotation about the world z,
     # along R0^T z in the body tangent), roll/pitch, bias (the estimator's init sigmas)
     Hp = np.zeros((STATE, STATE))
@@ -283,8 +296,10 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     H_prior = block(np.arange(STATE)[None], Hp[None])
 
     def vision(sel):
-        """The information of the observations sel: whitened rows [pose 6 | td | point 3]."""
+        """The information of the observations sel (whitened rows [pose 6 | td | point 3])
+        and its gradient -J' r at the truth."""
         out = scipy.sparse.csr_matrix((N, N))
+        grad = np.zeros(N)
         for a0 in range(0, sel.size, ASSEMBLY_CHUNK):
             o = sel[a0:a0 + ASSEMBLY_CHUNK]
             ww, ll, n = w[o], li[o], o.size
@@ -294,27 +309,34 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
             idx = np.concatenate([STATE * ww[:, None] + np.arange(6)[None], np.full((n, 1), n_td),
                                   n_td + 1 + 3 * ll[:, None] + np.arange(3)[None]], axis=1)
             out = out + block(idx, np.einsum("nki,nkj->nij", J, J))
-        return out
+            np.add.at(grad, idx, -np.einsum("nki,nk->ni", J, lin.r / sigma_n))
+        return out, grad
 
     def sigma_up_to(nf: int):
         """td's bound from the first nf frames: their states, IMU and observations; the points
         they see."""
-        H = H_prior + block(imu_idx[:nf - 1], imu_H[:nf - 1]) + vision(np.nonzero(w < nf)[0])
+        Hv, g = vision(np.nonzero(w < nf)[0])
+        H = H_prior + block(imu_idx[:nf - 1], imu_H[:nf - 1]) + Hv
+        np.add.at(g, imu_idx[:nf - 1], imu_g[:nf - 1])
         seen = np.unique(li[w < nf])
         rest = np.r_[np.arange(STATE * nf), n_td + 1 + (3 * seen[:, None] + np.arange(3)[None]).ravel()]
         H = H.tocsc()
         Hss = H[rest][:, rest].tocsc()
         h = H[rest, n_td].toarray().ravel()
         try:
-            y = scipy.sparse.linalg.splu(Hss).solve(h)
+            lu = scipy.sparse.linalg.splu(Hss)
         except RuntimeError as exc:      # singular: a direction no measurement pins
             raise VioError(f"the td bound's information matrix is singular ({exc}): too few frames or tracks") from exc
-        info = float(H[n_td, n_td]) - float(h @ y)
-        return (float(1.0 / np.sqrt(info)) if info > 0 else float("inf")), info
+        info = float(H[n_td, n_td]) - float(h @ lu.solve(h))
+        # the batch's own td: one Gauss-Newton step from the truth, td's part by the same
+        # Schur complement (the error an efficient estimator makes on THIS noise draw)
+        step = (float(g[n_td]) - float(h @ lu.solve(g[rest]))) / info if info > 0 else float("nan")
+        return (float(1.0 / np.sqrt(info)) if info > 0 else float("inf")), info, step
 
     span = (frame_t_ns[fr] - frame_t_ns[fr[0]]) * 1e-9
-    sig, info = sigma_up_to(F)
+    sig, info, step = sigma_up_to(F)
     out = {"sigma_td_bound_s": sig, "td_information_per_s2": info, "td_s": float(td_s),
+           "td_batch_error_s": step,
            "pixel_sigma_px": sigma_px, "frames": int(F), "span_s": float(span[-1]),
            "tracks_used": int(nL), "tracks_refused": int(multi.sum() - nL),
            "observations": int(w.size), "at": []}
@@ -376,7 +398,8 @@ def main(args) -> int:
     b = res["sigma_td_bound_s"]
     print(f"td bound (Cramer-Rao: a batch of every frame and whole tracks at the ground truth, "
           f"{res['pixel_sigma_px']:g} px): +-{b * 1e3:.3f} ms over {res['span_s']:.1f} s, "
-          f"{res['tracks_used']} tracks; at {td_words(td_s)} ({td_from})")
+          f"{res['tracks_used']} tracks; at {td_words(td_s)} ({td_from}); the batch's own td "
+          f"from there: {res['td_batch_error_s'] * 1e3:+.3f} ms")
     if summary is not None:
         sig = float(summary["td_sigma_s"])
         res["run"] = {"td_sigma_s": sig, "efficiency": (b / sig) ** 2 if sig > 0 else None}

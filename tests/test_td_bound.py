@@ -44,8 +44,24 @@ def test_estimators_sigma_is_not_below_the_bound(figure8, figure8_run):
     # more data, less uncertainty: the bound shrinks with the span
     seq_bounds = [a["sigma_td_bound_s"] for a in b["at"]] + [bound]
     assert len(seq_bounds) == 4 and all(np.diff(seq_bounds) < 0), seq_bounds
+    # with noise the batch's own td error is a draw of about the bound (measured -0.13 / 0.20 ms)
+    assert 1e-6 < abs(b["td_batch_error_s"]) < 4 * bound, b
     # the estimator's error is a draw of about its sigma, not of the bound's
     assert abs(s["td_final_s"] - TD) < 4 * sig
+
+
+def test_batch_step_finds_the_true_td_on_noise_free_data(tmp_path):
+    """Noise-free measurements: the batch's own td (one Gauss-Newton step from the states cut
+    at td_s) is the truth, from the truth (0) and from 1 ms off (+1 ms back): the td column
+    and the cut agree."""
+    seq = tmp_path / "clean"
+    simulate(route="figure8", speed=2.0, duration=8.0, seed=3, still_start_s=0.0, pixel_noise_px=0.0,
+             imu_noise=False, effects=[f"time_offset:td_ms={TD * 1e3:g}"]).write(seq)
+    cfg = load_config(None)
+    at = td_bound(load_sequence(seq), cfg, TD)
+    assert abs(at["td_batch_error_s"]) < 2e-6, at                    # measured 0.4 us
+    off = td_bound(load_sequence(seq), cfg, TD - 1e-3)
+    assert off["td_batch_error_s"] == pytest.approx(1e-3, abs=1e-5), off   # measured +1.0006 ms
 
 
 def test_parked_recording_has_no_td_information(tmp_path):
