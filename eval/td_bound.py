@@ -66,9 +66,11 @@ GAUGE_SIGMA = 1e-4
 ROLL_PITCH_SIGMA = 0.01
 # an observation is used when the track's point (triangulated from the ground-truth camera
 # poses) fits it within this chi-square (2 dof, 99.9 %) at the pixel sigma; a track is
-# refused when more than TRACK_MAX_BAD of its observations do not (a mismatched track)
+# refused when fewer than TRACK_MIN_FIT of its observations do (then it is not one point);
+# the point is triangulated ROBUST_ROUNDS times, each from the observations the last fitted
 TRACK_GATE_CHI2 = 13.8
-TRACK_MAX_BAD = 0.1
+TRACK_MIN_FIT = 0.5
+ROBUST_ROUNDS = 3
 # Gauss-Newton iterations refining each midpoint triangulation to the least-squares point
 POINT_ITERATIONS = 3
 # observations per chunk of the vision assembly (bounds the triplet arrays' memory)
@@ -101,15 +103,16 @@ def _interp_gt(gt, t_ns: np.ndarray):
     return np.array(R), p, v, bg, ba
 
 
-def _triangulate(Rwc, pwc, xy, order_tracks):
+def _triangulate(Rwc, pwc, xy, order_tracks, wt):
     """Midpoint triangulation per track (rows grouped by track: (starts, counts)) from camera
-    rotations Rwc (n,3,3), centres pwc (n,3) and normalised observations xy (n,2). Returns the
-    points (T,3) and the largest angle between two rays of each track [rad]."""
+    rotations Rwc (n,3,3), centres pwc (n,3) and normalised observations xy (n,2), of the rows
+    with weight wt (n,) 1. Returns the points (T,3) and the largest angle between two rays of
+    each track [rad]."""
     starts, counts = order_tracks
     h = np.column_stack([xy, np.ones(xy.shape[0])])
     d = np.einsum("nij,nj->ni", Rwc, h)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    A = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = (np.eye(3)[None] - d[:, :, None] * d[:, None, :]) * wt[:, None, None]
     As = np.add.reduceat(A, starts, axis=0)
     bs = np.add.reduceat(np.einsum("nij,nj->ni", A, pwc), starts, axis=0)
     ok = np.isfinite(As).all((1, 2))
@@ -126,10 +129,10 @@ def _triangulate(Rwc, pwc, xy, order_tracks):
     return P, par
 
 
-def _refine_points(P, Rwc, pwc, xy, ci, starts):
-    """Gauss-Newton on each point's reprojection error over its observations (rows grouped by
-    point: ci the point of each row, starts the first row of each point); a point that does
-    not improve keeps its previous value."""
+def _refine_points(P, Rwc, pwc, xy, ci, starts, wt):
+    """Gauss-Newton on each point's reprojection error over its observations of weight wt 1
+    (rows grouped by point: ci the point of each row, starts the first row of each point); a
+    point whose system is singular keeps its previous value."""
     for _ in range(POINT_ITERATIONS):
         Pc = np.einsum("nji,nj->ni", Rwc, P[ci] - pwc)
         z = Pc[:, 2:3]
@@ -138,7 +141,8 @@ def _refine_points(P, Rwc, pwc, xy, ci, starts):
             Jc = np.zeros((ci.size, 2, 3))
             Jc[:, 0, 0] = Jc[:, 1, 1] = 1.0 / z[:, 0]
             Jc[:, :, 2] = -Pc[:, :2] / (z * z)
-        J = np.einsum("nkj,nij->nki", Jc, Rwc)               # d r / d P_w = Jc Rwc^T
+        J = np.einsum("nkj,nij->nki", Jc, Rwc) * wt[:, None, None]   # d r / d P_w = Jc Rwc^T
+        r = r * wt[:, None]
         Hs = np.add.reduceat(np.einsum("nki,nkj->nij", J, J), starts, axis=0)
         gs = np.add.reduceat(np.einsum("nki,nk->ni", J, r), starts, axis=0)
         ok = np.isfinite(Hs).all((1, 2)) & np.isfinite(gs).all(1)
@@ -211,21 +215,27 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     w, tid, xy = w[order], tid[order], xy[order]
     uniq, starts, counts = np.unique(tid, return_index=True, return_counts=True)
     multi = counts >= 2
-    P, par = _triangulate(Rwc[w], pwc[w], xy, (starts, counts))
     ci = np.repeat(np.arange(uniq.size), counts)
-    P = _refine_points(P, Rwc[w], pwc[w], xy, ci, starts)
-    Pc = np.einsum("nji,nj->ni", Rwc[w], P[ci] - pwc[w])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        e2 = (((Pc[:, :2] / Pc[:, 2:3] - xy) / sigma_n) ** 2).sum(1)
+    fits = np.ones(w.size, bool)
+    # robust: triangulated from the observations that fit it, again (a bad match - an id
+    # switch stays on the wrong feature for frames - pulls the first point)
+    for _ in range(ROBUST_ROUNDS):
+        wt = fits.astype(float)
+        P, par = _triangulate(Rwc[w], pwc[w], xy, (starts, counts), wt)
+        P = _refine_points(P, Rwc[w], pwc[w], xy, ci, starts, wt)
+        Pc = np.einsum("nji,nj->ni", Rwc[w], P[ci] - pwc[w])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e2 = (((Pc[:, :2] / Pc[:, 2:3] - xy) / sigma_n) ** 2).sum(1)
+        fits = e2 <= TRACK_GATE_CHI2
     vc = cfg["vision"]
     # an observation beyond the gate is left out (a bad match); a track with a point behind or
-    # too near a camera, or with more than TRACK_MAX_BAD of its observations out, is refused
+    # too near a camera that sees it, or with fewer than TRACK_MIN_FIT of its observations
+    # fitting, is refused (not one point)
     in_depth = (Pc[:, 2] >= vc["min_depth_m"]) & (Pc[:, 2] <= vc["max_depth_m"])
-    fits = e2 <= TRACK_GATE_CHI2
     depth_bad = np.zeros(uniq.size, bool)
-    np.logical_or.at(depth_bad, ci, ~in_depth)
-    frac_bad = np.bincount(ci, weights=~fits, minlength=uniq.size) / counts
-    good = (multi & ~depth_bad & (frac_bad <= TRACK_MAX_BAD) & np.isfinite(P).all(1)
+    np.logical_or.at(depth_bad, ci, ~in_depth & fits)
+    frac_fit = np.bincount(ci, weights=fits, minlength=uniq.size) / counts
+    good = (multi & ~depth_bad & (frac_fit >= TRACK_MIN_FIT) & np.isfinite(P).all(1)
             & (par >= np.deg2rad(vc["min_parallax_deg"])))
     use = good[ci] & fits
     good &= np.bincount(ci[use], minlength=uniq.size) >= 2
