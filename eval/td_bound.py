@@ -31,7 +31,10 @@ recordings (EuRoC with its ground truth) are treated alike.
 
 The command prints the bound (and, with --run, the run's own final sigma and its efficiency)
 and writes td_bound.json, and with --run td_bound.png: the bound over the recording's span
-against the run's sigma over time. td is the one the states are cut at: --td-ms, else the
+against the run's sigma over time. --gt gives the ground truth of a sequence that has none (real
+EuRoC from `vio convert eqvio` with bench/data's V1_01 ground truth); IMU biases the ground
+truth lacks are taken as constants from its motion against the IMU. td is the one the states
+are cut at: --td-ms, else the
 run's final estimate (the truth is unknown on a real recording; the bound hardly depends
 on it), else the simulator's truth.json.
 
@@ -97,9 +100,8 @@ def _interp_gt(gt, t_ns: np.ndarray):
         dt = np.gradient(tg * 1e-9)
         vg = np.gradient(gt.p, axis=0) / dt[:, None]
         v = (1 - a) * vg[i] + a * vg[i + 1]
-    zero = np.zeros((t.size, 3))
-    bg = zero if gt.bg is None else (1 - a) * gt.bg[i] + a * gt.bg[i + 1]
-    ba = zero if gt.ba is None else (1 - a) * gt.ba[i] + a * gt.ba[i + 1]
+    bg = np.zeros((t.size, 3)) if gt.bg is None else (1 - a) * gt.bg[i] + a * gt.bg[i + 1]
+    ba = np.zeros((t.size, 3)) if gt.ba is None else (1 - a) * gt.ba[i] + a * gt.ba[i + 1]
     return np.array(R), p, v, bg, ba
 
 
@@ -127,6 +129,29 @@ def _triangulate(Rwc, pwc, xy, order_tracks, wt):
     ang = np.arccos(np.clip((d * m[ci]).sum(1), -1.0, 1.0))
     par = 2.0 * np.maximum.reduceat(ang, starts)
     return P, par
+
+
+def _constant_bias(imu: ImuBuffer, ts: np.ndarray, R: np.ndarray, v: np.ndarray, gravity: float):
+    """(gyro, accel) biases of a ground truth that has none (a TUM file, OpenVINS's vicon2gt):
+    the median over consecutive frame pairs of the IMU mean minus what the ground truth's
+    motion says it should read (rotation rate from the orientations, specific force from the
+    velocity change less gravity). A real MEMS gyro bias (0.08 rad/s on V1_01) would otherwise
+    put ~f x 0.08 px/s of false image velocity into every td Jacobian."""
+    dg, da = [], []
+    g = np.array([0.0, 0.0, -gravity])
+    for k in range(ts.size - 1):
+        gy, ac = imu.window(ts[k], ts[k + 1])
+        dt = ts[k + 1] - ts[k]
+        if not gy.shape[0] or dt <= 0:
+            continue
+        w_gt = gtsam.Rot3.Logmap(gtsam.Rot3(R[k].T @ R[k + 1])) / dt
+        Rm = R[k] @ gtsam.Rot3.Expmap(0.5 * dt * w_gt).matrix()        # mid-interval attitude
+        f_gt = Rm.T @ ((v[k + 1] - v[k]) / dt - g)
+        dg.append(gy.mean(0) - w_gt)
+        da.append(ac.mean(0) - f_gt)
+    if not dg:
+        return np.zeros(3), np.zeros(3)
+    return np.median(dg, axis=0), np.median(da, axis=0)
 
 
 def _refine_points(P, Rwc, pwc, xy, ci, starts, wt):
@@ -168,7 +193,7 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     multiples of that many seconds, as chunks marginalised with their first keyframe do."""
     from tqdm import tqdm
     if seq.gt is None:
-        raise VioError("the td bound needs the sequence's ground truth (mav0/state_groundtruth_estimate0)")
+        raise VioError("the td bound needs the sequence's ground truth (mav0/state_groundtruth_estimate0, or vio bound --gt)")
     if seq.tracks is None:
         raise VioError("the td bound needs cam0/tracks.csv (feature tracks), which this sequence does not have")
     sigma_px = float(cfg["vision"]["pixel_sigma_px"] if pixel_sigma_px is None else pixel_sigma_px)
@@ -193,6 +218,11 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     F = fr.size
     R, p, v, bg, ba = _interp_gt(seq.gt, t_state_ns[fr])
     ts = (t_state_ns[fr] - t_ref) * 1e-9
+    bias_from = "ground truth"
+    if seq.gt.bg is None or seq.gt.ba is None:
+        bg_c, ba_c = _constant_bias(imu, ts, R, v, float(cfg["imu"]["gravity"]))
+        bg[:], ba[:] = bg_c, ba_c
+        bias_from = "the ground truth's motion against the IMU (constant)"
     T_bc = gtsam.Pose3(np.asarray(seq.cam.T_BS, float))
     Rbc, tbc = T_bc.rotation().matrix(), T_bc.translation()
     Rwc = R @ Rbc
@@ -346,7 +376,8 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     span = (frame_t_ns[fr] - frame_t_ns[fr[0]]) * 1e-9
     sig, info, step = sigma_up_to(F)
     out = {"sigma_td_bound_s": sig, "td_information_per_s2": info, "td_s": float(td_s),
-           "td_batch_error_s": step,
+           "td_batch_error_s": step, "bias_from": bias_from,
+           "bias_gyro_rad_s": bg.mean(0).tolist(), "bias_accel_m_s2": ba.mean(0).tolist(),
            "pixel_sigma_px": sigma_px, "frames": int(F), "span_s": float(span[-1]),
            "tracks_used": int(nL), "tracks_refused": int(multi.sum() - nL),
            "observations": int(w.size), "at": []}
@@ -363,6 +394,7 @@ PLOT_POINTS = 10
 
 def add_arguments(p):
     p.add_argument("sequence", help="sequence folder with ground truth and cam0/tracks.csv")
+    p.add_argument("--gt", default=None, help="ground truth when the sequence has none: a EuRoC data.csv, a TUM file or a folder (as `vio eval --gt`)")
     p.add_argument("--run", default=None, help="a `vio run` of it: its final sigma is compared, td taken from it")
     p.add_argument("--td-ms", type=float, default=None, help="td the states are cut at [ms] (default: the run's final, else the simulator's truth)")
     p.add_argument("--pixel-sigma-px", type=float, default=None, help="observation noise [px] (default: the configuration's)")
@@ -398,6 +430,11 @@ def main(args) -> int:
     td_s, td_from = _td_from(args, seq_dir, summary)
     cfg = load_config(args.config)
     seq = load_sequence(seq_dir, repair=True)
+    if args.gt is not None:
+        from vio.datasets.types import GroundTruth
+        from vio.eval.cli_eval import load_reference
+        ref = load_reference(args.gt).gt
+        seq.gt = GroundTruth(np.round(ref.t_s * 1e9).astype(np.int64), ref.p, ref.q, ref.v)
     rows = None
     at = ()
     if args.run is not None:

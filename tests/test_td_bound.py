@@ -103,3 +103,22 @@ def test_command_compares_the_run_and_writes_json_and_png(figure8, figure8_run, 
     # no td to cut the states at: a clear error, not a traceback
     assert main(["bound", str(tmp_path / "nowhere")]) == 1
     assert "--td-ms" in capsys.readouterr().err
+
+
+def test_ground_truth_without_biases_or_velocity(tmp_path):
+    """A ground truth of poses only (a TUM file, OpenVINS's vicon2gt): the velocities come from
+    its positions and the IMU biases from its motion against the IMU; the bound is the same."""
+    seq = tmp_path / "biased"
+    simulate(route="figure8", speed=2.0, duration=8.0, seed=3, still_start_s=0.0, gyro_bias=0.08,
+             accel_bias=0.2, effects=[f"time_offset:td_ms={TD * 1e3:g}"]).write(seq)
+    cfg = load_config(None)
+    full = td_bound(load_sequence(seq), cfg, TD)
+    s = load_sequence(seq)
+    bg, ba = s.gt.bg.mean(0), s.gt.ba.mean(0)
+    assert np.linalg.norm(bg) > 0.05 and np.linalg.norm(ba) > 0.1       # a MEMS-sized bias
+    s.gt.bg = s.gt.ba = s.gt.v = None
+    poses = td_bound(s, cfg, TD)
+    assert poses["bias_from"].startswith("the ground truth's motion") and full["bias_from"] == "ground truth"
+    assert np.allclose(poses["bias_gyro_rad_s"], bg, atol=2e-3), (poses["bias_gyro_rad_s"], bg)   # measured 2e-4
+    assert np.allclose(poses["bias_accel_m_s2"], ba, atol=2e-2), (poses["bias_accel_m_s2"], ba)   # measured 1e-3
+    assert poses["sigma_td_bound_s"] == pytest.approx(full["sigma_td_bound_s"], rel=0.02)
