@@ -57,6 +57,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from vio.errors import VioError
 from vio.estimator.imu_term import ImuTerm
+from vio.estimator.vision import predicted_image_velocity
 from vio.factors.camera import CameraModel
 from vio.factors.imu import ImuBuffer, make_params
 from vio.factors.reprojection import reprojection
@@ -284,12 +285,7 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
         rates = imu_term.body_rates(ts[k], gtsam.imuBias.ConstantBias(ba[k], bg[k]))
         if rates is not None:
             om[k] = rates[0]
-    P_b = np.einsum("nji,nj->ni", R[w], P[li] - p[w])
-    dPb = -np.cross(om[w], P_b) - np.einsum("nji,nj->ni", R[w], v[w])
-    P_c = (P_b - tbc) @ Rbc
-    dPc = dPb @ Rbc
-    zc = P_c[:, 2:3]
-    vel = dPc[:, :2] / zc - P_c[:, :2] * dPc[:, 2:3] / (zc * zc)
+    vel = predicted_image_velocity(w, P[li], R, p, v, om, T_bc)
 
     # ---- the information matrix over [states (15 F), td (1), points (3 nL)]
     n_td = STATE * F
