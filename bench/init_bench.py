@@ -51,8 +51,9 @@ CASES = {
 }
 
 
-def run_case(job) -> dict:
-    name, seed, out, duration, config, tag, bound = job
+def simulated(name: str, seed: int, out: Path, duration: float):
+    """(the sequence folder of case `name`, seed, under out, simulated unless it exists;
+    an error message or None)."""
     vio = str(Path(sys.executable).with_name("vio"))
     seq = out / f"{name}_s{seed}_{duration:g}s"
     if not seq.with_name(seq.name + ".truth.json").exists():    # written last by simulate
@@ -60,8 +61,16 @@ def run_case(job) -> dict:
                "--effect", f"time_offset:td_ms={TD_MS:g}", "--out", str(seq), "--force"]
         r = subprocess.run(sim, capture_output=True, text=True)
         if r.returncode:
-            return {"case": name, "seed": seed,
-                    "error": "simulate: " + r.stderr.strip().splitlines()[-1]}
+            return seq, "simulate: " + r.stderr.strip().splitlines()[-1]
+    return seq, None
+
+
+def run_case(job) -> dict:
+    name, seed, out, duration, config, tag, bound = job
+    vio = str(Path(sys.executable).with_name("vio"))
+    seq, err = simulated(name, seed, out, duration)
+    if err:
+        return {"case": name, "seed": seed, "error": err}
     run = out / f"{seq.name}_run{tag}"
     cmd = [vio, "run", str(seq), "--out", str(run), "--td-init-ms", "0", "--no-progress", "--no-mcap"]
     if config:
