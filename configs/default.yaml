@@ -6,7 +6,7 @@ td:
   mode: online            # fixed | online: estimate td (and enabled time models) in the window
   init_ms: 0.0            # [ms] initial td (or the fixed value in fixed mode)
   prior_sigma_ms: 30.0    # [ms] sigma of the initial td prior (>= 30 ms so 30 ms offsets are found)
-  random_walk_ms_per_sqrt_s: 0.01  # [ms/sqrt(s)] td random walk: lets a slowly drifting offset be tracked (use --model clock_drift for ppm-level drift)
+  random_walk_ms_per_sqrt_s: 0.003  # [ms/sqrt(s)] td random walk: lets a slowly drifting offset be tracked (0.18 ms an hour; use --model clock_drift for ppm-level drift). It also floors td's sigma where the information rate balances it: 0.01 held OpenVINS's sequence at ~0.05 ms from 30 s on (its Cramer-Rao bound 0.013 ms at 120 s, OpenVINS's filter 0.021); 0.003: td RMS over its second half 0.0213 -> 0.0146 ms (OpenVINS 0.0214), final sigma 0.053 -> 0.027 ms (error +0.0151 -> +0.0154 ms), ATE 0.0775 -> 0.0782 m; NEES (10 seeds) td 0.95 -> 0.99, position 3.00 -> 2.99, yaw 0.76 -> 0.82; real V1_01 td and its 15/30 ms shifts within 0.01 ms of 0.01's
   gate_sigma_ms: 12.0     # [ms] td is updated only when the window alone pins it to better than this (a straight drive: > 27 ms; 12 ms lets a 25-track V1_01-like figure-8 estimate 78 % of its frames instead of 16 %)
   gate_hysteresis: 1.5    # [-] ... and, once estimating, goes on until the window's sigma exceeds this x gate_sigma_ms (without it a V1_01-like figure-8 flipped 21 times between held and estimating, 30 % outliers 40 times)
   recut_threshold_ms: 0.1 # [ms] re-cut the preintegration intervals when td moves more than this
