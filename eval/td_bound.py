@@ -56,6 +56,7 @@ import gtsam
 from gtsam.symbol_shorthand import B, V, X
 
 from vio.errors import VioError
+from vio.eval import metrics as M
 from vio.estimator.imu_term import ImuTerm
 from vio.estimator.vision import predicted_image_velocity
 from vio.factors.camera import CameraModel
@@ -82,28 +83,19 @@ ASSEMBLY_CHUNK = 200_000
 
 
 def _interp_gt(gt, t_ns: np.ndarray):
-    """Ground-truth body pose, velocity and bias at t_ns (IMU clock): positions, velocities and
-    biases linear, orientations by SLERP between the neighbouring samples."""
-    tg = gt.t_ns.astype(np.float64)
-    t = t_ns.astype(np.float64)
-    i = np.clip(np.searchsorted(tg, t) - 1, 0, tg.size - 2)
-    a = ((t - tg[i]) / (tg[i + 1] - tg[i]))[:, None]
-    p = (1 - a) * gt.p[i] + a * gt.p[i + 1]
-    R = []
-    for k, ak in zip(i, a[:, 0]):
-        q0, q1 = gt.q[k], gt.q[k + 1]
-        R0 = gtsam.Rot3.Quaternion(*q0)
-        R1 = gtsam.Rot3.Quaternion(*q1)
-        R.append(R0.compose(gtsam.Rot3.Expmap(ak * gtsam.Rot3.Logmap(R0.between(R1)))).matrix())
-    if gt.v is not None:
-        v = (1 - a) * gt.v[i] + a * gt.v[i + 1]
-    else:                       # central differences of the positions
-        dt = np.gradient(tg * 1e-9)
-        vg = np.gradient(gt.p, axis=0) / dt[:, None]
-        v = (1 - a) * vg[i] + a * vg[i + 1]
-    bg = np.zeros((t.size, 3)) if gt.bg is None else (1 - a) * gt.bg[i] + a * gt.bg[i + 1]
-    ba = np.zeros((t.size, 3)) if gt.ba is None else (1 - a) * gt.ba[i] + a * gt.ba[i + 1]
-    return np.array(R), p, v, bg, ba
+    """Ground-truth body rotation, position, velocity and bias at t_ns (IMU clock, inside the
+    ground truth's span): poses as `vio eval` interpolates them (vio.eval.metrics), a missing
+    velocity from central differences of the positions, biases linear (zero when missing)."""
+    ref = M.poses_from_groundtruth(gt)
+    if ref.v is None:
+        ref.v = np.gradient(ref.p, ref.t_s, axis=0)
+    at = M.interpolate_poses(ref, t_ns.astype(np.float64) * 1e-9)
+    tg = gt.t_ns.astype(np.float64) * 1e-9
+
+    def lin(x):
+        return np.zeros((t_ns.size, 3)) if x is None else np.column_stack(
+            [np.interp(at.t_s, tg, x[:, k]) for k in range(3)])
+    return at.R.as_matrix(), at.p, at.v, lin(gt.bg), lin(gt.ba)
 
 
 def _triangulate(Rwc, pwc, xy, order_tracks, wt):
@@ -205,7 +197,9 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
     imu = ImuBuffer((seq.imu.t_ns - t_ref) * 1e-9, seq.imu.gyro, seq.imu.accel,
                     gap_periods=cfg["imu"]["gap_periods"])
     frame_t_ns = seq.frames.t_ns.copy()
+    tracks = seq.tracks
     obs = _frame_observations(seq, cam, "tracks", cfg, False)
+    seq.tracks = tracks              # (the run's reader lets them go; the caller's seq keeps them)
     # frames whose state instant lies within the ground truth and the IMU
     t_state_ns = frame_t_ns + int(round(td_s * 1e9))
     inside = ((t_state_ns > seq.gt.t_ns[0]) & (t_state_ns < seq.gt.t_ns[-1])
@@ -349,12 +343,15 @@ def td_bound(seq, cfg: dict, td_s: float, pixel_sigma_px: float | None = None,
         return out, grad
 
     def sigma_up_to(nf: int):
-        """td's bound from the first nf frames: their states, IMU and observations; the points
-        they see."""
-        Hv, g = vision(np.nonzero(w < nf)[0])
+        """td's bound from the first nf frames: their states, IMU and observations of the
+        points they see at least twice (a point seen once there has a rank-2 block: no
+        information, and a singular system)."""
+        early = w < nf
+        early &= np.bincount(li[early], minlength=nL)[li] >= 2
+        Hv, g = vision(np.nonzero(early)[0])
         H = H_prior + block(imu_idx[:nf - 1], imu_H[:nf - 1]) + Hv
         np.add.at(g, imu_idx[:nf - 1], imu_g[:nf - 1])
-        seen = np.unique(li[w < nf])
+        seen = np.unique(li[early])
         rest = np.r_[np.arange(STATE * nf), n_td + 1 + (3 * seen[:, None] + np.arange(3)[None]).ravel()]
         H = H.tocsc()
         Hss = H[rest][:, rest].tocsc()
