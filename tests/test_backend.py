@@ -207,16 +207,24 @@ def test_park_is_held_and_does_not_drift(tmp_path):
 
 
 def test_corridor_never_confident_and_wrong(tmp_path):
+    """A 3 m/s straight drive barely excites td. Keyframes alone never pin it to the gate
+    (12 ms): td is held at its initial value throughout. With the dropped frames'
+    observations kept (satellites) the window pins it to ~5-10 ms and the gate opens for
+    about half the frames (measured: 58 %, final -11.52 +- 4.84 ms for -12). Either way no
+    frame may be confident and wrong: td holds its initial value, or its error is within
+    3 sigma, and it is never claimed to 1 ms in a corridor."""
     seq = tmp_path / "corr"
     simulate(route="corridor", speed=3.0, duration=10.0, seed=4, effects=["time_offset:td_ms=-12"]).write(seq)
-    s = run_sequence(seq, tmp_path / "run", progress=False)
-    t, td, sig, st = _td_csv(tmp_path / "run")
-    assert np.mean(st == "held") > 0.8
-    err = np.abs(td - (-0.012))
-    # either td stays at its initial value, or it is right within 1 ms and 3 sigma
-    stays = np.abs(td - 0.0) < 0.5e-3
-    right = (err < 1e-3) & (err < 3 * sig)
-    assert np.all(stays | right)
+    for sat in (False, True):
+        run = tmp_path / f"run_{sat}"
+        run_sequence(seq, run, config={"window": {"satellites": sat}}, progress=False)
+        t, td, sig, st = _td_csv(run)
+        if not sat:
+            assert np.mean(st == "held") > 0.8
+        err = np.abs(td - (-0.012))
+        stays = np.abs(td - 0.0) < 0.5e-3
+        assert np.all(stays | (err < 3 * sig)), (sat, np.max(err / sig))
+        assert np.all(sig[~stays] > 1e-3), sat
 
 
 def test_malformed_input_is_a_clear_error_not_a_traceback(slalom_late, tmp_path):

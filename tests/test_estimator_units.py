@@ -87,7 +87,7 @@ def test_recut_moves_the_prior_linearisation_point_exactly_with_the_state():
     from vio.estimator.factor_set import FactorSet
     est.factors = FactorSet()
     vals, lin = gtsam.Values(), gtsam.Values()
-    est.window = []
+    est.window, est.sats = [], []
     rng = np.random.default_rng(3)
     keys, dims = [], []
     for i in range(3):

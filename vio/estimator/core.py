@@ -23,11 +23,13 @@ from vio.factors.imu import ImuBuffer
 from . import window as win
 from .imu_term import ImuTerm
 from .factor_set import FactorSet
-from .keyframes import DroppedFrame, StartWindow, TdWindow, bend_dropped, keep_as_keyframe
+from .keyframes import DroppedFrame, StartWindow, TdSigmaGate, TdWindow, bend_dropped, keep_as_keyframe
 from .landmarks import ACTIVE, PENDING, Landmarks
 from .linalg import inv3
 from .prior import Prior, marginal_prior
 from .recut import recut_window
+from .satellites import Satellite, frame_map, frame_poses
+from .satellites import layout as sat_layout
 from .results import Counters, StageTimes, StepResult
 from .solver import Linearised, levenberg_marquardt, marginal_cov, newest_marginals
 from .stillness import Stillness
@@ -47,6 +49,11 @@ GAUGE_SIGMA_ROLL_PITCH_MOTION = 0.02   # [rad]
 # init.velocity_sigma
 MOTION_VELOCITY_SIGMA_FACTOR = 10
 
+
+# a satellite's IMU terms are recomputed at its keyframe's bias when that moved by more
+# than this since (accelerometer [m/s^2], gyro [rad/s]): over a 0.5 s keyframe interval
+# 5e-3 m/s^2 is 0.2 mm, 2e-4 rad/s 0.1 mrad (0.05 px), below the pixel noise
+SAT_BIAS_REFRESH = (5e-3, 2e-4)
 
 # a frame is propagated instead of solved (window.max_iterations_not_keyframe = 0) only once
 # td is known to this: a td error of 1 ms moves a feature by 1 ms x its image velocity, 0.3
@@ -81,6 +88,15 @@ class Estimator:
         if self.ext:
             self.values.insert(C(0), self.T_bc0)
         self.window: list[Keyframe] = []
+        # satellite frames (window.satellites): dropped frames whose observations stay,
+        # their poses tied to the keyframes around them (vio.estimator.satellites)
+        self.sats: list[Satellite] = []
+        self._lay = None                 # (key, Layout) of the satellites (_layout_frames)
+        self._sat_version = 0            # bumped when a satellite's terms or parents change
+        # ... while td is estimated online and known to less than satellites_td_sigma_ms
+        # (their observations cost CPU: a 1.0 m/s slalom keeps 1 frame in 6 as keyframe)
+        self.use_sats = bool(cfg["window"]["satellites"]) and td_mode == "online"
+        self.satgate = TdSigmaGate(float(cfg["window"]["satellites_td_sigma_ms"]) * 1e-3)
         # kept landmarks (window.kept_landmarks): the keys k of the points L(k) in the values
         # and the prior, in layout order (vio.estimator.landmarks)
         self.kept: list[int] = []
@@ -301,6 +317,7 @@ class Estimator:
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
         Pa = self.values.atPose3(X(a.id))
+        sat = self._rehang_and_make(b, a, c, self.use_sats and self.satgate.on and not self.start.open)
         rel = Pa.between(self.values.atPose3(X(b.id)))
         rel_c = Pa.between(self.values.atPose3(X(c.id)))
         frac = (b.t_cam - a.t_cam) / max(c.t_cam - a.t_cam, 1e-9)
@@ -312,18 +329,110 @@ class Estimator:
             self.values.erase(key)
         self.window.remove(b)
         self.factors.add(self.imu_term.factor(self.values, a, c)[0], {a.id, c.id}, "imu")
+        if sat:
+            # its observations stay (a satellite's): chunks that started there start at a
+            self.lmk.frame_to_satellite(b, a)
+            return
         # its observations are dropped; chunks that started there start at c (or end)
         self.lmk.frame_dropped(self.window, b, c)
 
+    def _rehang_and_make(self, b: Keyframe, a: Keyframe, c: Keyframe, make: bool) -> bool:
+        """b (dropped, between keyframe a and the newest frame c) becomes a satellite of a
+        and c if `make`, and the satellites that hung on b hang on c from now on. Not across
+        an IMU gap (the satellite's pose is the IMU's): those leave the window with their
+        observations. Returns whether b became one."""
+        hung = [st for st in self.sats if st.c == b.id]
+        if not make and not hung:
+            return False
+        if self.imu_term.imu.gap_within(a.t_state, c.t_state) > 0:
+            for st in hung:
+                self._remove_satellite(st)
+            return False
+        bias = self.values.atConstantBias(B(a.id))
+        pim_ac = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, c.t_state)
+        for st in hung:
+            st.c, st.pim_ac = c.id, pim_ac
+            st.pim_ab = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, st.kf.t_state)
+            st.refresh(bias)
+        self._sat_version += 1
+        if make:
+            pim_ab = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, b.t_state)
+            self.sats.append(Satellite.make(b, a.id, c.id, pim_ab, pim_ac, self.imu_term.gravity, bias))
+            self.counters.satellites += 1
+        return make
+
+    def _remove_satellite(self, st: Satellite):
+        self.sats.remove(st)
+        self._sat_version += 1
+        self.lmk.frame_removed(self._frame_list(), st.kf)
+
+    def _refresh_satellites(self, recut: bool = False):
+        """The satellites' IMU terms at their keyframe's bias now (when it moved by more than
+        SAT_BIAS_REFRESH), or re-preintegrated at their new instants (a re-cut)."""
+        if not self.sats:
+            return
+        slot = {kf.id: kf for kf in self.window}
+        changed = False
+        for st in self.sats:
+            a = slot[st.a]
+            bias = self.values.atConstantBias(B(a.id))
+            if recut:
+                st.pim_ab = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, st.kf.t_state)
+                st.pim_ac = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, slot[st.c].t_state)
+            else:
+                d = bias.vector() - st.bias_at          # [accel 3, gyro 3]
+                if np.abs(d[3:]).max() <= SAT_BIAS_REFRESH[1] and np.abs(d[:3]).max() <= SAT_BIAS_REFRESH[0]:
+                    continue
+            st.refresh(bias)
+            changed = True
+        if changed:
+            self._sat_version += 1
+
     # ------------------------------------------------------------------ observations
+    def _layout_frames(self):
+        """The satellites' Layout (vio.estimator.satellites), cached until the window or a
+        satellite changes."""
+        # (object ids: a restored snapshot's frames are other objects with the same ids)
+        key = (tuple(id(kf) for kf in self.window), tuple(id(s) for s in self.sats), self._sat_version)
+        if self._lay is None or self._lay[0] != key:
+            self._lay = (key, sat_layout(self.window, self.sats))
+        return self._lay[1]
+
+    def _frame_list(self) -> list:
+        """The observing frames in time order (the window without satellites)."""
+        return self._layout_frames().frames if self.sats else self.window
+
+    def _frames(self, values=None):
+        """(the observing frames in time order, their FrameMap onto the window slots): the
+        keyframes and the satellites; (the window, None) without satellites."""
+        if not self.sats:
+            return self.window, None
+        lay = self._layout_frames()
+        Rs, _ = win.pose_arrays(self.values if values is None else values, self.window)
+        return lay.frames, frame_map(lay, Rs)
+
+    def _frame_poses(self, values):
+        """(R, p) of the observing frames' body poses at values (pose_arrays of the window
+        when there are no satellites)."""
+        Rs, ps = win.pose_arrays(values, self.window)
+        if not self.sats:
+            return Rs, ps
+        bias = np.array([values.atConstantBias(B(kf.id)).vector() for kf in self.window])
+        return frame_poses(self._layout_frames(), Rs, ps, bias)
+
+    def _vision_rows(self) -> np.ndarray:
+        """The layout rows of the vision system's dims: the slots' poses, with satellites
+        also the slots' biases (their poses are the IMU's), then the global dims."""
+        return win.vision_rows(len(self.window), self.n_glob, bias=bool(self.sats))
+
     def _camera_poses(self):
         Tbc = self.T_bc()
-        poses = [self.values.atPose3(X(kf.id)).compose(Tbc) for kf in self.window]
-        return (np.array([p.rotation().matrix() for p in poses]),
-                np.array([p.translation() for p in poses]))
+        Rs, ps = self._frame_poses(self.values)
+        Rbc = Tbc.rotation().matrix()
+        return Rs @ Rbc, ps + Rs @ Tbc.translation()
 
     def _build_obs(self):
-        return self.vision.build(self.window, self.lmk, self._predicted_velocity)
+        return self.vision.build(self._frame_list(), self.lmk, self._predicted_velocity)
 
     def _layout(self):
         return win.layout(self.window, self.tm.n, self.ext, self.kept)
@@ -337,29 +446,44 @@ class Estimator:
         return km, lrows
 
     def _predicted_velocity(self, ws, P_w):
-        Rs, ps = win.pose_arrays(self.values, self.window)
-        vw = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window])
-        om = np.zeros((len(self.window), 3))
-        for w, kf in enumerate(self.window):
-            rates = self.imu_term.body_rates(kf.t_state, self.values.atConstantBias(B(kf.id)))
+        frames = self._frame_list()
+        Rs, ps = self._frame_poses(self.values)
+        slot = {kf.id: w for w, kf in enumerate(self.window)}
+        sat = {s.kf.id: s for s in self.sats}
+        vk = [np.asarray(self.values.atVector(V(kf.id))) for kf in self.window]
+        vw = np.empty((len(frames), 3))
+        om = np.zeros((len(frames), 3))
+        for w, kf in enumerate(frames):
+            s = sat.get(kf.id)
+            parent = kf if s is None else self.window[slot[s.a]]
+            if s is None:
+                vw[w] = vk[slot[kf.id]]
+            else:
+                a = slot[s.a]
+                vw[w] = s.velocity(Rs[w] @ s.dR.T, vk[a])
+            rates = self.imu_term.body_rates(kf.t_state, self.values.atConstantBias(B(parent.id)))
             if rates is not None:
                 om[w] = rates[0]
         return predicted_image_velocity(ws, P_w, Rs, ps, vw, om, self.T_bc())
 
     def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None,
                 mask_obs=None, jac_at=None):
-        """The vision term at (values, P); jac_at = (values, P) of its Jacobians (_jac_at)."""
-        Rs, ps = win.pose_arrays(values, self.window)
+        """The vision term at (values, P); jac_at = (values, P) of its Jacobians (_jac_at).
+        With satellites the blocks are mapped onto the window slots at the point the
+        Jacobians are taken."""
+        _, proj = self._frames(values)
+        Rs, ps = self._frame_poses(values)
         Tbc = values.atPose3(C(0)) if self.ext else self.T_bc0
         if jac_at is not None and want_jac:
             jv, jP = jac_at
-            jac_at = (*win.pose_arrays(jv, self.window), jv.atPose3(C(0)) if self.ext else self.T_bc0, jP)
+            _, proj = self._frames(jv)
+            jac_at = (*self._frame_poses(jv), jv.atPose3(C(0)) if self.ext else self.T_bc0, jP)
         else:
             jac_at = None
         return self.vision.linearise(ob, Rs, ps, Tbc, np.asarray(values.atVector(T(0)), float), P,
                                      self.n_glob if n_glob is None else n_glob, want_jac=want_jac,
                                      mask_lm=mask_lm, theta_free=theta_free, mask_obs=mask_obs,
-                                     jac_at=jac_at)
+                                     jac_at=jac_at, proj=proj)
 
     def _jac_at(self, values, P, ob):
         """Where the Jacobians are taken: with first-estimate Jacobians (window.fej), every
@@ -388,11 +512,11 @@ class Estimator:
         return jv, jP
 
     def _whitened_errors(self, ob, P):
-        Rs, ps = win.pose_arrays(self.values, self.window)
+        Rs, ps = self._frame_poses(self.values)
         return self.vision.whitened_errors(ob, Rs, ps, self.T_bc(), self.theta(), P)
 
     def _drop_observations(self, ob, bad):
-        self.lmk.drop_observations(self.window, ob, bad)
+        self.lmk.drop_observations(self._frame_list(), ob, bad)
 
     # ------------------------------------------------------------------ the prior
     def _prior_system(self, values, off, N, drop_theta=False, memo=None):
@@ -444,14 +568,15 @@ class Estimator:
             self.counters.frames_propagated += 1
             self.times.linearise_optimise += time.perf_counter() - t0
             return prop
-        self.lmk.triangulate_pending(self.window, *self._camera_poses(), self.vision.sigma_n,
+        self._refresh_satellites()
+        self.lmk.triangulate_pending(self._frame_list(), *self._camera_poses(), self.vision.sigma_n,
                                      self.vision.residual_scale, self.counters)
         ob = self._build_obs()
         P = self.lmk.P[ob["uniq"]].copy()
         if ob["w"].size:
             ob, P = self._presolve_gate(ob, P)
         off, N = self._layout()
-        vidx = win.vision_rows(len(self.window), self.n_glob)
+        vidx = self._vision_rows()
         th0 = STATE_DIM * len(self.window)
         free = np.ones(N, bool)
         gate = {"status": "fixed" if self.td_mode != "online" else None, "excitation": 0.0}
@@ -632,6 +757,7 @@ class Estimator:
             sig[0] = 0.0
         self.status = status
         self.tdwin.update(status, float(sig[0]))
+        self.satgate.update(status, float(sig[0]))
         self.counters.frames_td_window += int(self.tdwin.size(self.W) > self.W)
         self.tm.record(self.window[-1].t_cam, th, 4 * self.W)
         self._maybe_recut()
@@ -652,12 +778,13 @@ class Estimator:
         bent the window - measured on a 3.4 m/s slalom: the pre-step keyframes stretched by
         0.10 m over 1.2 s, written so, 1.7 s of poses 0.14 m off (ATE 2.3x the clean run)."""
         off, N = self._layout()
-        vidx = win.vision_rows(len(self.window), self.n_glob)
+        vidx = self._vision_rows()
         # the vision of the frame inliers (keep) with one more global dim: the newest frames'
         # own td change (every landmark eliminated, kept ones too: nonvis holds only their
         # prior information)
         vision = lambda newest: VisionTerm.split_column_eliminated(vis, keep, newest, self.tm.n)  # noqa: E731
-        found = self.clock.detect(lambda k: split_td(vision, k, nonvis, len(self.window), N, vidx, self.tm.n),
+        found = self.clock.detect(lambda k: split_td(vision, k, nonvis, len(self.window), N, vidx, self.tm.n,
+                                                     self.n_glob),
                                   self.window, self.W)
         if found is None:
             return False
@@ -684,7 +811,7 @@ class Estimator:
         th_pre = self.tm.before(onset, self.theta())
         step["td_before_s"] = float(th_pre[0])
         pending = {} if self._pending_dropped is None else {None: self._pending_dropped[1]}
-        freeze_before(self.window, {**self._dropped_rel, **pending}, onset, th_pre)
+        freeze_before(self.window + [s.kf for s in self.sats], {**self._dropped_rel, **pending}, onset, th_pre)
         if self.prior is not None:
             self.prior.reopen_td((float(self.cfg["td"]["step_sigma_ms"]) * 1e-3) ** 2,
                                  float(self.theta()[0]))
@@ -695,8 +822,8 @@ class Estimator:
     # ------------------------------------------------------------------ rolling back
     # what a frame changes (the rest is configuration, the IMU, or kept across a rollback:
     # the stage times and the residual sink)
-    _STATE = ("tm", "clock", "lmk", "still", "start", "tdwin", "window", "kept", "next_id", "counters",
-              "status", "ext_sigma", "lam", "_newest_cov", "_last_result", "_newest_unsolved",
+    _STATE = ("tm", "clock", "lmk", "still", "start", "tdwin", "satgate", "window", "sats", "kept", "next_id",
+              "counters", "status", "ext_sigma", "lam", "_newest_cov", "_last_result", "_newest_unsolved",
               "_td_settled")
 
     def snapshot(self) -> dict:
@@ -734,6 +861,10 @@ class Estimator:
         if recut_window(self.window, self.values, self.prior, self.factors, self.imu_term,
                         self.theta(), self.tm.recut):
             self.counters.recuts += 1
+            # a satellite's instant moves with its keyframes': its shift and IMU terms too
+            for st in self.sats:
+                st.kf.s_lin = float(st.kf.coeff @ self.theta())
+            self._refresh_satellites(recut=True)
             self.times.preintegration += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ marginalisation
@@ -762,7 +893,7 @@ class Estimator:
         ob = self._build_obs()
         self._keep_landmarks(ob, kf0)
         off, N = self._layout()
-        vidx = win.vision_rows(len(self.window), self.n_glob)
+        vidx = self._vision_rows()
         sel = self.factors.marginal_selection(kf0.id)
         Pall = self.lmk.P[ob["uniq"]]
         ja = self._jac_at(self.values, Pall, ob)
@@ -787,7 +918,9 @@ class Estimator:
                 g[vidx] += gv
                 self._record_residuals(ob, P, consumed[ob["lm"]])
                 self.lmk.consume(ob["uniq"][consumed], self.counters)
-            at0 = (ob["w"] == 0) & kept[ob["lm"]]
+            _, fmap = self._frames()
+            first_slot = ob["w"] if fmap is None else fmap.sa[ob["w"]]    # a satellite: its a's
+            at0 = (first_slot == 0) & kept[ob["lm"]]
             if at0.any():
                 km, lrows = self._kept_rows(ob, off)
                 _, vis = self._vision(ob, self.values, P, mask_obs=at0, theta_free=theta_free,
@@ -803,9 +936,20 @@ class Estimator:
         else:
             R0 = c0 = None
         self.lmk.oldest_leaves(kf0, self.window[1].id, R0, c0, self.counters)
+        # kf0's satellites leave with it (their observations of kf0's chunks are in H)
+        gone = [s for s in self.sats if s.a == kf0.id]
+        if gone:
+            frames = self._frame_list()
+            Rc, pc = self._camera_poses()
+            at = {kf.id: i for i, kf in enumerate(frames)}
+            for s in gone:
+                i = at[s.kf.id]
+                self.lmk.oldest_leaves(s.kf, self.window[1].id, Rc[i], pc[i], self.counters)
+            self.sats = [s for s in self.sats if s.a != kf0.id]
+        rest = self.window[1:] + [s.kf for s in self.sats]
         self.prior = marginal_prior(H, g, self.window[1:], self.tm.n, self.ext, self.values,
                                     [L(k) for k in self.kept], first=self.prior if self.fej else None)
-        self._retire_landmarks(self.window[1:])
+        self._retire_landmarks(rest)
         if holding:
             # While held, td must not be learnt - not even through its correlation with
             # states that the zero-velocity anchor pins: its variance may only grow.
@@ -817,7 +961,7 @@ class Estimator:
         for key in (X(kf0.id), V(kf0.id), B(kf0.id)):
             self.values.erase(key)
         self.window.pop(0)
-        self.lmk.forget_gone_tracks(self.window)
+        self.lmk.forget_gone_tracks(self.window + [s.kf for s in self.sats])
         self.times.marginalise += time.perf_counter() - t0
 
     def _keep_landmarks(self, ob, kf0):
@@ -873,7 +1017,7 @@ class Estimator:
         """Final residuals of the observations sel of ob leaving the window, for `vio diagnose`."""
         if not sel.any():
             return
-        Rs, ps = win.pose_arrays(self.values, self.window)
+        Rs, ps = self._frame_poses(self.values)
         self.residual_sink(self.vision.residual_rows(ob, sel, Rs, ps, self.T_bc(), self.theta(), P))
 
     def _finish(self, kf: Keyframe):
@@ -918,3 +1062,4 @@ class Estimator:
             self._finish(kf)
         self._write_dropped({})
         self.window = []
+        self.sats = []

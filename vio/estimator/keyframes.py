@@ -131,6 +131,24 @@ class StartWindow:
 TD_WINDOW_EXIT = 0.75
 
 
+class TdSigmaGate:
+    """On while td is estimated online and known to less than a threshold: on above it, off
+    below TD_WINDOW_EXIT x it (hysteresis); a held td leaves it as it was. Starts on (td is
+    not known at the start); threshold 0: always on."""
+
+    def __init__(self, threshold_s: float):
+        self.sigma_s = float(threshold_s)
+        self.on = True
+
+    def update(self, status: str, sigma_s: float):
+        if self.sigma_s <= 0 or status != "estimating":
+            return
+        if sigma_s > self.sigma_s:
+            self.on = True
+        elif sigma_s < TD_WINDOW_EXIT * self.sigma_s:
+            self.on = False
+
+
 class TdWindow:
     """How many keyframes the window keeps while td is poorly known: at least
     window.td_size while the last solve estimated td online with a sigma above
@@ -148,16 +166,14 @@ class TdWindow:
         # already, and the two together cost: real V1_01 with the camera 30 ms late moved td
         # by 30.12 ms instead of 30.00, V1_01-like motion starts |td err| 0.35 -> 0.41 ms
         self.n = int(cfg_window["td_size"]) if online and int(cfg_window["kept_landmarks"]) == 0 else 0
-        self.sigma_s = float(cfg_window["td_window_sigma_ms"]) * 1e-3
-        self.on = self.n > 0
+        self.gate = TdSigmaGate(float(cfg_window["td_window_sigma_ms"]) * 1e-3)
+
+    @property
+    def on(self) -> bool:
+        return self.n > 0 and self.gate.on
 
     def update(self, status: str, sigma_s: float):
-        if self.n <= 0 or status != "estimating":
-            return                  # a held td keeps the window it had (no toggling)
-        if sigma_s > self.sigma_s:
-            self.on = True
-        elif sigma_s < TD_WINDOW_EXIT * self.sigma_s:
-            self.on = False
+        self.gate.update(status, sigma_s)   # a held td keeps the window it had (no toggling)
 
     def size(self, n: int) -> int:
         return max(n, self.n) if self.on else n

@@ -231,14 +231,27 @@ class Landmarks:
                     self.first[ch] = c.id
                 else:
                     self.state[ch] = 0
+        self.frame_removed(window, b)
+
+    def frame_removed(self, frames: list, b):
+        """Frame b's observations left (frames: the observing frames without it): its
+        active chunks left with fewer than two observations go back to pending, keeping
+        their point."""
         cnt = {}
-        for kf in window:
+        for kf in frames:
             for ch in kf.chunk[kf.chunk >= 0].tolist():
                 cnt[ch] = cnt.get(ch, 0) + 1
         for ch in set(b.chunk[b.chunk >= 0].tolist()):
             if self.state[ch] == ACTIVE and cnt.get(ch, 0) < 2 and self.kept_key[ch] < 0:
                 self.state[ch] = PENDING
                 self.has_init[ch] = True
+
+    def frame_to_satellite(self, b, a):
+        """Frame b left the window as a satellite of keyframe a (vio.estimator.satellites):
+        its observations stay; chunks that started at b are marginalised with a, as b is."""
+        for ch in b.chunk[b.chunk >= 0].tolist():
+            if self.first[ch] == b.id:
+                self.first[ch] = a.id
 
     def keep(self, c: int) -> int:
         """Chunk c outlives its first keyframe: its point becomes the prior variable

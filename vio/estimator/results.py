@@ -35,6 +35,7 @@ class Counters:
     landmarks_retired: int = 0      # ... and left the prior once no window frame saw them
     recuts: int = 0
     frames_dropped_not_keyframe: int = 0
+    satellites: int = 0              # of them, frames whose observations stayed (window.satellites)
     frames_propagated: int = 0      # ... of them not solved, IMU-propagated (window.max_iterations_not_keyframe 0)
     static_intervals: int = 0
     frames_td_window: int = 0       # solves after which the window kept window.td_size keyframes (td poorly known)

@@ -18,7 +18,7 @@ from gtsam.symbol_shorthand import T
 STEP_RIDGE = 1e-9
 
 
-def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
+def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int, n_glob: int | None = None):
     """Test of a td change inside the window: the newest k frames get a td of their own,
     td + delta, and delta is estimated with everything else (poses, landmarks, td, the
     prior) free, from the window's last linearisation: vision(newest) -> its reduced vision
@@ -28,7 +28,7 @@ def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
     Linearised one step before the converged state, the test solves for delta at the minimum
     of that linear model, which is the converged state's to first order (and re-linearising
     the vision for it cost a reprojection per frame, 9 % of a run). vidx: the layout rows of
-    the vision dims. Returns (delta, sigma) in seconds. (The window-alone td step is no test
+    the vision dims (n_glob of them global). Returns (delta, sigma) in seconds. (The window-alone td step is no test
     for this: a single td for a window that straddles a step explains neither side, and the
     poses absorb the step instead.)"""
     if nW < k + 3:
@@ -38,7 +38,9 @@ def split_td(vision, k: int, nonvis, nW: int, N: int, vidx, n_theta: int):
     Hv, gv = vision(newest)
     # the augmented vision dims are [poses, theta, delta, ext]: delta goes to index N
     nv = Hv.shape[0]
-    d_pos = 6 * nW + n_theta
+    # [vision blocks, theta, delta, ext]: the blocks are the slots' poses (and, with
+    # satellites, their biases), the rows of vidx before the global dims
+    d_pos = (6 * nW if n_glob is None else len(vidx) - n_glob) + n_theta
     idx = np.empty(nv, np.int64)
     base = [i for i in range(nv) if i != d_pos]
     idx[base] = vidx

@@ -90,7 +90,7 @@ class VisionTerm:
 
     # ------------------------------------------------------------------ linearisation
     def linearise(self, ob, Rs, ps, Tbc, theta, P, n_glob: int, want_jac=True, mask_lm=None,
-                  theta_free=True, mask_obs=None, jac_at=None):
+                  theta_free=True, mask_obs=None, jac_at=None, proj=None):
         """Whitened, robustly weighted vision terms at body poses (Rs, ps), extrinsic Tbc,
         time parameters theta and points P (of the observations of the landmarks mask_lm, or
         the observations mask_obs; default all). Returns the robust cost and (with want_jac)
@@ -98,7 +98,9 @@ class VisionTerm:
         component-major, so that each component is a contiguous (D, L) plane), Hxx, gx over [pose
         dims of all slots, global dims (n_glob)]. jac_at = (Rs, ps, Tbc, P): the Jacobians
         are taken there instead (first-estimate Jacobians), the residuals, robust weights and
-        cost stay those at (Rs, ps, Tbc, theta, P)."""
+        cost stay those at (Rs, ps, Tbc, theta, P). With satellites (proj, a
+        vio.estimator.satellites.FrameMap), Rs, ps and ob["w"] are the observing frames,
+        and the blocks are over the window slots that proj maps them onto."""
         nW = Rs.shape[0]
         sel = slice(None) if mask_lm is None else mask_lm[ob["lm"]]
         if mask_obs is not None:
@@ -138,15 +140,20 @@ class VisionTerm:
         F[:, :, 6 + ng:9 + ng] = lin.J_point
         F[:, :, 9 + ng] = lin.r
         F *= sw
-        vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng)
+        vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, proj)
         vis["rows"] = (F, w, lm, nL)     # for the clock-step test (with_split_column)
+        vis["proj"] = proj
         return cost, vis
 
     @staticmethod
-    def normal_equations(F, w, lm, nL: int, nW: int, ng: int) -> dict:
+    def normal_equations(F, w, lm, nL: int, nW: int, ng: int, proj=None) -> dict:
         """The vision blocks (see linearise) from the whitened rows F (n, 2, 10 + ng) =
         [J_pose | J_glob | J_point | r] of observations in keyframe order (slot w, landmark lm
-        of nL)."""
+        of nL). With proj (a FrameMap) w are frames (proj.nF of them, in time order) and the
+        blocks are over proj.nW slots: each frame's pose Jacobian J becomes J A on its first
+        slot and J C on its second."""
+        if proj is not None:
+            return VisionTerm._normal_equations_mapped(F, w, lm, nL, ng, proj)
         n = w.shape[0]
         D = 6 * nW + ng
         Jl = F[:, :, 6 + ng:9 + ng]
@@ -192,6 +199,95 @@ class VisionTerm:
         return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
 
     @staticmethod
+    def _normal_equations_mapped(F, w, lm, nL: int, ng: int, proj) -> dict:
+        """normal_equations over satellite frames mapped onto slots (proj). Each observation
+        still sees one landmark from one frame; a frame's normal equations are formed as
+        before and then carried onto its one or two slots (6x6 maps), and the landmark
+        coupling of each observation onto its slots by one bincount (several observations
+        of a landmark now meet in one slot: the keyframe's and its satellites')."""
+        n = w.shape[0]
+        nW, nF = proj.nW, proj.nF
+        D = 6 * nW + ng
+        K = F.shape[2]
+        Jl = F[:, :, 6 + ng:9 + ng]
+        OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
+        order = np.argsort(lm, kind="stable")
+        lb = np.searchsorted(lm[order], np.arange(nL + 1))
+        S = scipy.sparse.csr_matrix((np.ones(n), order, lb), shape=(nL, n))
+        OLs = np.asarray(S @ OL.reshape(n, 3 * K)).reshape(nL, 3, K)
+        il = slice(6 + ng, 9 + ng)
+        Hll = OLs[:, :, il]
+        gl = -OLs[:, :, 9 + ng]
+        Bt = np.empty((D, 3, nL))
+        # the pose coupling (n, 3, 6) per observation, onto its blocks: Bt[6 s + i, m, l]
+        OLp = OL[:, :, :6]
+        base = ((np.arange(6)[None, :, None] * 3 + np.arange(3)[None, None, :]) * nL)   # (1, 6, 3)
+        idx, wts = [], []
+        for k, (blk, M) in enumerate(proj.parts):
+            bo = blk[w]
+            m = bo >= 0
+            if not m.any():
+                continue
+            if k == 0:                      # the first part: a keyframe's is its own pose, M = I
+                sat = proj.sat[w]
+                Q = OLp.transpose(0, 2, 1).copy()
+                if sat.any():
+                    Q[sat] = np.matmul(OLp[sat], M[w[sat]]).transpose(0, 2, 1)
+            else:
+                Q = np.matmul(OLp[m], M[w[m]]).transpose(0, 2, 1)
+            idx.append((((6 * bo[m]) * 3 * nL + lm[m])[:, None, None] + base).ravel())
+            wts.append(Q.ravel())
+        Bt[:6 * nW] = 0.0 if not idx else np.bincount(
+            np.concatenate(idx), weights=np.concatenate(wts), minlength=6 * nW * 3 * nL).reshape(6 * nW, 3, nL)
+        Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
+        # per frame: the normal equations of [J_pose | J_glob | r] (one product per frame,
+        # observations in frame order), then carried onto the slots all frames at once
+        cols = np.r_[0:6 + ng, 9 + ng]
+        Fx = F[:, :, cols].reshape(2 * n, 7 + ng)
+        wb = np.searchsorted(w, np.arange(nF + 1))
+        O = np.zeros((nF, 7 + ng, 7 + ng))
+        for f in range(nF):
+            a, b = 2 * wb[f], 2 * wb[f + 1]
+            if a < b:
+                O[f] = Fx[a:b].T @ Fx[a:b]
+        Hff, Hfg, gf = O[:, :6, :6], O[:, :6, 6:6 + ng], -O[:, :6, 6 + ng]
+        # the (block, block) sums by one bincount over (pair, entry) (np.add.at on 6x6
+        # blocks was 10x slower): for every two parts of a frame, M1^T Hff M2
+        blocks, pairs, Hgs, gps, gslot = [], [], [], [], []
+        parts = [(blk, M, blk >= 0) for blk, M in proj.parts]
+        for b1, M1, m1 in parts:
+            M1t = M1[m1].transpose(0, 2, 1)
+            M1H = np.matmul(M1t, Hff[m1])
+            for b2, M2, m2 in parts:
+                both = m2[m1]
+                if not both.any():
+                    continue
+                blocks.append(np.matmul(M1H[both], M2[m1][both]))
+                pairs.append(b1[m1][both] * nW + b2[m1][both])
+            Hgs.append(np.matmul(M1t, Hfg[m1]))
+            gps.append(np.einsum("fji,fj->fi", M1[m1], gf[m1]))
+            gslot.append(b1[m1])
+        pr = np.concatenate(pairs)
+        HB = np.bincount((pr[:, None] * 36 + np.arange(36)).ravel(),
+                         weights=np.concatenate(blocks).ravel(), minlength=nW * nW * 36).reshape(nW, nW, 6, 6)
+        gsl = np.concatenate(gslot)
+        Hg = np.bincount((gsl[:, None] * (6 * ng) + np.arange(6 * ng)).ravel(),
+                         weights=np.concatenate(Hgs).ravel(), minlength=nW * 6 * ng).reshape(nW, 6, ng)
+        gp = np.bincount((gsl[:, None] * 6 + np.arange(6)).ravel(),
+                         weights=np.concatenate(gps).ravel(), minlength=nW * 6).reshape(nW, 6)
+        Hxx = np.empty((D, D))
+        gx = np.empty(D)
+        P6 = 6 * nW
+        Hxx[:P6, :P6] = HB.transpose(0, 2, 1, 3).reshape(P6, P6)
+        Hxx[:P6, P6:] = Hg.reshape(P6, ng)
+        Hxx[P6:, :P6] = Hxx[:P6, P6:].T
+        G = O[:, 6:, 6:].sum(0)
+        Hxx[P6:, P6:] = G[:ng, :ng]
+        gx[:P6] = gp.ravel()
+        gx[P6:] = -G[:ng, ng]
+        return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
+
+    @staticmethod
     def with_split_column(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int) -> dict:
         """The vision blocks of the observations `keep` of a linearisation (vis, from
         linearise over every observation) with one more global dim after the time parameters:
@@ -199,13 +295,15 @@ class VisionTerm:
         own column on those slots' observations (the clock-step test, vio.estimator.steps).
         From the stored whitened rows: no new reprojection."""
         F, w, lm, _ = vis["rows"]
+        proj = vis.get("proj")
+        fnew = newest if proj is None else proj.frame_mask(newest)
         F, w = F[keep], w[keep]
         uniq, lm = np.unique(lm[keep], return_inverse=True)
         j = 6 + n_theta                                     # after [pose | theta]
-        col = F[:, :, 6:7] * newest[w][:, None, None]       # td's Jacobian on the newest slots
+        col = F[:, :, 6:7] * fnew[w][:, None, None]         # td's Jacobian on the newest slots
         F2 = np.concatenate([F[:, :, :j], col, F[:, :, j:]], axis=2)
         ng = F.shape[2] - 10
-        return VisionTerm.normal_equations(F2, w, lm, uniq.size, newest.size, ng + 1)
+        return VisionTerm.normal_equations(F2, w, lm, uniq.size, newest.size, ng + 1, proj)
 
     @staticmethod
     def split_column_eliminated(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int):
@@ -220,15 +318,19 @@ class VisionTerm:
             return VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, keep, newest, n_theta))[:2]
         F, w, lm, nL = vis["rows"]
         Hv, gv, C_, Hinv = vis["schur"]
+        proj = vis.get("proj")
         ng = F.shape[2] - 10
         nW = newest.size
+        nF = nW if proj is None else proj.nF
         D = Hv.shape[0]
-        c = F[:, :, 6] * newest[w][:, None]                 # td's whitened column, newest slots
+        fnew = newest if proj is None else proj.frame_mask(newest)
+        c = F[:, :, 6] * fnew[w][:, None]                   # td's whitened column, newest slots
+        nb = nW if proj is None else proj.nW               # the vision's 6-dim blocks
         hx = np.empty(D)
         hp = np.einsum("nkj,nk->nj", F[:, :, :6], c)
-        hx[:6 * nW] = np.bincount((6 * w[:, None] + np.arange(6)).ravel(), weights=hp.ravel(),
-                                  minlength=6 * nW)
-        hx[6 * nW:] = np.einsum("nkj,nk->j", F[:, :, 6:6 + ng], c)
+        hpf = np.bincount((6 * w[:, None] + np.arange(6)).ravel(), weights=hp.ravel(), minlength=6 * nF)
+        hx[:6 * nb] = hpf if proj is None else proj.vec(hpf)
+        hx[6 * nb:] = np.einsum("nkj,nk->j", F[:, :, 6:6 + ng], c)
         bl_o = np.einsum("nkj,nk->nj", F[:, :, 6 + ng:9 + ng], c)
         bl = np.stack([np.bincount(lm, weights=bl_o[:, m], minlength=nL) for m in range(3)])   # (3, L)
         Hb = np.einsum("lij,jl->li", Hinv, bl)              # Hll^-1 b per landmark (L, 3)
@@ -237,7 +339,7 @@ class VisionTerm:
         big[D, :D] = big[:D, D] = hx - C_ @ bl.ravel()
         big[D, D] = float((c * c).sum() - (bl.T * Hb).sum())
         gbig = np.r_[gv, -float((c * F[:, :, 9 + ng]).sum()) - float((Hb * vis["gl"]).sum())]
-        d_pos = 6 * nW + n_theta                            # [poses, theta, delta, ext]
+        d_pos = 6 * nb + n_theta                            # [blocks, theta, delta, ext]
         perm = np.r_[0:d_pos, D, d_pos:D]
         H, g = big[np.ix_(perm, perm)], gbig[perm]
         if not keep.all():

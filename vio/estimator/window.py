@@ -59,9 +59,13 @@ def rows(off: dict, keys) -> np.ndarray:
     return np.concatenate([np.arange(off[k][0], off[k][0] + off[k][1]) for k in keys])
 
 
-def vision_rows(n_window: int, n_glob: int) -> np.ndarray:
-    """Rows of the vision system's dims [pose 6 of every slot, global dims] in the layout."""
+def vision_rows(n_window: int, n_glob: int, bias: bool = False) -> np.ndarray:
+    """Rows of the vision system's dims [pose 6 of every slot, global dims] in the layout;
+    with bias (satellites, whose poses are the IMU's from their keyframe's bias) [pose 6 of
+    every slot, bias 6 of every slot, global dims]."""
     idx = [np.arange(STATE_DIM * s, STATE_DIM * s + 6) for s in range(n_window)]
+    if bias:
+        idx += [np.arange(STATE_DIM * s + 9, STATE_DIM * s + 15) for s in range(n_window)]
     idx.append(np.arange(STATE_DIM * n_window, STATE_DIM * n_window + n_glob))
     return np.concatenate(idx)
 

@@ -1,0 +1,242 @@
+"""Satellite frames (vio.estimator.satellites): a dropped frame's pose as a function of the
+keyframes around it, its Jacobian maps against numerical derivatives, the vision normal
+equations mapped onto the slots against a dense reference, and on a run: the satellites'
+observations carry td information the keyframes alone do not."""
+import gtsam
+import numpy as np
+import pytest
+
+from vio.datasets.sim import simulate
+from vio.estimator.satellites import FrameMap, Satellite, frame_map, frame_poses, layout
+from vio.estimator.vision import VisionTerm
+from vio.estimator.window import Keyframe
+from vio.pipeline import run_sequence
+
+TD = -0.012          # t_imu = t_cam + td: camera stamps 12 ms late
+
+
+def _kf(i, t):
+    return Keyframe(i, t, np.ones(1), 0.0, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)),
+                    np.zeros(0), np.zeros(0, np.int64))
+
+
+def _pose(rng):
+    return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+
+
+G = np.array([0.0, 0.0, -9.81])
+
+
+def _pims(rng, t_b=0.13, t_c=0.30, dt=0.005):
+    """Preintegrations a -> b and a -> c of one random motion (gyro ~1 rad/s, accel ~2 m/s^2)."""
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(9.81)
+    params.setGyroscopeCovariance(np.eye(3) * 1e-6)
+    params.setAccelerometerCovariance(np.eye(3) * 1e-4)
+    params.setIntegrationCovariance(np.eye(3) * 1e-8)
+    bias = gtsam.imuBias.ConstantBias(rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.01)
+    ab = gtsam.PreintegratedCombinedMeasurements(params, bias)
+    ac = gtsam.PreintegratedCombinedMeasurements(params, bias)
+    n_b, n_c = int(round(t_b / dt)), int(round(t_c / dt))
+    for k in range(n_c):
+        gy, acc = rng.normal(size=3), rng.normal(size=3) * 2 + np.array([0, 0, 9.81])
+        ac.integrateMeasurement(acc, gy, dt)
+        if k < n_b:
+            ab.integrateMeasurement(acc, gy, dt)
+    return ab, ac, bias
+
+
+def _satellite(rng):
+    a, b, c = _kf(0, 0.0), _kf(1, 0.13), _kf(2, 0.30)
+    ab, ac, bias = _pims(rng)
+    return a, b, c, ab, ac, bias, Satellite.make(b, a.id, c.id, ab, ac, G, bias)
+
+
+def test_satellite_pose_is_the_imus_whatever_the_velocity():
+    """Given a's pose and c's position, b's pose is the IMU's: the same as GTSAM's
+    prediction from a's state for ANY velocity of a (the velocity is eliminated)."""
+    rng = np.random.default_rng(0)
+    a, b, c, ab, ac, bias, s = _satellite(rng)
+    assert s.f == pytest.approx(0.13 / 0.30)
+    Pa = _pose(rng)
+    for va in (np.zeros(3), np.array([1.5, -0.3, 0.2]), rng.normal(size=3) * 5):
+        nav = gtsam.NavState(Pa, va)
+        pb, pc = ab.predict(nav, bias), ac.predict(nav, bias)
+        Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), np.asarray(pc.position()))
+        np.testing.assert_allclose(Rb, pb.attitude().matrix(), atol=1e-12)
+        np.testing.assert_allclose(p_b, np.asarray(pb.position()), atol=1e-10)
+        np.testing.assert_allclose(s.velocity(Pa.rotation().matrix(), va), np.asarray(pb.velocity()), atol=1e-10)
+    # at another bias, after refresh, again GTSAM's (bias-corrected) prediction
+    b2 = gtsam.imuBias.ConstantBias(bias.accelerometer() + 0.02, bias.gyroscope() - 0.003)
+    s.refresh(b2)
+    nav = gtsam.NavState(Pa, np.array([0.4, 0.1, 0.0]))
+    pb, pc = ab.predict(nav, b2), ac.predict(nav, b2)
+    Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), np.asarray(pc.position()))
+    np.testing.assert_allclose(p_b, np.asarray(pb.position()), atol=1e-10)
+    np.testing.assert_allclose(Rb, pb.attitude().matrix(), atol=1e-12)
+
+
+def test_satellite_bias_map_is_its_pose_derivative():
+    """Mb: the satellite's pose change (its tangent) per unit change of a's bias, against
+    the pose from terms refreshed at a changed bias."""
+    rng = np.random.default_rng(4)
+    a, b, c, ab, ac, bias, s = _satellite(rng)
+    Pa, Pc = _pose(rng), _pose(rng)
+    Ra = Pa.rotation().matrix()
+    Rb, pb = s.pose(Ra, Pa.translation(), Pc.translation())
+    P0 = gtsam.Pose3(gtsam.Rot3(Rb), pb)
+    Mb = s.Mb.copy()
+    for k, eps in enumerate((1e-2,) * 3 + (1e-3,) * 3):
+        bv = bias.vector().copy()
+        bv[k] += eps
+        s.refresh(gtsam.imuBias.ConstantBias(bv[:3], bv[3:]))
+        R, p = s.pose(Ra, Pa.translation(), Pc.translation())
+        d = P0.localCoordinates(gtsam.Pose3(gtsam.Rot3(R), p)) / eps
+        np.testing.assert_allclose(d, Mb[:, k], rtol=1e-3, atol=1e-6)
+    assert np.abs(Mb[3:, :3]).max() > 1e-3          # accel bias moves the position
+    assert np.abs(Mb[:3, :3]).max() == 0            # ... not the rotation
+
+
+def test_satellite_maps_are_its_pose_derivatives():
+    rng = np.random.default_rng(1)
+    a, b, c, ab, ac, bias, s = _satellite(rng)
+    Pa, Pc = _pose(rng), _pose(rng)
+    Rb, pb = s.pose(Pa.rotation().matrix(), Pa.translation(), Pc.translation())
+    Ma, Mc = s.maps(Pa.rotation().matrix(), Pc.rotation().matrix())
+    P0 = gtsam.Pose3(gtsam.Rot3(Rb), pb)
+    eps = 1e-6
+    for M, which in ((Ma, "a"), (Mc, "c")):
+        J = np.zeros((6, 6))
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = eps
+            A = Pa.retract(d) if which == "a" else Pa
+            C = Pc.retract(d) if which == "c" else Pc
+            R, p = s.pose(A.rotation().matrix(), A.translation(), C.translation())
+            J[:, k] = P0.localCoordinates(gtsam.Pose3(gtsam.Rot3(R), p)) / eps
+        np.testing.assert_allclose(J, M, atol=1e-7)
+    # the rotation follows a only, the position both ends by the time fraction
+    assert np.abs(Mc[:3]).max() == 0 and np.abs(Mc[3:, :3]).max() == 0
+
+
+def test_frame_map_orders_frames_and_matches_each_satellite():
+    rng = np.random.default_rng(2)
+    window = [_kf(0, 0.0), _kf(4, 0.3), _kf(7, 0.6)]
+    P = {k.id: _pose(rng) for k in window}
+    sats = []
+    for bid, t, ai, ci in ((5, 0.4, 4, 7), (1, 0.1, 0, 4), (2, 0.2, 0, 4)):
+        ab, ac, bias = _pims(rng, t - 0.3 * (ai == 4), 0.3)
+        sats.append(Satellite.make(_kf(bid, t), ai, ci, ab, ac, G, bias))
+    Rs = np.array([P[k.id].rotation().matrix() for k in window])
+    ps = np.array([P[k.id].translation() for k in window])
+    lay = layout(window, sats)
+    frames, fm = lay.frames, frame_map(lay, Rs)
+    assert [f.id for f in frames] == [0, 1, 2, 4, 5, 7]
+    assert fm.nW == 6                      # 3 pose blocks, 3 bias blocks
+    (sa, A), (sc, C), (sb, Bm) = fm.parts
+    np.testing.assert_array_equal(sa, [0, 0, 0, 1, 1, 2])
+    np.testing.assert_array_equal(sc, [-1, 1, 1, -1, 2, -1])
+    np.testing.assert_array_equal(sb, [-1, 3, 3, -1, 4, -1])
+    R, p = frame_poses(lay, Rs, ps)
+    by = {s.kf.id: s for s in sats}
+    slot = {k.id: w for w, k in enumerate(window)}
+    for i, f in enumerate(frames):
+        if f.id in by:
+            s = by[f.id]
+            Rb, pb = s.pose(Rs[slot[s.a]], ps[slot[s.a]], ps[slot[s.c]])
+            Ma, Mc = s.maps(Rs[slot[s.a]], Rs[slot[s.c]])
+            np.testing.assert_allclose(A[i], Ma, atol=1e-12)
+            np.testing.assert_allclose(C[i], Mc, atol=1e-12)
+            np.testing.assert_array_equal(Bm[i], s.Mb)
+        else:
+            Rb, pb = Rs[slot[f.id]], ps[slot[f.id]]
+            np.testing.assert_array_equal(A[i], np.eye(6))
+        np.testing.assert_allclose(R[i], Rb, atol=1e-12)
+        np.testing.assert_allclose(p[i], pb, atol=1e-12)
+    # the newest slots' frames: a satellite is newest when its first keyframe is
+    np.testing.assert_array_equal(fm.frame_mask(np.array([False, True, True])), [0, 0, 0, 1, 1, 1])
+
+
+def test_mapped_normal_equations_equal_the_dense_chain_rule():
+    """Random whitened rows over frames; the mapped blocks must be the normal equations of
+    the stacked Jacobian [J A on slot a + J C on slot c | J_glob | J_point | r]."""
+    rng = np.random.default_rng(3)
+    nW, ng, nL = 4, 2, 7
+    # frames: slot 0, two satellites (0,1), slot 1, one satellite (1,2), slot 2, slot 3;
+    # blocks: 4 poses, then 4 biases (a satellite's third part: its a's bias)
+    sa = np.array([0, 0, 0, 1, 1, 2, 3])
+    sc = np.array([-1, 1, 1, -1, 2, -1, -1])
+    sb = np.where(sc >= 0, nW + sa, -1)
+    A = np.array([np.eye(6) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
+    C = np.array([np.zeros((6, 6)) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
+    Bm = np.array([np.zeros((6, 6)) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
+    fm = FrameMap(2 * nW, [(sa, A), (sc, C), (sb, Bm)])
+    nB = 2 * nW
+    obs = [(f, l) for f in range(sa.size) for l in range(nL) if rng.random() < 0.7]
+    w = np.array([o[0] for o in obs])
+    lm = np.array([o[1] for o in obs])
+    F = rng.normal(size=(w.size, 2, 10 + ng))
+    vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, fm)
+    D = 6 * nB + ng
+    J = np.zeros((2 * w.size, D + 3 * nL))
+    r = np.zeros(2 * w.size)
+    for i, (f, l) in enumerate(obs):
+        rows = slice(2 * i, 2 * i + 2)
+        J[rows, 6 * sa[f]:6 * sa[f] + 6] += F[i, :, :6] @ A[f]
+        if sc[f] >= 0:
+            J[rows, 6 * sc[f]:6 * sc[f] + 6] += F[i, :, :6] @ C[f]
+            J[rows, 6 * sb[f]:6 * sb[f] + 6] += F[i, :, :6] @ Bm[f]
+        J[rows, 6 * nB:D] = F[i, :, 6:6 + ng]
+        J[rows, D + 3 * l:D + 3 * l + 3] = F[i, :, 6 + ng:9 + ng]
+        r[rows] = F[i, :, 9 + ng]
+    H, g = J.T @ J, -J.T @ r
+    np.testing.assert_allclose(vis["Hxx"], H[:D, :D], atol=1e-10)
+    np.testing.assert_allclose(vis["gx"], g[:D], atol=1e-10)
+    np.testing.assert_allclose(vis["Bt"], H[:D, D:].reshape(D, nL, 3).transpose(0, 2, 1), atol=1e-10)
+    Hll = np.array([H[D + 3 * l:D + 3 * l + 3, D + 3 * l:D + 3 * l + 3] for l in range(nL)])
+    np.testing.assert_allclose(vis["Hll"], Hll, atol=1e-10)
+    # keyframes only: the mapped path is the plain one
+    k = sc[w] < 0
+    remap = np.cumsum(sc < 0) - 1
+    plain = VisionTerm.normal_equations(F[k], remap[w[k]], lm[k], nL, nW, ng)
+    fk = FrameMap(nW, [(np.arange(nW), np.repeat(np.eye(6)[None], nW, 0))])
+    mapped = VisionTerm.normal_equations(F[k], remap[w[k]], lm[k], nL, nW, ng, fk)
+    for key in ("Hxx", "gx", "Bt", "Hll", "gl"):
+        np.testing.assert_allclose(mapped[key], plain[key], atol=1e-10)
+    # the clock-step test's shortcut (the extra td column from the stored Schur complement)
+    # equals the direct elimination with satellites too
+    vis["rows"] = (F, w, lm, nL)
+    vis["proj"] = fm
+    Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
+    vis["schur"] = (Hv, gv, C_, Hinv)
+    newest = np.array([False, False, True, True])
+    keep = np.ones(w.size, bool)
+    Hs, gs = VisionTerm.split_column_eliminated(vis, keep, newest, 1)
+    Hd, gd = VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, keep, newest, 1))[:2]
+    np.testing.assert_allclose(Hs, Hd, atol=1e-8 * np.abs(Hd).max())
+    np.testing.assert_allclose(gs, gd, atol=1e-8 * np.abs(gd).max())
+
+
+@pytest.fixture(scope="module")
+def slalom(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sat") / "seq"
+    simulate(route="slalom", speed=1.0, duration=12.0, seed=1, still_start_s=0.0,
+             effects=[f"time_offset:td_ms={TD * 1e3:g}"]).write(d)
+    return d
+
+
+def test_satellites_keep_the_dropped_frames_td_information(slalom):
+    """A 1.0 m/s slalom started in motion drops most frames as no keyframe; once the start
+    window has closed (8 s here: satellites are made only after it) their observations kept
+    as satellites pin td better (measured on these 12 s: sigma 1.97 ms without, 1.37 ms with
+    43 satellites), and its error is still a draw of its sigma (+1.08 / +0.12 ms)."""
+    out = {}
+    for on in (False, True):
+        cfg = {"window": {"satellites": on}}
+        out[on] = run_sequence(slalom, slalom.parent / f"run_{on}", config=cfg, td_mode="online",
+                               td_init_ms=0.0, progress=False)
+    off, on = out[False], out[True]
+    assert off["counters"]["satellites"] == 0
+    assert 20 < on["counters"]["satellites"] < on["counters"]["frames_dropped_not_keyframe"]
+    assert on["td_sigma_s"] < 0.8 * off["td_sigma_s"], (on["td_sigma_s"], off["td_sigma_s"])
+    for s in (off, on):
+        assert abs(s["td_final_s"] - TD) < 3 * s["td_sigma_s"], (s["td_final_s"], s["td_sigma_s"])

@@ -1,0 +1,269 @@
+"""Satellite frames: frames that are no keyframe but whose observations stay in the window.
+
+A frame that leaves the window as no keyframe (vio.estimator.keyframes) used to take its
+observations with it (VINS-Mono's second-newest marginalisation). On gentle motion most
+frames are such frames (a 1.0 m/s slalom keeps ~1 frame in 6), and td's information is in
+the image motion of every frame: the Cramer-Rao bound of td (vio bound) on a 1.0 m/s
+slalom was 0.67 ms with every frame's observations and 3.5 s landmarks, 1.31 ms with the
+keyframes' only (the window's structure then; its run's sigma 1.05 ms).
+
+A satellite keeps its observations without becoming a state: its pose is the IMU's, given
+the two window frames around it, a (the keyframe before) and c (the frame after):
+
+    R_b = R_a dR_ab
+    p_b = (1 - f) p_a + f p_c + R_a (dp_ab - f dp_ac) + 1/2 g t (t - T)
+
+with the preintegrated deltas dR, dp from a's instant to b's (t) and to c's (T), f = t / T.
+This is p_b = p_a + v_a t + 1/2 g t^2 + R_a dp_ab with a's velocity eliminated through c's
+position, so no velocity dims are needed (the vision system keeps its layout: the pose
+dims of the window slots plus the global dims) and nothing estimated is frozen in it: an
+earlier version took the relative pose from the estimate when the frame was dropped, and
+on motion starts that froze the estimate's own millimetres of error - td's whole signal at
+1 m/s is 1 mm per ms - into every satellite: td 6 sigma off at 6 s. The IMU's noise
+over a keyframe interval (~0.1 mm, ~0.1 mrad) is left out: it is well under a pixel. Each
+satellite observation's pose Jacobian is mapped onto its two frames' (FrameMap). The terms
+follow a's bias (refreshed when it moves) and the instants (re-preintegrated at a re-cut);
+when c is dropped, the satellites hanging on it hang on the frame after it; a satellite
+leaves the window with a (marginalised with it, with a's chunks). Not across an IMU gap.
+
+Owns: the satellite records and the frame -> slot maps. Must not touch: values, factors,
+the prior (the core passes poses, biases and preintegrations in)."""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import gtsam
+import numpy as np
+
+from .window import Keyframe
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@dataclass
+class Satellite:
+    kf: Keyframe            # the frame: its observations, chunks, time coefficients
+    a: int                  # the keyframe before it (its rotation's parent)
+    c: int                  # the window frame after it
+    pim_ab: object          # preintegrations from a's instant to b's and to c's
+    pim_ac: object
+    gravity: np.ndarray
+    f: float = 0.0          # t / T: b's time fraction from a to c
+    dR: np.ndarray = None   # R_a^T R_b
+    D: np.ndarray = None    # dp_ab - f dp_ac (a's body frame)
+    G: np.ndarray = None    # 1/2 g t (t - T) (world)
+    dV: np.ndarray = None   # dv_ab (a's body frame)
+    t: float = 0.0
+    bias_at: np.ndarray = None   # the bias (gtsam order [accel, gyro]) these terms are at
+    Mb: np.ndarray = None   # d pose_b / d bias_a (6 x 6, see refresh)
+
+    def __deepcopy__(self, memo):
+        """A snapshot's copy (Estimator.snapshot): the frame copied; the preintegrations
+        shared (GTSAM objects, replaced and never changed in place)."""
+        new = copy.copy(self)
+        new.kf = copy.deepcopy(self.kf, memo)
+        return new
+
+    @staticmethod
+    def make(kf: Keyframe, a: int, c: int, pim_ab, pim_ac, gravity, bias) -> "Satellite":
+        s = Satellite(kf, a, c, pim_ab, pim_ac, np.asarray(gravity, float))
+        s.refresh(bias)
+        return s
+
+    def _terms(self, bias):
+        """(dR, D, dV) at a bias (GTSAM's bias-corrected prediction from an identity state:
+        p_j = p_i + v_i dt + 1/2 g dt^2 + R_i dp, v_j = v_i + g dt + R_i dv)."""
+        g = self.gravity
+        nav = gtsam.NavState()
+        pb = self.pim_ab.predict(nav, bias)
+        pc = self.pim_ac.predict(nav, bias)
+        t, T = self.pim_ab.deltaTij(), self.pim_ac.deltaTij()
+        f = float(t / max(T, 1e-9))
+        dp_ab = np.asarray(pb.position()) - 0.5 * g * t * t
+        dp_ac = np.asarray(pc.position()) - 0.5 * g * T * T
+        return pb.attitude().matrix(), dp_ab - f * dp_ac, np.asarray(pb.velocity()) - g * t
+
+    def refresh(self, bias):
+        """The IMU terms at a's bias now, and Mb: the satellite's pose perturbation (its own
+        tangent [rot, trans]) per unit change of a's bias (gtsam order [accel, gyro]), by
+        forward differences of GTSAM's bias-corrected prediction (linear in the bias change:
+        the preintegration's own first-order correction). Why the bias is a variable here:
+        the satellites are the IMU's, and a poorly known bias bends them by millimetres
+        (0.1 m/s^2 over a 0.5 s interval: 3 mm) - held fixed, the solve cannot learn it
+        from them and td, 1 mm per ms at 1 m/s, took it up instead (a 1.0 m/s slalom's motion
+        start: td 4 ms, 3.5 sigma, off at 8 s)."""
+        t, T = self.pim_ab.deltaTij(), self.pim_ac.deltaTij()
+        self.t = t
+        self.f = float(t / max(T, 1e-9))
+        self.G = 0.5 * self.gravity * t * (t - T)
+        self.dR, self.D, self.dV = self._terms(bias)
+        bv = np.asarray(bias.vector(), float)
+        self.bias_at = bv
+        Mb = np.zeros((6, 6))
+        for k, eps in enumerate((1e-3,) * 3 + (1e-4,) * 3):
+            b2 = bv.copy()
+            b2[k] += eps
+            dR2, D2, _ = self._terms(gtsam.imuBias.ConstantBias(b2[:3], b2[3:]))
+            Mb[:3, k] = gtsam.Rot3.Logmap(gtsam.Rot3(self.dR.T @ dR2)) / eps
+            Mb[3:, k] = self.dR.T @ (D2 - self.D) / eps      # R_b^T R_a dD
+        self.Mb = Mb
+
+    def pose(self, Ra, pa, pc):
+        """(R_b, p_b) from the parents' rotation R_a and positions p_a, p_c."""
+        return Ra @ self.dR, (1 - self.f) * pa + self.f * pc + Ra @ self.D + self.G
+
+    def velocity(self, Ra, va):
+        return va + self.gravity * self.t + Ra @ self.dV
+
+    def maps(self, Ra, Rc):
+        """(M_a, M_c), 6x6 each: the satellite's pose perturbation (GTSAM tangent [rot,
+        trans], T <- T Exp(d)) from its parents' perturbations, d_b = M_a d_a + M_c d_c.
+        From R_b = R_a Exp(w_a) dR = R_b Exp(dR^T w_a) and
+        dp_b = (1 - f) R_a r_a + f R_c r_c - R_a [D]x w_a, r_b = R_b^T dp_b."""
+        Rb_T = (Ra @ self.dR).T
+        Ma = np.zeros((6, 6))
+        Ma[:3, :3] = self.dR.T
+        Ma[3:, :3] = -self.dR.T @ _skew(self.D)
+        Ma[3:, 3:] = (1 - self.f) * self.dR.T
+        Mc = np.zeros((6, 6))
+        Mc[3:, 3:] = self.f * (Rb_T @ Rc)
+        return Ma, Mc
+
+
+class FrameMap:
+    """The observing frames of one solve (the window's keyframes and satellites, in time
+    order) and how each frame's pose perturbation maps onto the vision's 6-dim blocks:
+    d_frame = sum over its parts of M[f] d_block[s[f]]. The blocks are the slots' poses
+    (0 .. n_slots-1) and, with satellites, the slots' biases (n_slots .. 2 n_slots-1).
+    A keyframe has one part (its pose, M = I); a satellite three (a's pose, c's pose, a's
+    bias). Projects the vision's frame-level normal equations onto the blocks (VisionTerm)."""
+
+    def __init__(self, n_blocks: int, parts: list):
+        self.nW = int(n_blocks)
+        self.parts = parts                      # [(block (nF,) or -1, M (nF, 6, 6))]
+        self.sa = parts[0][0]
+        self.nF = int(self.sa.size)
+        self.sat = parts[1][0] >= 0 if len(parts) > 1 else np.zeros(self.nF, bool)
+
+    def vec(self, x: np.ndarray) -> np.ndarray:
+        """Frame-level pose vector (6 nF,) -> block-level (6 nW,): M^T x."""
+        xf = x.reshape(self.nF, 6)
+        out = np.zeros((self.nW, 6))
+        for blk, M in self.parts:
+            m = blk >= 0
+            np.add.at(out, blk[m], np.einsum("fji,fj->fi", M[m], xf[m]))
+        return out.ravel()
+
+    def frame_mask(self, slot_mask: np.ndarray) -> np.ndarray:
+        """Frames newer than the first slot of slot_mask (the newest slots): a keyframe
+        whose slot is in it, a satellite whose first parent is."""
+        return slot_mask[self.sa]
+
+
+class Layout(NamedTuple):
+    """The frames of a window with satellites, in time order, and the satellites' constants
+    as arrays: computed once per change of the window (Estimator caches it), used by every
+    frame_map / frame_poses of a solve."""
+    frames: list
+    kslot: np.ndarray        # (nF,) a frame's keyframe slot, or -1
+    si: np.ndarray           # (nF,) a frame's satellite index, or -1
+    pa: np.ndarray           # (S,) slots of each satellite's parents
+    pc: np.ndarray
+    dR: np.ndarray           # (S, 3, 3)
+    D: np.ndarray            # (S, 3)
+    G: np.ndarray            # (S, 3)
+    Mb: np.ndarray           # (S, 6, 6) d pose / d bias of a
+    bias_at: np.ndarray      # (S, 6) the bias the terms are at
+    f: np.ndarray            # (S,)
+    n_slots: int
+
+
+def layout(window: list, sats: list) -> Layout:
+    items = [(kf.t_cam, kf.id, kf, w, -1) for w, kf in enumerate(window)]
+    items += [(st.kf.t_cam, st.kf.id, st.kf, -1, j) for j, st in enumerate(sats)]
+    items.sort(key=lambda x: (x[0], x[1]))
+    slot = {kf.id: w for w, kf in enumerate(window)}
+    return Layout([it[2] for it in items], np.array([it[3] for it in items], np.int64),
+                  np.array([it[4] for it in items], np.int64),
+                  np.array([slot[st.a] for st in sats], np.int64), np.array([slot[st.c] for st in sats], np.int64),
+                  np.array([st.dR for st in sats]).reshape(-1, 3, 3), np.array([st.D for st in sats]).reshape(-1, 3),
+                  np.array([st.G for st in sats]).reshape(-1, 3), np.array([st.Mb for st in sats]).reshape(-1, 6, 6),
+                  np.array([st.bias_at for st in sats]).reshape(-1, 6), np.array([st.f for st in sats], float),
+                  len(window))
+
+
+def frame_map(lay: Layout, Rs: np.ndarray) -> FrameMap:
+    """The FrameMap of a layout; Rs the keyframes' body rotations. Satellite.maps for all
+    satellites at once (one call per satellite and solve was 10 % of a run)."""
+    kslot, si = lay.kslot, lay.si
+    n = kslot.size
+    nW = lay.n_slots
+    sa = kslot.copy()
+    A = np.zeros((n, 6, 6))
+    A[kslot >= 0] = np.eye(6)
+    S = lay.f.size
+    if not S:
+        return FrameMap(nW, [(sa, A)])
+    sc = np.full(n, -1, np.int64)
+    sb = np.full(n, -1, np.int64)
+    C = np.zeros((n, 6, 6))
+    Bm = np.zeros((n, 6, 6))
+    D, f = lay.D, lay.f
+    dRT = lay.dR.transpose(0, 2, 1)
+    Dx = np.zeros((S, 3, 3))
+    Dx[:, 0, 1], Dx[:, 0, 2], Dx[:, 1, 2] = -D[:, 2], D[:, 1], -D[:, 0]
+    Dx[:, 1, 0], Dx[:, 2, 0], Dx[:, 2, 1] = D[:, 2], -D[:, 1], D[:, 0]
+    RbT = np.matmul(dRT, Rs[lay.pa].transpose(0, 2, 1))
+    Ma = np.zeros((S, 6, 6))
+    Ma[:, :3, :3] = dRT
+    Ma[:, 3:, :3] = -np.matmul(dRT, Dx)
+    Ma[:, 3:, 3:] = (1 - f)[:, None, None] * dRT
+    Mc = np.zeros((S, 6, 6))
+    Mc[:, 3:, 3:] = f[:, None, None] * np.matmul(RbT, Rs[lay.pc])
+    m = si >= 0
+    sa[m], sc[m], sb[m] = lay.pa[si[m]], lay.pc[si[m]], nW + lay.pa[si[m]]
+    A[m], C[m], Bm[m] = Ma[si[m]], Mc[si[m]], lay.Mb[si[m]]
+    return FrameMap(2 * nW, [(sa, A), (sc, C), (sb, Bm)])
+
+
+def frame_poses(lay: Layout, Rs: np.ndarray, ps: np.ndarray, bias: np.ndarray | None = None):
+    """(R (nF,3,3), p (nF,3)) of the frames' body poses (in the layout's order) from the
+    keyframes' (Rs, ps) and biases (nW, 6; gtsam order [accel, gyro]): a satellite's terms
+    are at the bias they were refreshed at, corrected to first order (Mb) for its
+    keyframe's bias now, so that a solve's bias step moves the satellites as its linear
+    model says."""
+    kslot, si = lay.kslot, lay.si
+    R = np.empty((kslot.size, 3, 3))
+    p = np.empty((kslot.size, 3))
+    k = kslot >= 0
+    R[k], p[k] = Rs[kslot[k]], ps[kslot[k]]
+    if lay.f.size:
+        f = lay.f[:, None]
+        Ra = Rs[lay.pa]
+        Rb = np.matmul(Ra, lay.dR)
+        pb = (1 - f) * ps[lay.pa] + f * ps[lay.pc] + np.einsum("sij,sj->si", Ra, lay.D) + lay.G
+        if bias is not None:
+            d = np.einsum("sij,sj->si", lay.Mb, bias[lay.pa] - lay.bias_at)      # [rot, trans]
+            pb = pb + np.einsum("sij,sj->si", Rb, d[:, 3:])
+            Rb = np.matmul(Rb, _expmap(d[:, :3]))
+        m = si >= 0
+        R[m], p[m] = Rb[si[m]], pb[si[m]]
+    return R, p
+
+
+def _expmap(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for (S, 3) rotation vectors, vectorised (gtsam.Rot3.Expmap is one
+    call per vector)."""
+    th = np.linalg.norm(w, axis=1)
+    K = np.zeros((w.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(ths) / ths)[:, None, None]
+    b = np.where(small, 0.5, (1 - np.cos(ths)) / (ths * ths))[:, None, None]
+    return np.eye(3)[None] + a * K + b * np.matmul(K, K)
