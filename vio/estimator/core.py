@@ -317,7 +317,7 @@ class Estimator:
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
         Pa = self.values.atPose3(X(a.id))
-        sat = self._rehang_and_make(b, a, c, self.use_sats and self.satgate.on and not self.start.open)
+        sat = self._rehang_and_make(b, a, c, self.use_sats and self.satgate.on and self.start.settled(c.t_state))
         rel = Pa.between(self.values.atPose3(X(b.id)))
         rel_c = Pa.between(self.values.atPose3(X(c.id)))
         frac = (b.t_cam - a.t_cam) / max(c.t_cam - a.t_cam, 1e-9)

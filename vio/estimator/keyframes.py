@@ -75,7 +75,8 @@ class StartWindow:
     def __init__(self, cfg_window: dict):
         self.wc = cfg_window
         self.W = int(cfg_window["size"])
-        self.t_start = None              # first state of this initialisation
+        self.t_start = None              # first state of this initialisation from motion
+        self.t_init = None               # first state of this initialisation
         self.lasted_s = None             # how long the last start window lasted (summary)
 
     def min_interval_s(self, n_window: int, t_b: float) -> float:
@@ -98,7 +99,16 @@ class StartWindow:
 
     def begin(self, t_state: float, moving: bool):
         self.t_start = t_state if moving else None
+        self.t_init = t_state                # either start: its first state (settled)
         self.lasted_s = None
+
+    def settled(self, t_newest: float) -> bool:
+        """The window is past its start: no start window open, and the newest state at least
+        start_span_s after the initialisation's first state, static or from motion (while
+        the scale and the biases converge the satellites' IMU terms pulled td: see
+        vio.estimator.satellites)."""
+        return (not self.open and self.t_init is not None
+                and t_newest - self.t_init >= float(self.wc["start_span_s"]))
 
     @property
     def open(self) -> bool:

@@ -24,7 +24,10 @@ over a keyframe interval (~0.1 mm, ~0.1 mrad) is left out: it is well under a pi
 satellite observation's pose Jacobian is mapped onto its two frames' (FrameMap). The terms
 follow a's bias (refreshed when it moves) and the instants (re-preintegrated at a re-cut);
 when c is dropped, the satellites hanging on it hang on the frame after it; a satellite
-leaves the window with a (marginalised with it, with a's chunks). Not across an IMU gap.
+leaves the window with a (marginalised with it, with a's chunks). Not across an IMU gap,
+and not in the first window.start_span_s after an initialisation (the core's gate: there
+they pulled td, 2.5-3 sigma on motion starts, td NEES 2.03 from static starts; the cause
+is not understood).
 
 Owns: the satellite records and the frame -> slot maps. Must not touch: values, factors,
 the prior (the core passes poses, biases and preintegrations in)."""
