@@ -209,10 +209,11 @@ def test_park_is_held_and_does_not_drift(tmp_path):
 def test_corridor_never_confident_and_wrong(tmp_path):
     """A 3 m/s straight drive barely excites td. Keyframes alone never pin it to the gate
     (12 ms): td is held at its initial value throughout. With the dropped frames'
-    observations kept (satellites) the window pins it to ~5-10 ms and the gate opens for
-    about half the frames (measured: 58 %, final -11.52 +- 4.84 ms for -12). Either way no
-    frame may be confident and wrong: td holds its initial value, or its error is within
-    3 sigma, and it is never claimed to 1 ms in a corridor."""
+    observations kept (satellites) the window can pin it to ~5-10 ms and the gate may open:
+    with satellites from the first frames it did for 58 % of these frames (final -11.52 +-
+    4.84 ms for -12); made only from 8 s after the initialisation on (the default) they
+    leave this 10 s drive held. Either way no frame may be confident and wrong: td holds its
+    initial value, or its error is within 3 sigma, and it is never claimed to 1 ms here."""
     seq = tmp_path / "corr"
     simulate(route="corridor", speed=3.0, duration=10.0, seed=4, effects=["time_offset:td_ms=-12"]).write(seq)
     for sat in (False, True):
