@@ -43,10 +43,6 @@ import numpy as np
 from .window import Keyframe
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 @dataclass
 class Satellite:
     kf: Keyframe            # the frame: its observations, chunks, time coefficients
@@ -124,17 +120,29 @@ class Satellite:
 
     def maps(self, Ra, Rc):
         """(M_a, M_c), 6x6 each: the satellite's pose perturbation (GTSAM tangent [rot,
-        trans], T <- T Exp(d)) from its parents' perturbations, d_b = M_a d_a + M_c d_c.
-        From R_b = R_a Exp(w_a) dR = R_b Exp(dR^T w_a) and
-        dp_b = (1 - f) R_a r_a + f R_c r_c - R_a [D]x w_a, r_b = R_b^T dp_b."""
-        Rb_T = (Ra @ self.dR).T
-        Ma = np.zeros((6, 6))
-        Ma[:3, :3] = self.dR.T
-        Ma[3:, :3] = -self.dR.T @ _skew(self.D)
-        Ma[3:, 3:] = (1 - self.f) * self.dR.T
-        Mc = np.zeros((6, 6))
-        Mc[3:, 3:] = self.f * (Rb_T @ Rc)
-        return Ma, Mc
+        trans], T <- T Exp(d)) from its parents' perturbations, d_b = M_a d_a + M_c d_c
+        (pose_maps for this one satellite)."""
+        Ma, Mc = pose_maps(self.dR[None], self.D[None], np.array([self.f]), Ra[None], Rc[None])
+        return Ma[0], Mc[0]
+
+
+def pose_maps(dR, D, f, Ra, Rc):
+    """Satellite.maps for S satellites at once ((S,3,3), (S,3), (S,), (S,3,3), (S,3,3)).
+    From R_b = R_a Exp(w_a) dR = R_b Exp(dR^T w_a) and
+    dp_b = (1 - f) R_a r_a + f R_c r_c - R_a [D]x w_a, r_b = R_b^T dp_b."""
+    S = f.size
+    dRT = dR.transpose(0, 2, 1)
+    Dx = np.zeros((S, 3, 3))
+    Dx[:, 0, 1], Dx[:, 0, 2], Dx[:, 1, 2] = -D[:, 2], D[:, 1], -D[:, 0]
+    Dx[:, 1, 0], Dx[:, 2, 0], Dx[:, 2, 1] = D[:, 2], -D[:, 1], D[:, 0]
+    RbT = np.matmul(dRT, Ra.transpose(0, 2, 1))
+    Ma = np.zeros((S, 6, 6))
+    Ma[:, :3, :3] = dRT
+    Ma[:, 3:, :3] = -np.matmul(dRT, Dx)
+    Ma[:, 3:, 3:] = (1 - f)[:, None, None] * dRT
+    Mc = np.zeros((S, 6, 6))
+    Mc[:, 3:, 3:] = f[:, None, None] * np.matmul(RbT, Rc)
+    return Ma, Mc
 
 
 class FrameMap:
@@ -215,18 +223,7 @@ def frame_map(lay: Layout, Rs: np.ndarray) -> FrameMap:
     sb = np.full(n, -1, np.int64)
     C = np.zeros((n, 6, 6))
     Bm = np.zeros((n, 6, 6))
-    D, f = lay.D, lay.f
-    dRT = lay.dR.transpose(0, 2, 1)
-    Dx = np.zeros((S, 3, 3))
-    Dx[:, 0, 1], Dx[:, 0, 2], Dx[:, 1, 2] = -D[:, 2], D[:, 1], -D[:, 0]
-    Dx[:, 1, 0], Dx[:, 2, 0], Dx[:, 2, 1] = D[:, 2], -D[:, 1], D[:, 0]
-    RbT = np.matmul(dRT, Rs[lay.pa].transpose(0, 2, 1))
-    Ma = np.zeros((S, 6, 6))
-    Ma[:, :3, :3] = dRT
-    Ma[:, 3:, :3] = -np.matmul(dRT, Dx)
-    Ma[:, 3:, 3:] = (1 - f)[:, None, None] * dRT
-    Mc = np.zeros((S, 6, 6))
-    Mc[:, 3:, 3:] = f[:, None, None] * np.matmul(RbT, Rs[lay.pc])
+    Ma, Mc = pose_maps(lay.dR, lay.D, lay.f, Rs[lay.pa], Rs[lay.pc])
     m = si >= 0
     sa[m], sc[m], sb[m] = lay.pa[si[m]], lay.pc[si[m]], nW + lay.pa[si[m]]
     A[m], C[m], Bm[m] = Ma[si[m]], Mc[si[m]], lay.Mb[si[m]]

@@ -150,26 +150,14 @@ class VisionTerm:
         """The vision blocks (see linearise) from the whitened rows F (n, 2, 10 + ng) =
         [J_pose | J_glob | J_point | r] of observations in keyframe order (slot w, landmark lm
         of nL). With proj (a FrameMap) w are frames (proj.nF of them, in time order) and the
-        blocks are over proj.nW slots: each frame's pose Jacobian J becomes J A on its first
-        slot and J C on its second."""
+        blocks are over proj.nW 6-dim blocks: each frame's pose Jacobian J becomes J M on
+        each of its parts (a keyframe: its pose, M = I; a satellite: a's pose, c's pose and
+        a's bias)."""
         if proj is not None:
             return VisionTerm._normal_equations_mapped(F, w, lm, nL, ng, proj)
         n = w.shape[0]
         D = 6 * nW + ng
-        Jl = F[:, :, 6 + ng:9 + ng]
-        # per observation: J_point' [J_pose | J_glob | J_point | r] (n, 3, K); its landmark sums
-        # give Hll, gl and the global coupling; its pose part is the (landmark, slot) block
-        OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
-        # the landmark sums as one sparse (landmark x observation) product: 7x faster than
-        # np.add.reduceat over the sorted (n, 3, K) blocks
-        order = np.argsort(lm, kind="stable")
-        lb = np.searchsorted(lm[order], np.arange(nL + 1))
-        S = scipy.sparse.csr_matrix((np.ones(n), order, lb), shape=(nL, n))
-        K = F.shape[2]
-        OLs = np.asarray(S @ OL.reshape(n, 3 * K)).reshape(nL, 3, K)   # (nL, 3, K)
-        il = slice(6 + ng, 9 + ng)
-        Hll = OLs[:, :, il]
-        gl = -OLs[:, :, 9 + ng]
+        OL, OLs, Hll, gl = VisionTerm._landmark_sums(F, lm, nL, ng)
         Bt = np.zeros((D, 3, nL))
         rows = (6 * w)[:, None] + np.arange(6)[None]
         Bt[rows, :, lm[:, None]] = OL[:, :, :6].transpose(0, 2, 1)   # one obs per (lm, slot)
@@ -199,6 +187,21 @@ class VisionTerm:
         return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
 
     @staticmethod
+    def _landmark_sums(F, lm, nL: int, ng: int):
+        """(OL, OLs, Hll, gl): per observation J_point' [J_pose | J_glob | J_point | r]
+        (n, 3, K), its sums per landmark (nL, 3, K), and from them the landmark blocks and
+        gradients. The landmark sums as one sparse (landmark x observation) product: 7x
+        faster than np.add.reduceat over the sorted (n, 3, K) blocks."""
+        n, K = F.shape[0], F.shape[2]
+        Jl = F[:, :, 6 + ng:9 + ng]
+        OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
+        order = np.argsort(lm, kind="stable")
+        lb = np.searchsorted(lm[order], np.arange(nL + 1))
+        S = scipy.sparse.csr_matrix((np.ones(n), order, lb), shape=(nL, n))
+        OLs = np.asarray(S @ OL.reshape(n, 3 * K)).reshape(nL, 3, K)
+        return OL, OLs, OLs[:, :, 6 + ng:9 + ng], -OLs[:, :, 9 + ng]
+
+    @staticmethod
     def _normal_equations_mapped(F, w, lm, nL: int, ng: int, proj) -> dict:
         """normal_equations over satellite frames mapped onto slots (proj). Each observation
         still sees one landmark from one frame; a frame's normal equations are formed as
@@ -208,16 +211,7 @@ class VisionTerm:
         n = w.shape[0]
         nW, nF = proj.nW, proj.nF
         D = 6 * nW + ng
-        K = F.shape[2]
-        Jl = F[:, :, 6 + ng:9 + ng]
-        OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
-        order = np.argsort(lm, kind="stable")
-        lb = np.searchsorted(lm[order], np.arange(nL + 1))
-        S = scipy.sparse.csr_matrix((np.ones(n), order, lb), shape=(nL, n))
-        OLs = np.asarray(S @ OL.reshape(n, 3 * K)).reshape(nL, 3, K)
-        il = slice(6 + ng, 9 + ng)
-        Hll = OLs[:, :, il]
-        gl = -OLs[:, :, 9 + ng]
+        OL, OLs, Hll, gl = VisionTerm._landmark_sums(F, lm, nL, ng)
         Bt = np.empty((D, 3, nL))
         # the pose coupling (n, 3, 6) per observation, onto its blocks: Bt[6 s + i, m, l]
         OLp = OL[:, :, :6]
