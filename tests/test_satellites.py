@@ -8,7 +8,7 @@ import pytest
 
 from vio.datasets.sim import simulate
 from vio.estimator.satellites import FrameMap, Satellite, frame_map, frame_poses, layout
-from vio.estimator.vision import VisionTerm
+from vio.estimator.vision import LANDMARK_RIDGE, VisionTerm
 from vio.estimator.window import Keyframe
 from vio.pipeline import run_sequence
 
@@ -131,11 +131,19 @@ def test_frame_map_orders_frames_and_matches_each_satellite():
     lay = layout(window, sats)
     frames, fm = lay.frames, frame_map(lay, Rs)
     assert [f.id for f in frames] == [0, 1, 2, 4, 5, 7]
-    assert fm.nW == 6                      # 3 pose blocks, 3 bias blocks
-    (sa, A), (sc, C), (sb, Bm) = fm.parts
+    assert fm.nW == 9                      # 3 pose blocks, 3 bias blocks, 3 satellite errors
+    (sa, A), (sc, C), (sb, Bm), (sn, N) = fm.parts
     np.testing.assert_array_equal(sa, [0, 0, 0, 1, 1, 2])
     np.testing.assert_array_equal(sc, [-1, 1, 1, -1, 2, -1])
     np.testing.assert_array_equal(sb, [-1, 3, 3, -1, 4, -1])
+    np.testing.assert_array_equal(sn, [-1, 7, 8, -1, 6, -1])      # 6 + the satellite's index
+    np.testing.assert_array_equal(N[sn >= 0], np.repeat(np.eye(6)[None], 3, 0))
+    x, sd, Lam = fm.nuisance_dims(2)
+    np.testing.assert_array_equal(sd, np.arange(36, 54))
+    np.testing.assert_array_equal(x, np.r_[0:36, 54:56])
+    np.testing.assert_allclose(Lam[:6, :6], sats[0].noise_info())
+    # exact satellites (window.satellites_imu_noise false): no error blocks
+    assert frame_map(layout(window, sats, imu_noise=False), Rs).nW == 6
     R, p = frame_poses(lay, Rs, ps)
     by = {s.kf.id: s for s in sats}
     slot = {k.id: w for w, k in enumerate(window)}
@@ -216,6 +224,128 @@ def test_mapped_normal_equations_equal_the_dense_chain_rule():
     np.testing.assert_allclose(gs, gd, atol=1e-8 * np.abs(gd).max())
 
 
+def test_satellite_errors_are_eliminated_as_in_the_dense_system():
+    """With the satellites' pose errors (a fourth part onto their own blocks, zero-mean prior
+    of information Lam): the reduced system after the landmarks AND those errors are
+    eliminated, the landmark steps of its solution, and the clock-step test's shortcut, all
+    equal the dense system's (J over [slots | errors | glob | points], Lam added)."""
+    rng = np.random.default_rng(5)
+    nW, ng, nL = 3, 2, 9
+    sa = np.array([0, 0, 1, 1, 1, 2])
+    sc = np.array([-1, 1, -1, 2, 2, -1])
+    si = np.cumsum(sc >= 0) - 1
+    S = int((sc >= 0).sum())
+    sb = np.where(sc >= 0, nW + sa, -1)
+    sn = np.where(sc >= 0, 2 * nW + si, -1)
+    A = np.array([np.eye(6) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
+    C = np.array([np.zeros((6, 6)) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
+    Bm = np.array([np.zeros((6, 6)) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
+    N = np.array([np.zeros((6, 6)) if c < 0 else np.eye(6) for c in sc])
+    Q = rng.normal(size=(S, 6, 6))
+    info = np.matmul(Q, Q.transpose(0, 2, 1)) + 0.5 * np.eye(6)
+    fm = FrameMap(2 * nW + S, [(sa, A), (sc, C), (sb, Bm), (sn, N)], (2 * nW, info))
+    obs = [(f, l) for f in range(sa.size) for l in range(nL) if rng.random() < 0.8]
+    w = np.array([o[0] for o in obs])
+    lm = np.array([o[1] for o in obs])
+    F = rng.normal(size=(w.size, 2, 10 + ng))
+    vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, fm)
+    nB = 2 * nW + S
+    D = 6 * nB + ng
+    J = np.zeros((2 * w.size, D + 3 * nL))
+    r = np.zeros(2 * w.size)
+    for i, (f, l) in enumerate(obs):
+        rows = slice(2 * i, 2 * i + 2)
+        for blk, M in fm.parts:
+            if blk[f] >= 0:
+                J[rows, 6 * blk[f]:6 * blk[f] + 6] += F[i, :, :6] @ M[f]
+        J[rows, 6 * nB:D] = F[i, :, 6:6 + ng]
+        J[rows, D + 3 * l:D + 3 * l + 3] = F[i, :, 6 + ng:9 + ng]
+        r[rows] = F[i, :, 9 + ng]
+    H, g = J.T @ J, -J.T @ r
+    sd = np.arange(6 * 2 * nW, 6 * nB)
+    x = np.r_[0:6 * 2 * nW, 6 * nB:D]
+    for j in range(S):
+        H[sd[6 * j:6 * j + 6, None], sd[None, 6 * j:6 * j + 6]] += info[j]
+    pts = np.arange(D, D + 3 * nL)
+    H[pts, pts] += LANDMARK_RIDGE
+    # the reference: eliminate points and errors densely
+    e = np.r_[sd, pts]
+    K = np.linalg.solve(H[np.ix_(e, e)], np.column_stack([H[np.ix_(e, x)], g[e]]))
+    Hr = H[np.ix_(x, x)] - H[np.ix_(x, e)] @ K[:, :-1]
+    gr = g[x] - H[np.ix_(x, e)] @ K[:, -1]
+    Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
+    np.testing.assert_allclose(Hv, Hr, atol=1e-9 * np.abs(Hr).max())
+    np.testing.assert_allclose(gv, gr, atol=1e-9 * np.abs(gr).max())
+    # the step: the reduced system plus a prior on the slots (the rest of the window), back
+    # substituted, equals the full system's solution
+    Hp = 3.0 * np.eye(x.size)
+    dx = np.linalg.solve(Hv + Hp, gv)
+    Hf = H.copy()
+    Hf[np.ix_(x, x)] += Hp
+    full = np.linalg.solve(Hf, g)
+    np.testing.assert_allclose(dx, full[x], atol=1e-9 * np.abs(full).max())
+    dP = VisionTerm.back_substitute(vis, dx)
+    np.testing.assert_allclose(dP.ravel(), full[pts], atol=1e-8 * np.abs(full).max())
+    # the clock-step test's shortcut equals its direct elimination with the errors too
+    vis["rows"] = (F, w, lm, nL)
+    vis["proj"] = fm
+    vis["schur"] = (*vis["full"], C_, Hinv)
+    newest = np.array([False, True, True])
+    for keep in (np.ones(w.size, bool), rng.random(w.size) < 0.85):
+        Hs, gs = VisionTerm.split_column_eliminated(vis, keep, newest, 1)
+        Hd, gd = VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, keep, newest, 1))[:2]
+        assert Hs.shape == (x.size + 1,) * 2
+        np.testing.assert_allclose(Hs, Hd, atol=1e-8 * np.abs(Hd).max())
+        np.testing.assert_allclose(gs, gd, atol=1e-8 * np.abs(gd).max())
+
+
+def test_satellite_noise_is_the_imus():
+    """A satellite's pose error from the IMU's white noise (noise_cov) against Monte Carlo:
+    2000 noisy copies of one 1 s motion (gyro ~1 rad/s, anisotropic noise 30x a MEMS's),
+    the satellite at 0.45 s; every covariance entry within 0.15 of its sigmas' product (the
+    sampling error is ~0.03; measured 0.07). Without the cross-covariance of the two
+    preintegrations the worst entry is 0.79 off, with GTSAM's rotation coordinates taken as
+    the right perturbation 0.38."""
+    rng = np.random.default_rng(0)
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(9.81)
+    qg, qa = 5e-3, 6e-2
+    Gd, Ad = np.array([1.0, 0.2, 0.5]), np.array([0.3, 1.0, 0.6])
+    params.setGyroscopeCovariance(qg ** 2 * np.diag(Gd))
+    params.setAccelerometerCovariance(qa ** 2 * np.diag(Ad))
+    params.setBiasOmegaCovariance(1e-14 * np.eye(3))
+    params.setBiasAccCovariance(1e-14 * np.eye(3))
+    params.setIntegrationCovariance(1e-16 * np.eye(3))
+    dt, nb, nc = 0.005, 90, 200
+    t = np.arange(nc) * dt
+    gyro = np.c_[0.8 * np.sin(2 * t), 0.5 + 0 * t, 1.2 * np.cos(1.5 * t)]
+    acc = np.c_[np.cos(t), 9.81 + 0.3 * np.sin(3 * t), 0.5 + 0 * t]
+    bias = gtsam.imuBias.ConstantBias()
+
+    def sat(gy, ac):
+        ab = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        ac_ = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        for k in range(nc):
+            ac_.integrateMeasurement(ac[k], gy[k], dt)
+            if k < nb:
+                ab.integrateMeasurement(ac[k], gy[k], dt)
+        return Satellite.make(_kf(1, nb * dt), 0, 2, ab, ac_, G, bias)
+
+    Ra = gtsam.Rot3.Expmap(np.array([0.3, -0.2, 1.0])).matrix()
+    pa, pc = np.array([1.0, 2.0, 3.0]), np.array([2.0, 1.0, 3.5])
+    s0 = sat(gyro, acc)
+    Rb0, pb0 = s0.pose(Ra, pa, pc)
+    E = []
+    for _ in range(2000):
+        s = sat(gyro + rng.normal(size=gyro.shape) * qg * np.sqrt(Gd / dt),
+                acc + rng.normal(size=acc.shape) * qa * np.sqrt(Ad / dt))
+        Rb, pb = s.pose(Ra, pa, pc)
+        E.append(np.r_[gtsam.Rot3.Logmap(gtsam.Rot3(Rb0.T @ Rb)), Rb0.T @ (pb - pb0)])
+    Cmc = np.cov(np.array(E).T)
+    Cm = np.linalg.inv(s0.noise_info())
+    sd = np.sqrt(np.diag(Cm))
+    assert np.abs((Cmc - Cm) / np.outer(sd, sd)).max() < 0.15
+
+
 @pytest.fixture(scope="module")
 def slalom(tmp_path_factory):
     d = tmp_path_factory.mktemp("sat") / "seq"
@@ -228,13 +358,18 @@ def test_satellites_keep_the_dropped_frames_td_information(slalom):
     """A 1.0 m/s slalom started in motion drops most frames as no keyframe; once the start
     window has closed (8 s here: satellites are made only after it) their observations kept
     as satellites pin td better (measured on these 12 s: sigma 1.97 ms without, 1.37 ms with
-    43 satellites), and its error is still a draw of its sigma (+1.08 / +0.12 ms)."""
+    43 satellites), and its error is still a draw of its sigma (+1.08 / +0.12 ms). With the
+    satellites' IMU noise modelled (window.satellites_imu_noise) they keep a little less
+    (measured: sigma 1.373 -> 1.377 ms; the IMU pins their poses ~8x better than the tracks)."""
     out = {}
-    for on in (False, True):
-        cfg = {"window": {"satellites": on}}
+    for on in (False, True, "noise"):
+        cfg = {"window": {"satellites": bool(on), "satellites_imu_noise": on == "noise"}}
         out[on] = run_sequence(slalom, slalom.parent / f"run_{on}", config=cfg, td_mode="online",
                                td_init_ms=0.0, progress=False)
-    off, on = out[False], out[True]
+    off, on, noisy = out[False], out[True], out["noise"]
+    assert noisy["counters"]["satellites"] == on["counters"]["satellites"]
+    assert 0.999 * on["td_sigma_s"] < noisy["td_sigma_s"] < 1.05 * on["td_sigma_s"], (noisy["td_sigma_s"], on["td_sigma_s"])
+    assert abs(noisy["td_final_s"] - TD) < 3 * noisy["td_sigma_s"]
     assert off["counters"]["satellites"] == 0
     assert 20 < on["counters"]["satellites"] < on["counters"]["frames_dropped_not_keyframe"]
     assert on["td_sigma_s"] < 0.8 * off["td_sigma_s"], (on["td_sigma_s"], off["td_sigma_s"])

@@ -306,6 +306,10 @@ class Estimator:
             return
         self._drop(b, a, c)
 
+    def _sats_on(self, t_newest: float) -> bool:
+        """Whether a frame dropped now becomes a satellite (the gates of _drop)."""
+        return self.use_sats and self.satgate.on and self.start.settled(t_newest)
+
     def _will_be_dropped(self) -> bool:
         """Whether select_keyframe will drop the newest frame when the next one arrives."""
         kc = self.cfg["window"]
@@ -317,7 +321,7 @@ class Estimator:
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
         self.counters.frames_dropped_not_keyframe += 1
         Pa = self.values.atPose3(X(a.id))
-        sat = self._rehang_and_make(b, a, c, self.use_sats and self.satgate.on and self.start.settled(c.t_state))
+        sat = self._rehang_and_make(b, a, c, self._sats_on(c.t_state))
         rel = Pa.between(self.values.atPose3(X(b.id)))
         rel_c = Pa.between(self.values.atPose3(X(c.id)))
         frac = (b.t_cam - a.t_cam) / max(c.t_cam - a.t_cam, 1e-9)
@@ -395,7 +399,7 @@ class Estimator:
         # (object ids: a restored snapshot's frames are other objects with the same ids)
         key = (tuple(id(kf) for kf in self.window), tuple(id(s) for s in self.sats), self._sat_version)
         if self._lay is None or self._lay[0] != key:
-            self._lay = (key, sat_layout(self.window, self.sats))
+            self._lay = (key, sat_layout(self.window, self.sats, bool(self.cfg["window"]["satellites_imu_noise"])))
         return self._lay[1]
 
     def _frame_list(self) -> list:
@@ -596,7 +600,9 @@ class Estimator:
             Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
             if not kept_at.size:
                 # every landmark eliminated: the clock-step test reuses this complement
-                vis["schur"] = (Hv, gv, C_, Hinv)
+                # (before the satellites' nuisance is eliminated: the test's extra column
+                # meets it too)
+                vis["schur"] = (*vis.get("full", (Hv, gv)), C_, Hinv)
             Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior",
                                                       jac_at=None if ja is None else ja[0])
             Hp, gp, cost_p = self._prior_system(values, off, N, memo=dx_memo)
@@ -925,8 +931,9 @@ class Estimator:
                 km, lrows = self._kept_rows(ob, off)
                 _, vis = self._vision(ob, self.values, P, mask_obs=at0, theta_free=theta_free,
                                       jac_at=ja)
-                H[np.ix_(vidx, vidx)] += vis["Hxx"]
-                g[vidx] += vis["gx"]
+                Hx, gx = VisionTerm.without_nuisance(vis)
+                H[np.ix_(vidx, vidx)] += Hx
+                g[vidx] += gx
                 VisionTerm.add_kept(H, g, VisionTerm.split_kept(vis, km)[1], vidx, lrows)
                 self._record_residuals(ob, P, at0)
         # pending chunks anchored at kf0 lose that observation and stay pending

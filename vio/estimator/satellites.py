@@ -19,9 +19,26 @@ position, so no velocity dims are needed (the vision system keeps its layout: th
 dims of the window slots plus the global dims) and nothing estimated is frozen in it: an
 earlier version took the relative pose from the estimate when the frame was dropped, and
 on motion starts that froze the estimate's own millimetres of error - td's whole signal at
-1 m/s is 1 mm per ms - into every satellite: td 6 sigma off at 6 s. The IMU's noise
-over a keyframe interval (~0.1 mm, ~0.1 mrad) is left out: it is well under a pixel. Each
-satellite observation's pose Jacobian is mapped onto its two frames' (FrameMap). The terms
+1 m/s is 1 mm per ms - into every satellite: td 6 sigma off at 6 s. Each satellite
+observation's pose Jacobian is mapped onto its two frames' (FrameMap).
+
+The IMU's noise in those terms is left out by default: a satellite's pose is taken as
+exact given its parents. Measured on a 1.0 m/s slalom (MEMS noise, gyro 1.7e-4 rad/s/sqrt(Hz)):
+the IMU pins a satellite's rotation relative to a 8x better than its 150 tracks do
+(information 2.3e8 against 3e7 per rad^2), its position ~1000x; modelled (noise_cov, a 6-dim
+pose error per satellite with that covariance, a nuisance of the vision system eliminated
+after the landmarks, VisionTerm.eliminate_landmarks; window.satellites_imu_noise) td's sigma
+moved 0.38 -> 0.37 ms with keyframes 3x apart (see below), at 6.5x the CPU. The ratio goes
+as 1 / the gyro density squared: for a noisier IMU the nuisance is there.
+
+Keyframes further apart while satellites are made (an experiment, not kept: kf_parallax_px
+and kf_max_interval_s x 2, 3, 4 once the first satellite could be made) span the window over
+more time at the same state count; td's sigma fell with it (1.0 m/s slalom motion starts,
+30 s: 0.69 -> 0.47 / 0.38 / 0.32 ms) but the errors did not follow: their NEES was 2.7 / 1.0
+/ 3.1 (6, 10, 8 seeds; 1.0 at 1x), and at 3x 2.45 on a 1.4 m/s slalom (10 seeds; one seed
++0.76 ms at sigma 0.23), errors mostly of one sign. Something in the satellites' model
+errs more the longer their interval - not the IMU noise above; maybe what pulls td in the
+first seconds after an initialisation (below). The terms
 follow a's bias (refreshed when it moves) and the instants (re-preintegrated at a re-cut);
 when c is dropped, the satellites hanging on it hang on the frame after it; a satellite
 leaves the window with a (marginalised with it, with a's chunks). Not across an IMU gap,
@@ -39,6 +56,7 @@ from typing import NamedTuple
 
 import gtsam
 import numpy as np
+import scipy.linalg
 
 from .window import Keyframe
 
@@ -59,6 +77,7 @@ class Satellite:
     t: float = 0.0
     bias_at: np.ndarray = None   # the bias (gtsam order [accel, gyro]) these terms are at
     Mb: np.ndarray = None   # d pose_b / d bias_a (6 x 6, see refresh)
+    info: np.ndarray = None  # information (6 x 6) of its pose's IMU noise (noise_info), own tangent
 
     def __deepcopy__(self, memo):
         """A snapshot's copy (Estimator.snapshot): the frame copied; the preintegrations
@@ -110,6 +129,14 @@ class Satellite:
             Mb[:3, k] = gtsam.Rot3.Logmap(gtsam.Rot3(self.dR.T @ dR2)) / eps
             Mb[3:, k] = self.dR.T @ (D2 - self.D) / eps      # R_b^T R_a dD
         self.Mb = Mb
+        self.info = None
+
+    def noise_info(self) -> np.ndarray:
+        """The information of its pose's IMU noise (noise_cov), computed when first asked
+        for after a refresh."""
+        if self.info is None:
+            self.info = np.linalg.inv(noise_cov(self.pim_ab, self.pim_ac))
+        return self.info
 
     def pose(self, Ra, pa, pc):
         """(R_b, p_b) from the parents' rotation R_a and positions p_a, p_c."""
@@ -124,6 +151,55 @@ class Satellite:
         (pose_maps for this one satellite)."""
         Ma, Mc = pose_maps(self.dR[None], self.D[None], np.array([self.f]), Ra[None], Rc[None])
         return Ma[0], Mc[0]
+
+
+# floors of a satellite's IMU noise (rad, m): its information stays finite on noise-free data
+NOISE_FLOOR = (1e-6, 1e-6)
+
+
+def noise_cov(pim_ab, pim_ac) -> np.ndarray:
+    """The covariance (6 x 6, the satellite's own tangent [rot, trans]) of its pose error
+    from the IMU's white noise, given its parents' states: R_b = R_a dR_ab errs by dR_ab's
+    error; p_b by R_a (e_p,ab - f e_p,ac), the position errors of the two preintegrations
+    (a's velocity is eliminated through p_c, so the error of dp_ac enters).
+
+    From GTSAM's own preintegration covariances (the estimator's noise model): the wheel's
+    preintegration is the tangent kind, its covariance is over [theta, p, v] with theta the
+    rotation vector of dR (Exp(theta + d) = Exp(theta) Exp(Jr d)) and p, v in a's frame
+    (checked against Monte Carlo in tests/test_satellites.py). The errors of the two
+    preintegrations share their first t seconds: with the left error phi (dR -> Exp(phi) dR)
+    and dp, dv in a's frame, the a -> c error is the a -> b error carried over b -> c:
+    phi_ac = phi, dv_ac = dv - [dv_ac - dv_ab]x phi, dp_ac = dp + (T - t) dv - [dp_ac - dp_ab -
+    dv_ab (T - t)]x phi (plus b -> c's own, independent). GTSAM has no cross-covariance of two
+    preintegrations, so it is written here. The noise within the a -> c IMU factor is
+    correlated with this and is taken as independent of it."""
+    t, T = pim_ab.deltaTij(), pim_ac.deltaTij()
+    f = float(t / max(T, 1e-9))
+    dR_ab, dR_ac = pim_ab.deltaRij(), pim_ac.deltaRij()
+
+    def left(pim, dR):
+        C = pim.preintMeasCov()[:9, :9]
+        Lm = np.eye(9)
+        Lm[:3, :3] = dR.matrix() @ gtsam.Rot3.ExpmapDerivative(gtsam.Rot3.Logmap(dR))
+        return Lm @ C @ Lm.T
+
+    Sx, Sy = left(pim_ab, dR_ab), left(pim_ac, dR_ac)
+    dp_ab, dv_ab = np.asarray(pim_ab.deltaPij()), np.asarray(pim_ab.deltaVij())
+    dp_ac, dv_ac = np.asarray(pim_ac.deltaPij()), np.asarray(pim_ac.deltaVij())
+    Phi = np.eye(9)                                   # [phi, p, v]: d(a->c error) / d(a->b error)
+    Phi[3:6, :3] = -gtsam.SO3.Hat(dp_ac - dp_ab - dv_ab * (T - t))
+    Phi[3:6, 6:9] = (T - t) * np.eye(3)
+    Phi[6:9, :3] = -gtsam.SO3.Hat(dv_ac - dv_ab)
+    Sxy = Sx @ Phi.T                                  # cov(a->b error, a->c error)
+    Ex = np.zeros((6, 9))
+    Ex[:3, :3] = Ex[3:, 3:6] = np.eye(3)
+    Ey = np.zeros((6, 9))
+    Ey[3:, 3:6] = f * np.eye(3)
+    Ce = Ex @ Sx @ Ex.T + Ey @ Sy @ Ey.T - Ex @ Sxy @ Ey.T - Ey @ Sxy.T @ Ex.T
+    Rt = np.kron(np.eye(2), dR_ab.matrix().T)         # a's frame -> b's tangent
+    Ce = Rt @ Ce @ Rt.T
+    Ce = 0.5 * (Ce + Ce.T)
+    return Ce + np.diag([NOISE_FLOOR[0] ** 2] * 3 + [NOISE_FLOOR[1] ** 2] * 3)
 
 
 def pose_maps(dR, D, f, Ra, Rc):
@@ -153,12 +229,28 @@ class FrameMap:
     A keyframe has one part (its pose, M = I); a satellite three (a's pose, c's pose, a's
     bias). Projects the vision's frame-level normal equations onto the blocks (VisionTerm)."""
 
-    def __init__(self, n_blocks: int, parts: list):
+    def __init__(self, n_blocks: int, parts: list, nuisance=None):
         self.nW = int(n_blocks)
         self.parts = parts                      # [(block (nF,) or -1, M (nF, 6, 6))]
         self.sa = parts[0][0]
         self.nF = int(self.sa.size)
         self.sat = parts[1][0] >= 0 if len(parts) > 1 else np.zeros(self.nF, bool)
+        # (first block, information (S, 6, 6)): blocks first .. first + S - 1 are the
+        # satellites' pose errors (a fourth part, M = I), eliminated after the landmarks
+        self.nuisance = nuisance
+
+    def nuisance_dims(self, ng: int):
+        """(x, s, Lam): the vision dims that stay (the slots' blocks and the ng global dims)
+        and the nuisance dims, and the nuisance's prior information (block diagonal); None
+        without nuisance."""
+        if self.nuisance is None:
+            return None
+        b0, info = self.nuisance
+        S = info.shape[0]
+        D = 6 * self.nW + ng
+        s = np.arange(6 * b0, 6 * (b0 + S))
+        x = np.r_[0:6 * b0, 6 * (b0 + S):D]
+        return x, s, scipy.linalg.block_diag(*info)
 
     def vec(self, x: np.ndarray) -> np.ndarray:
         """Frame-level pose vector (6 nF,) -> block-level (6 nW,): M^T x."""
@@ -191,9 +283,10 @@ class Layout(NamedTuple):
     bias_at: np.ndarray      # (S, 6) the bias the terms are at
     f: np.ndarray            # (S,)
     n_slots: int
+    info: np.ndarray | None  # (S, 6, 6) the satellites' IMU-noise information (None: exact)
 
 
-def layout(window: list, sats: list) -> Layout:
+def layout(window: list, sats: list, imu_noise: bool = True) -> Layout:
     items = [(kf.t_cam, kf.id, kf, w, -1) for w, kf in enumerate(window)]
     items += [(st.kf.t_cam, st.kf.id, st.kf, -1, j) for j, st in enumerate(sats)]
     items.sort(key=lambda x: (x[0], x[1]))
@@ -204,7 +297,7 @@ def layout(window: list, sats: list) -> Layout:
                   np.array([st.dR for st in sats]).reshape(-1, 3, 3), np.array([st.D for st in sats]).reshape(-1, 3),
                   np.array([st.G for st in sats]).reshape(-1, 3), np.array([st.Mb for st in sats]).reshape(-1, 6, 6),
                   np.array([st.bias_at for st in sats]).reshape(-1, 6), np.array([st.f for st in sats], float),
-                  len(window))
+                  len(window), np.array([st.noise_info() for st in sats]).reshape(-1, 6, 6) if imu_noise and sats else None)
 
 
 def frame_map(lay: Layout, Rs: np.ndarray) -> FrameMap:
@@ -227,7 +320,12 @@ def frame_map(lay: Layout, Rs: np.ndarray) -> FrameMap:
     m = si >= 0
     sa[m], sc[m], sb[m] = lay.pa[si[m]], lay.pc[si[m]], nW + lay.pa[si[m]]
     A[m], C[m], Bm[m] = Ma[si[m]], Mc[si[m]], lay.Mb[si[m]]
-    return FrameMap(2 * nW, [(sa, A), (sc, C), (sb, Bm)])
+    parts = [(sa, A), (sc, C), (sb, Bm)]
+    if lay.info is None:
+        return FrameMap(2 * nW, parts)
+    sn = np.where(m, 2 * nW + si, -1)
+    parts.append((sn, np.where(m[:, None, None], np.eye(6)[None], 0.0)))
+    return FrameMap(2 * nW + S, parts, (2 * nW, lay.info))
 
 
 def frame_poses(lay: Layout, Rs: np.ndarray, ps: np.ndarray, bias: np.ndarray | None = None):

@@ -14,6 +14,7 @@ window slot, global dims]. Must not touch: values, factors, the prior, the landm
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 
 from vio.factors.reprojection import reprojection
@@ -279,7 +280,10 @@ class VisionTerm:
         Hxx[P6:, P6:] = G[:ng, :ng]
         gx[:P6] = gp.ravel()
         gx[P6:] = -G[:ng, ng]
-        return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
+        vis = dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
+        if proj.nuisance is not None:
+            vis["nuis"] = proj.nuisance_dims(ng)
+        return vis
 
     @staticmethod
     def with_split_column(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int) -> dict:
@@ -310,6 +314,18 @@ class VisionTerm:
         share of the Schur complement being its own."""
         if "schur" not in vis:
             return VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, keep, newest, n_theta))[:2]
+        H, g = VisionTerm._split_column_full(vis, keep, newest, n_theta)
+        if "nuis" not in vis:
+            return H, g
+        # the satellites' pose errors last (their dims come before the extra column's)
+        x, sd, Lam = vis["nuis"]
+        D1 = H.shape[0]
+        return VisionTerm.eliminate_nuisance(H, g, (np.setdiff1d(np.arange(D1), sd), sd, Lam))[:2]
+
+    @staticmethod
+    def _split_column_full(vis: dict, keep: np.ndarray, newest: np.ndarray, n_theta: int):
+        """split_column_eliminated from the stored complement, before the satellites' pose
+        errors are eliminated."""
         F, w, lm, nL = vis["rows"]
         Hv, gv, C_, Hinv = vis["schur"]
         proj = vis.get("proj")
@@ -341,10 +357,21 @@ class VisionTerm:
             aff = np.isin(lm, np.unique(lm[~keep]))
             for mask, sign in ((aff, -1.0), (aff & keep, 1.0)):
                 if mask.any():
-                    Hs, gs, _ = VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, mask, newest, n_theta))
+                    Hs, gs, _ = VisionTerm.eliminate_landmarks(VisionTerm.with_split_column(vis, mask, newest, n_theta),
+                                                               nuisance=False)
                     H += sign * Hs
                     g += sign * gs
         return H, g
+
+    @staticmethod
+    def without_nuisance(vis: dict):
+        """(Hxx, gx) over the dims that stay (the satellites' pose errors dropped: those
+        observations taken with exact satellite poses); for the observations of kept
+        landmarks, which are dense variables and not eliminated first."""
+        if "nuis" not in vis:
+            return vis["Hxx"], vis["gx"]
+        x = vis["nuis"][0]
+        return vis["Hxx"][np.ix_(x, x)], vis["gx"][x]
 
     @staticmethod
     def split_kept(vis: dict, kept: np.ndarray):
@@ -355,7 +382,11 @@ class VisionTerm:
             return vis, (vis["Hll"][:0], vis["gl"][:0], vis["Bt"][:, :, :0])
         e = ~kept
         ve = dict(vis, Hll=vis["Hll"][e], gl=vis["gl"][e], Bt=vis["Bt"][:, :, e])
-        return ve, (vis["Hll"][kept], vis["gl"][kept], vis["Bt"][:, :, kept])
+        # a kept landmark's coupling with the satellites' pose errors is left out (its
+        # satellite observations as with exact poses: the nuisance is eliminated with the
+        # other landmarks, not in the dense system)
+        Bk = vis["Bt"][:, :, kept] if "nuis" not in vis else vis["Bt"][vis["nuis"][0]][:, :, kept]
+        return ve, (vis["Hll"][kept], vis["gl"][kept], Bk)
 
     @staticmethod
     def add_kept(H: np.ndarray, g: np.ndarray, blocks, vidx: np.ndarray, lrows: np.ndarray):
@@ -382,11 +413,14 @@ class VisionTerm:
         return Hll
 
     @staticmethod
-    def eliminate_landmarks(vis: dict, lam: float = 0.0, floor: float = 0.0, want_c: bool = False):
+    def eliminate_landmarks(vis: dict, lam: float = 0.0, floor: float = 0.0, want_c: bool = False,
+                            nuisance: bool = True):
         """Schur complement of the landmark blocks (damped by lam x their diagonal: the same
         damping back_substitute uses, so an LM step solves ONE damped system): the reduced
         (H, g) over the pose and global dims, and the landmark blocks' inverses (and with
-        want_c, C = B Hll^-1, (D, 3L) component-major)."""
+        want_c, C = B Hll^-1, (D, 3L) component-major). With satellites' pose errors (vis
+        "nuis") these are eliminated next (eliminate_nuisance), unless not `nuisance`; the
+        system before that is kept in vis["full"]."""
         Hll = VisionTerm.damped_landmark_blocks(vis, lam, floor)
         Hinv = inv3(Hll)
         Bt3 = vis["Bt"]                                           # (D,3,L)
@@ -398,9 +432,42 @@ class VisionTerm:
         for m in range(3):
             C_[:, m] = Bt3[:, 0] * Hinv[:, 0, m] + Bt3[:, 1] * Hinv[:, 1, m] + Bt3[:, 2] * Hinv[:, 2, m]
         C_ = C_.reshape(D, -1)
-        H = vis["Hxx"] - C_ @ Bt3.reshape(D, -1).T
+        B2 = Bt3.reshape(D, -1)
+        if "nuis" not in vis:
+            H = vis["Hxx"] - C_ @ B2.T
+        else:
+            # a satellite's pose error sees only its own frame's landmarks: its rows of B are
+            # sparse (~100 of the window's landmarks), so their products are sparse ones
+            # (dense, the (6 S)^2 x 3L product was most of a solve)
+            x, sd, _ = vis["nuis"]
+            Bs = scipy.sparse.csr_matrix(B2[sd])
+            Cs = scipy.sparse.csr_matrix(C_[sd])
+            H = np.empty((D, D))
+            H[np.ix_(x, x)] = vis["Hxx"][np.ix_(x, x)] - C_[x] @ B2[x].T
+            Hsx = vis["Hxx"][np.ix_(sd, x)] - Cs @ B2[x].T
+            H[np.ix_(sd, x)] = Hsx
+            H[np.ix_(x, sd)] = Hsx.T
+            H[np.ix_(sd, sd)] = vis["Hxx"][np.ix_(sd, sd)] - (Cs @ Bs.T).toarray()
         g = vis["gx"] - C_ @ vis["gl"].T.ravel()
+        if "nuis" in vis and nuisance:
+            vis["full"] = (H, g)
+            key = (lam, floor if lam else 0.0)
+            H, g, aux = VisionTerm.eliminate_nuisance(H, g, vis["nuis"])
+            vis.setdefault("nuis_aux", {})[key] = aux
         return (H, g, Hinv, C_) if want_c else (H, g, Hinv)
+
+    @staticmethod
+    def eliminate_nuisance(H: np.ndarray, g: np.ndarray, nuis):
+        """(H, g) over the dims x that stay, the satellites' pose errors s (prior information
+        Lam, zero mean) eliminated: H_xx - H_xs (H_ss + Lam)^-1 H_sx; and (the factor of
+        H_ss + Lam, H_sx, g_s) for their steps (back_substitute)."""
+        x, sd, Lam = nuis
+        cf = scipy.linalg.cho_factor(H[np.ix_(sd, sd)] + Lam, check_finite=False)
+        Hsx = H[np.ix_(sd, x)]
+        K = scipy.linalg.cho_solve(cf, np.column_stack([Hsx, g[sd]]), check_finite=False)
+        Hx = H[np.ix_(x, x)] - Hsx.T @ K[:, :-1]
+        gx = g[x] - Hsx.T @ K[:, -1]
+        return 0.5 * (Hx + Hx.T), gx, (cf, Hsx, g[sd])
 
     @staticmethod
     def back_substitute(vis: dict, dx_vis: np.ndarray, lam: float = 0.0, floor: float = 0.0) -> np.ndarray:
@@ -411,6 +478,17 @@ class VisionTerm:
         at lambda = 1, tests/test_reference_gtsam.py. Not damping the landmarks at all instead
         let weakly observed depths jump: 30x the chi-square rejections on a figure-8.)"""
         Bt3 = vis["Bt"]
+        if "nuis" in vis:
+            # the satellites' pose errors' step first, from the same elimination
+            key = (lam, floor if lam else 0.0)
+            if key not in vis.get("nuis_aux", {}):
+                VisionTerm.eliminate_landmarks(vis, lam, floor)
+            cf, Hsx, gs = vis["nuis_aux"][key]
+            x, sd, _ = vis["nuis"]
+            full = np.empty(Bt3.shape[0])
+            full[x] = dx_vis
+            full[sd] = scipy.linalg.cho_solve(cf, gs - Hsx @ dx_vis, check_finite=False)
+            dx_vis = full
         rhs = vis["gl"] - (dx_vis @ Bt3.reshape(Bt3.shape[0], -1)).reshape(3, -1).T   # (L,3)
         Hinv = inv3(VisionTerm.damped_landmark_blocks(vis, lam, floor))
         return np.matmul(Hinv, rhs[:, :, None])[:, :, 0]
