@@ -164,6 +164,30 @@ def test_frame_map_orders_frames_and_matches_each_satellite():
     np.testing.assert_array_equal(fm.frame_mask(np.array([False, True, True])), [0, 0, 0, 1, 1, 1])
 
 
+def _random_system(rng, fm, nW, nL, ng, p_seen):
+    """Random whitened rows of observations (each frame of fm sees each of nL landmarks with
+    probability p_seen), their mapped vision blocks, and the dense reference: J over
+    [fm's blocks | ng global dims | points] (each frame's pose Jacobian times M on each of
+    its parts) and the residuals r."""
+    obs = [(f, l) for f in range(fm.nF) for l in range(nL) if rng.random() < p_seen]
+    w = np.array([o[0] for o in obs])
+    lm = np.array([o[1] for o in obs])
+    F = rng.normal(size=(w.size, 2, 10 + ng))
+    vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, fm)
+    D = 6 * fm.nW + ng
+    J = np.zeros((2 * w.size, D + 3 * nL))
+    r = np.zeros(2 * w.size)
+    for i, (f, l) in enumerate(obs):
+        rows = slice(2 * i, 2 * i + 2)
+        for blk, M in fm.parts:
+            if blk[f] >= 0:
+                J[rows, 6 * blk[f]:6 * blk[f] + 6] += F[i, :, :6] @ M[f]
+        J[rows, 6 * fm.nW:D] = F[i, :, 6:6 + ng]
+        J[rows, D + 3 * l:D + 3 * l + 3] = F[i, :, 6 + ng:9 + ng]
+        r[rows] = F[i, :, 9 + ng]
+    return w, lm, F, vis, J, r, D
+
+
 def test_mapped_normal_equations_equal_the_dense_chain_rule():
     """Random whitened rows over frames; the mapped blocks must be the normal equations of
     the stacked Jacobian [J A on slot a + J C on slot c | J_glob | J_point | r]."""
@@ -178,24 +202,7 @@ def test_mapped_normal_equations_equal_the_dense_chain_rule():
     C = np.array([np.zeros((6, 6)) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
     Bm = np.array([np.zeros((6, 6)) if c < 0 else rng.normal(size=(6, 6)) for c in sc])
     fm = FrameMap(2 * nW, [(sa, A), (sc, C), (sb, Bm)])
-    nB = 2 * nW
-    obs = [(f, l) for f in range(sa.size) for l in range(nL) if rng.random() < 0.7]
-    w = np.array([o[0] for o in obs])
-    lm = np.array([o[1] for o in obs])
-    F = rng.normal(size=(w.size, 2, 10 + ng))
-    vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, fm)
-    D = 6 * nB + ng
-    J = np.zeros((2 * w.size, D + 3 * nL))
-    r = np.zeros(2 * w.size)
-    for i, (f, l) in enumerate(obs):
-        rows = slice(2 * i, 2 * i + 2)
-        J[rows, 6 * sa[f]:6 * sa[f] + 6] += F[i, :, :6] @ A[f]
-        if sc[f] >= 0:
-            J[rows, 6 * sc[f]:6 * sc[f] + 6] += F[i, :, :6] @ C[f]
-            J[rows, 6 * sb[f]:6 * sb[f] + 6] += F[i, :, :6] @ Bm[f]
-        J[rows, 6 * nB:D] = F[i, :, 6:6 + ng]
-        J[rows, D + 3 * l:D + 3 * l + 3] = F[i, :, 6 + ng:9 + ng]
-        r[rows] = F[i, :, 9 + ng]
+    w, lm, F, vis, J, r, D = _random_system(rng, fm, nW, nL, ng, 0.7)
     H, g = J.T @ J, -J.T @ r
     np.testing.assert_allclose(vis["Hxx"], H[:D, :D], atol=1e-10)
     np.testing.assert_allclose(vis["gx"], g[:D], atol=1e-10)
@@ -244,23 +251,8 @@ def test_satellite_errors_are_eliminated_as_in_the_dense_system():
     Q = rng.normal(size=(S, 6, 6))
     info = np.matmul(Q, Q.transpose(0, 2, 1)) + 0.5 * np.eye(6)
     fm = FrameMap(2 * nW + S, [(sa, A), (sc, C), (sb, Bm), (sn, N)], (2 * nW, info))
-    obs = [(f, l) for f in range(sa.size) for l in range(nL) if rng.random() < 0.8]
-    w = np.array([o[0] for o in obs])
-    lm = np.array([o[1] for o in obs])
-    F = rng.normal(size=(w.size, 2, 10 + ng))
-    vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, fm)
-    nB = 2 * nW + S
-    D = 6 * nB + ng
-    J = np.zeros((2 * w.size, D + 3 * nL))
-    r = np.zeros(2 * w.size)
-    for i, (f, l) in enumerate(obs):
-        rows = slice(2 * i, 2 * i + 2)
-        for blk, M in fm.parts:
-            if blk[f] >= 0:
-                J[rows, 6 * blk[f]:6 * blk[f] + 6] += F[i, :, :6] @ M[f]
-        J[rows, 6 * nB:D] = F[i, :, 6:6 + ng]
-        J[rows, D + 3 * l:D + 3 * l + 3] = F[i, :, 6 + ng:9 + ng]
-        r[rows] = F[i, :, 9 + ng]
+    w, lm, F, vis, J, r, D = _random_system(rng, fm, nW, nL, ng, 0.8)
+    nB = fm.nW
     H, g = J.T @ J, -J.T @ r
     sd = np.arange(6 * 2 * nW, 6 * nB)
     x = np.r_[0:6 * 2 * nW, 6 * nB:D]
