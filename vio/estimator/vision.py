@@ -451,9 +451,8 @@ class VisionTerm:
         g = vis["gx"] - C_ @ vis["gl"].T.ravel()
         if "nuis" in vis and nuisance:
             vis["full"] = (H, g)
-            key = (lam, floor if lam else 0.0)
             H, g, aux = VisionTerm.eliminate_nuisance(H, g, vis["nuis"])
-            vis.setdefault("nuis_aux", {})[key] = aux
+            vis.setdefault("nuis_aux", {})[_damping_key(lam, floor)] = aux
         return (H, g, Hinv, C_) if want_c else (H, g, Hinv)
 
     @staticmethod
@@ -480,7 +479,7 @@ class VisionTerm:
         Bt3 = vis["Bt"]
         if "nuis" in vis:
             # the satellites' pose errors' step first, from the same elimination
-            key = (lam, floor if lam else 0.0)
+            key = _damping_key(lam, floor)
             if key not in vis.get("nuis_aux", {}):
                 VisionTerm.eliminate_landmarks(vis, lam, floor)
             cf, Hsx, gs = vis["nuis_aux"][key]
@@ -558,6 +557,11 @@ class VisionTerm:
                            want_jacobians=False)
         return np.column_stack([ob["t_cam"][sel], ob["track_id"][sel], ob["row"][sel],
                                 ob["z"][sel], ob["v"][sel], lin.r, lin.depth])
+
+
+def _damping_key(lam: float, floor: float) -> tuple:
+    """Which damped elimination a nuisance step belongs to (the floor acts only with lam)."""
+    return (lam, floor if lam else 0.0)
 
 
 def predicted_image_velocity(ws, P_w, Rs, ps, vw, om, Tbc):
