@@ -61,7 +61,7 @@ def test_satellite_pose_is_the_imus_whatever_the_velocity():
     for va in (np.zeros(3), np.array([1.5, -0.3, 0.2]), rng.normal(size=3) * 5):
         nav = gtsam.NavState(Pa, va)
         pb, pc = ab.predict(nav, bias), ac.predict(nav, bias)
-        Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), np.asarray(pc.position()))
+        Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), pc.attitude().matrix(), np.asarray(pc.position()))
         np.testing.assert_allclose(Rb, pb.attitude().matrix(), atol=1e-12)
         np.testing.assert_allclose(p_b, np.asarray(pb.position()), atol=1e-10)
         np.testing.assert_allclose(s.velocity(Pa.rotation().matrix(), va), np.asarray(pb.velocity()), atol=1e-10)
@@ -70,52 +70,90 @@ def test_satellite_pose_is_the_imus_whatever_the_velocity():
     s.refresh(b2)
     nav = gtsam.NavState(Pa, np.array([0.4, 0.1, 0.0]))
     pb, pc = ab.predict(nav, b2), ac.predict(nav, b2)
-    Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), np.asarray(pc.position()))
+    Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), pc.attitude().matrix(), np.asarray(pc.position()))
     np.testing.assert_allclose(p_b, np.asarray(pb.position()), atol=1e-10)
     np.testing.assert_allclose(Rb, pb.attitude().matrix(), atol=1e-12)
 
 
+def _parents(rng, ac, bias, rot_err=1e-3):
+    """a's pose at random, c's the IMU's prediction from it turned by rot_err rad (the
+    window's estimate disagrees with the gyro by that much; ~1e-4 in a run)."""
+    Pa = _pose(rng)
+    pc = ac.predict(gtsam.NavState(Pa, rng.normal(size=3)), bias)
+    Rc = pc.attitude().matrix() @ gtsam.Rot3.Expmap(rng.normal(size=3) * rot_err / np.sqrt(3)).matrix()
+    return Pa, gtsam.Pose3(gtsam.Rot3(Rc), pc.position())
+
+
 def test_satellite_bias_map_is_its_pose_derivative():
     """Mb: the satellite's pose change (its tangent) per unit change of a's bias, against
-    the pose from terms refreshed at a changed bias."""
+    the pose from terms refreshed at a changed bias (parents 1e-3 rad off the gyro: Mb is
+    first order in that). The bridge cancels most of the gyro bias's turn: what is left is
+    the ramp's bend while the body turns."""
     rng = np.random.default_rng(4)
     a, b, c, ab, ac, bias, s = _satellite(rng)
-    Pa, Pc = _pose(rng), _pose(rng)
-    Ra = Pa.rotation().matrix()
-    Rb, pb = s.pose(Ra, Pa.translation(), Pc.translation())
+    Pa, Pc = _parents(rng, ac, bias)
+    Ra, Rc = Pa.rotation().matrix(), Pc.rotation().matrix()
+    Rb, pb = s.pose(Ra, Pa.translation(), Rc, Pc.translation())
     P0 = gtsam.Pose3(gtsam.Rot3(Rb), pb)
     Mb = s.Mb.copy()
     for k, eps in enumerate((1e-2,) * 3 + (1e-3,) * 3):
         bv = bias.vector().copy()
         bv[k] += eps
         s.refresh(gtsam.imuBias.ConstantBias(bv[:3], bv[3:]))
-        R, p = s.pose(Ra, Pa.translation(), Pc.translation())
+        R, p = s.pose(Ra, Pa.translation(), Rc, Pc.translation())
         d = P0.localCoordinates(gtsam.Pose3(gtsam.Rot3(R), p)) / eps
-        np.testing.assert_allclose(d, Mb[:, k], rtol=1e-3, atol=1e-6)
+        # atol: Mb leaves out u (the bridge's turn, f x 1e-3 rad) against dR_ab's own bias
+        # derivative (~t = 0.13 s): 4e-4 x 0.13 = 5e-5
+        np.testing.assert_allclose(d, Mb[:, k], rtol=2e-3, atol=1e-4)
     assert np.abs(Mb[3:, :3]).max() > 1e-3          # accel bias moves the position
     assert np.abs(Mb[:3, :3]).max() == 0            # ... not the rotation
 
 
+def test_satellite_rotation_is_bridged_between_its_parents():
+    """A gyro bias error is a rotation ramp from a. With a and c at the truth, the satellite
+    refreshed at a wrong gyro bias (0.02 rad/s) keeps its rotation to the bridge's remainder
+    (measured 0.8 % of it: the ramp is not straight while the body turns at ~1 rad/s), not the
+    ramp's t x 0.02 rad = 2.6e-3 rad that R_a dR_ab alone would carry."""
+    rng = np.random.default_rng(5)
+    a, b, c, ab, ac, bias, s = _satellite(rng)
+    Pa = _pose(rng)
+    nav = gtsam.NavState(Pa, np.array([0.5, -0.2, 0.1]))
+    true_b, true_c = ab.predict(nav, bias), ac.predict(nav, bias)
+    dg = np.array([0.02, -0.01, 0.012])
+    s.refresh(gtsam.imuBias.ConstantBias(bias.accelerometer(), bias.gyroscope() + 0.02 * dg / np.linalg.norm(dg)))
+    Ra, Rb_true = Pa.rotation().matrix(), true_b.attitude().matrix()
+    Rb, _ = s.pose(Ra, Pa.translation(), true_c.attitude().matrix(), np.asarray(true_c.position()))
+    err = np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(Rb_true.T @ Rb)))
+    unbridged = np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(Rb_true.T @ Ra @ s.dR)))
+    assert unbridged > 2e-3
+    assert err < 0.03 * unbridged, (err, unbridged)        # measured 0.008
+
+
 def test_satellite_maps_are_its_pose_derivatives():
+    """Ma, Mc against numerical derivatives, with the parents far from the IMU (any
+    rotations: the maps are exact) and near it (the bridge: c's rotation moves b's by the
+    time fraction)."""
     rng = np.random.default_rng(1)
     a, b, c, ab, ac, bias, s = _satellite(rng)
-    Pa, Pc = _pose(rng), _pose(rng)
-    Rb, pb = s.pose(Pa.rotation().matrix(), Pa.translation(), Pc.translation())
-    Ma, Mc = s.maps(Pa.rotation().matrix(), Pc.rotation().matrix())
-    P0 = gtsam.Pose3(gtsam.Rot3(Rb), pb)
-    eps = 1e-6
-    for M, which in ((Ma, "a"), (Mc, "c")):
-        J = np.zeros((6, 6))
-        for k in range(6):
-            d = np.zeros(6)
-            d[k] = eps
-            A = Pa.retract(d) if which == "a" else Pa
-            C = Pc.retract(d) if which == "c" else Pc
-            R, p = s.pose(A.rotation().matrix(), A.translation(), C.translation())
-            J[:, k] = P0.localCoordinates(gtsam.Pose3(gtsam.Rot3(R), p)) / eps
-        np.testing.assert_allclose(J, M, atol=1e-7)
-    # the rotation follows a only, the position both ends by the time fraction
-    assert np.abs(Mc[:3]).max() == 0 and np.abs(Mc[3:, :3]).max() == 0
+    for Pa, Pc in ((_pose(rng), _pose(rng)), _parents(rng, ac, bias)):
+        Rb, pb = s.pose(Pa.rotation().matrix(), Pa.translation(), Pc.rotation().matrix(), Pc.translation())
+        Ma, Mc = s.maps(Pa.rotation().matrix(), Pc.rotation().matrix())
+        P0 = gtsam.Pose3(gtsam.Rot3(Rb), pb)
+        eps = 1e-6
+        for M, which in ((Ma, "a"), (Mc, "c")):
+            J = np.zeros((6, 6))
+            for k in range(6):
+                d = np.zeros(6)
+                d[k] = eps
+                A = Pa.retract(d) if which == "a" else Pa
+                C = Pc.retract(d) if which == "c" else Pc
+                R, p = s.pose(A.rotation().matrix(), A.translation(), C.rotation().matrix(), C.translation())
+                J[:, k] = P0.localCoordinates(gtsam.Pose3(gtsam.Rot3(R), p)) / eps
+            np.testing.assert_allclose(J, M, atol=2e-6)
+        # the position follows both ends by the time fraction, the rotation not c's position
+        assert np.abs(Mc[3:, :3]).max() == 0 and np.abs(Mc[:3, 3:]).max() == 0
+    # near the IMU, c's rotation moves b's by f (in b's frame: dR_bc)
+    np.testing.assert_allclose(Mc[:3, :3], s.f * s.dR.T @ s.dRc, atol=2e-3)
 
 
 def test_frame_map_orders_frames_and_matches_each_satellite():
@@ -150,7 +188,7 @@ def test_frame_map_orders_frames_and_matches_each_satellite():
     for i, f in enumerate(frames):
         if f.id in by:
             s = by[f.id]
-            Rb, pb = s.pose(Rs[slot[s.a]], ps[slot[s.a]], ps[slot[s.c]])
+            Rb, pb = s.pose(Rs[slot[s.a]], ps[slot[s.a]], Rs[slot[s.c]], ps[slot[s.c]])
             Ma, Mc = s.maps(Rs[slot[s.a]], Rs[slot[s.c]])
             np.testing.assert_allclose(A[i], Ma, atol=1e-12)
             np.testing.assert_allclose(C[i], Mc, atol=1e-12)
@@ -325,12 +363,13 @@ def test_satellite_noise_is_the_imus():
     Ra = gtsam.Rot3.Expmap(np.array([0.3, -0.2, 1.0])).matrix()
     pa, pc = np.array([1.0, 2.0, 3.0]), np.array([2.0, 1.0, 3.5])
     s0 = sat(gyro, acc)
-    Rb0, pb0 = s0.pose(Ra, pa, pc)
+    Rc = Ra @ s0.dRc                    # the window's c agrees with the noise-free gyro
+    Rb0, pb0 = s0.pose(Ra, pa, Rc, pc)
     E = []
     for _ in range(2000):
         s = sat(gyro + rng.normal(size=gyro.shape) * qg * np.sqrt(Gd / dt),
                 acc + rng.normal(size=acc.shape) * qa * np.sqrt(Ad / dt))
-        Rb, pb = s.pose(Ra, pa, pc)
+        Rb, pb = s.pose(Ra, pa, Rc, pc)
         E.append(np.r_[gtsam.Rot3.Logmap(gtsam.Rot3(Rb0.T @ Rb)), Rb0.T @ (pb - pb0)])
     Cmc = np.cov(np.array(E).T)
     Cm = np.linalg.inv(s0.noise_info())
@@ -352,18 +391,24 @@ def test_satellites_keep_the_dropped_frames_td_information(slalom):
     as satellites pin td better (measured on these 12 s: sigma 1.97 ms without, 1.37 ms with
     43 satellites), and its error is still a draw of its sigma (+1.08 / +0.12 ms). With the
     satellites' IMU noise modelled (window.satellites_imu_noise) they keep a little less
-    (measured: sigma 1.373 -> 1.377 ms; the IMU pins their poses ~8x better than the tracks)."""
+    (measured: sigma 1.373 -> 1.377 ms; the IMU pins their poses ~8x better than the tracks).
+    With keyframes 3x further apart while satellites are made (window.satellites_kf_factor,
+    the default) more frames are dropped, and td is still within 3 sigma."""
     out = {}
-    for on in (False, True, "noise"):
-        cfg = {"window": {"satellites": bool(on), "satellites_imu_noise": on == "noise"}}
-        out[on] = run_sequence(slalom, slalom.parent / f"run_{on}", config=cfg, td_mode="online",
+    for on in (False, "x1", "noise", True):
+        w = {"satellites": bool(on), "satellites_imu_noise": on == "noise"}
+        if on in ("x1", "noise"):
+            w["satellites_kf_factor"] = 1.0
+        out[on] = run_sequence(slalom, slalom.parent / f"run_{on}", config={"window": w}, td_mode="online",
                                td_init_ms=0.0, progress=False)
-    off, on, noisy = out[False], out[True], out["noise"]
+    off, on, noisy, x3 = out[False], out["x1"], out["noise"], out[True]
     assert noisy["counters"]["satellites"] == on["counters"]["satellites"]
     assert 0.999 * on["td_sigma_s"] < noisy["td_sigma_s"] < 1.05 * on["td_sigma_s"], (noisy["td_sigma_s"], on["td_sigma_s"])
-    assert abs(noisy["td_final_s"] - TD) < 3 * noisy["td_sigma_s"]
     assert off["counters"]["satellites"] == 0
     assert 20 < on["counters"]["satellites"] < on["counters"]["frames_dropped_not_keyframe"]
     assert on["td_sigma_s"] < 0.8 * off["td_sigma_s"], (on["td_sigma_s"], off["td_sigma_s"])
-    for s in (off, on):
+    # 4 s of satellites at 20 Hz: ~13 keyframes at x1, ~5 at x3 (measured 6 more dropped)
+    assert x3["counters"]["frames_dropped_not_keyframe"] >= on["counters"]["frames_dropped_not_keyframe"] + 4
+    assert x3["counters"]["satellites"] >= on["counters"]["satellites"] + 4
+    for s in (off, on, noisy, x3):
         assert abs(s["td_final_s"] - TD) < 3 * s["td_sigma_s"], (s["td_final_s"], s["td_sigma_s"])

@@ -301,7 +301,7 @@ class Estimator:
         a, b, c = self.window[-3], self.window[-2], self.window[-1]
         if b.is_keyframe is not None:
             return
-        if keep_as_keyframe(a, b, kc, self.focal, self.start.min_interval_s(len(self.window), b.t_state)):
+        if keep_as_keyframe(a, b, self._kf_policy(), self.focal, self.start.min_interval_s(len(self.window), b.t_state)):
             b.is_keyframe = True
             return
         self._drop(b, a, c)
@@ -310,12 +310,29 @@ class Estimator:
         """Whether a frame dropped now becomes a satellite (the gates of _drop)."""
         return self.use_sats and self.satgate.on and self.start.settled(t_newest)
 
+    def _kf_policy(self) -> dict:
+        """The keyframe policy's settings now: while dropped frames become satellites their
+        observations stay, so keyframes may be window.satellites_kf_factor further apart
+        (the window spans more time at the same number of states). Not within
+        window.start_span_s of a clock step's onset, either side of it (the rolled-back
+        frames before it, dropped at 3x the spacing, were written up to 0.085 m off on a
+        3.4 m/s slalom, 0.027 m at 1x; the start after an initialisation has no satellites
+        at all)."""
+        kc = self.cfg["window"]
+        k = float(kc["satellites_kf_factor"])
+        t = self.window[-1].t_state
+        if k == 1.0 or not self._sats_on(t) or any(
+                abs(t - float(st["onset_t_cam_s"])) < float(kc["start_span_s"]) for st in self.clock.steps):
+            return kc
+        return {**kc, "kf_parallax_px": k * float(kc["kf_parallax_px"]),
+                "kf_max_interval_s": k * float(kc["kf_max_interval_s"])}
+
     def _will_be_dropped(self) -> bool:
         """Whether select_keyframe will drop the newest frame when the next one arrives."""
         kc = self.cfg["window"]
         if len(self.window) < 2 or float(kc["kf_parallax_px"]) <= 0 or self.window[-1].is_keyframe:
             return False
-        return not keep_as_keyframe(self.window[-2], self.window[-1], kc, self.focal,
+        return not keep_as_keyframe(self.window[-2], self.window[-1], self._kf_policy(), self.focal,
                                     self.start.min_interval_s(len(self.window) + 1, self.window[-1].t_state))
 
     def _drop(self, b: Keyframe, a: Keyframe, c: Keyframe):
@@ -452,6 +469,7 @@ class Estimator:
     def _predicted_velocity(self, ws, P_w):
         frames = self._frame_list()
         Rs, ps = self._frame_poses(self.values)
+        Rk = win.pose_arrays(self.values, self.window)[0]
         slot = {kf.id: w for w, kf in enumerate(self.window)}
         sat = {s.kf.id: s for s in self.sats}
         vk = [np.asarray(self.values.atVector(V(kf.id))) for kf in self.window]
@@ -464,7 +482,7 @@ class Estimator:
                 vw[w] = vk[slot[kf.id]]
             else:
                 a = slot[s.a]
-                vw[w] = s.velocity(Rs[w] @ s.dR.T, vk[a])
+                vw[w] = s.velocity(Rk[a], vk[a])
             rates = self.imu_term.body_rates(kf.t_state, self.values.atConstantBias(B(parent.id)))
             if rates is not None:
                 om[w] = rates[0]

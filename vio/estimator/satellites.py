@@ -10,35 +10,45 @@ keyframes' only (the window's structure then; its run's sigma 1.05 ms).
 A satellite keeps its observations without becoming a state: its pose is the IMU's, given
 the two window frames around it, a (the keyframe before) and c (the frame after):
 
-    R_b = R_a dR_ab
+    R_b = R_a dR_ab Exp(f dR_bc delta),   delta = Log(dR_ac^T R_a^T R_c)
     p_b = (1 - f) p_a + f p_c + R_a (dp_ab - f dp_ac) + 1/2 g t (t - T)
 
 with the preintegrated deltas dR, dp from a's instant to b's (t) and to c's (T), f = t / T.
-This is p_b = p_a + v_a t + 1/2 g t^2 + R_a dp_ab with a's velocity eliminated through c's
-position, so no velocity dims are needed (the vision system keeps its layout: the pose
+The position is p_b = p_a + v_a t + 1/2 g t^2 + R_a dp_ab with a's velocity eliminated
+through c's position; the rotation is bridged the same way: the gyro's disagreement with the
+window over a -> c (delta) is shared out by the time fraction (bridged_rotations). So no
+velocity dims are needed (the vision system keeps its layout: the pose
 dims of the window slots plus the global dims) and nothing estimated is frozen in it: an
 earlier version took the relative pose from the estimate when the frame was dropped, and
 on motion starts that froze the estimate's own millimetres of error - td's whole signal at
 1 m/s is 1 mm per ms - into every satellite: td 6 sigma off at 6 s. Each satellite
 observation's pose Jacobian is mapped onto its two frames' (FrameMap).
 
-The IMU's noise in those terms is left out by default: a satellite's pose is taken as
-exact given its parents. Measured on a 1.0 m/s slalom (MEMS noise, gyro 1.7e-4 rad/s/sqrt(Hz)):
-the IMU pins a satellite's rotation relative to a 8x better than its 150 tracks do
-(information 2.3e8 against 3e7 per rad^2), its position ~1000x; modelled (noise_cov, a 6-dim
-pose error per satellite with that covariance, a nuisance of the vision system eliminated
-after the landmarks, VisionTerm.eliminate_landmarks; window.satellites_imu_noise) td's sigma
-moved 0.38 -> 0.37 ms with keyframes 3x apart (see below), at 6.5x the CPU. The ratio goes
-as 1 / the gyro density squared: for a noisier IMU the nuisance is there.
+Why the rotation is bridged: the gyro's error from a is a random walk plus a bias error's
+ramp, and the window's R_c knows where it ended; R_a dR_ab alone carried all of it into b.
+With keyframes 3x further apart (1.5 s) the walk alone reaches 2e-4 rad at b, what 0.4 ms
+of td turns the image by at 0.5 rad/s, shared by every satellite of the interval: td took it
+up. Measured on a 1.0 m/s slalom motion start (30 s, keyframes 3x apart, IMU noise only and
+no pixel noise, 6 seeds): td error RMS 0.58 ms unbridged (0.40 without satellites), 0.38
+bridged; with pixel noise only 0.32, and with neither 0.00005 ms (the model is exact).
 
-Keyframes further apart while satellites are made (an experiment, not kept: kf_parallax_px
-and kf_max_interval_s x 2, 3, 4 once the first satellite could be made) span the window over
-more time at the same state count; td's sigma fell with it (1.0 m/s slalom motion starts,
-30 s: 0.69 -> 0.47 / 0.38 / 0.32 ms) but the errors did not follow: their NEES was 2.7 / 1.0
-/ 3.1 (6, 10, 8 seeds; 1.0 at 1x), and at 3x 2.45 on a 1.4 m/s slalom (10 seeds; one seed
-+0.76 ms at sigma 0.23), errors mostly of one sign. Something in the satellites' model
-errs more the longer their interval - not the IMU noise above; maybe what pulls td in the
-first seconds after an initialisation (below). The terms
+The IMU's remaining noise given both parents is left out by default: a satellite's pose is
+taken as exact given them. Measured before the bridge on a 1.0 m/s slalom (MEMS noise, gyro
+1.7e-4 rad/s/sqrt(Hz)): the IMU pins a satellite's rotation relative to a 8x better than
+its 150 tracks do (information 2.3e8 against 3e7 per rad^2), its position ~1000x; modelled
+(noise_cov, a 6-dim pose error per satellite with that covariance, a nuisance of the vision
+system eliminated after the landmarks, VisionTerm.eliminate_landmarks;
+window.satellites_imu_noise) td's sigma moved 0.38 -> 0.37 ms with keyframes 3x apart, at
+6.5x the CPU, and the error did not move (+0.64 -> +0.60, +0.83 -> +0.84 ms on two seeds of
+the IMU-noise-only case above: independent errors per satellite are not the shared walk).
+The ratio goes as 1 / the gyro density squared: for a noisier IMU the nuisance is there.
+
+Keyframes further apart while satellites are made (window.satellites_kf_factor, kf_parallax_px
+and kf_max_interval_s x it once satellites are made) span the window over more time at the
+same state count. Unbridged, td's sigma fell with it (1.0 m/s slalom motion starts, 30 s,
+x 1 / 2 / 3 / 4: 0.69 / 0.47 / 0.38 / 0.32 ms) but the errors did not follow (NEES 1.0 /
+2.7 / 1.0 / 3.1, errors mostly of one sign). Bridged (10 seeds): x1 |td err| 0.53 ms, sigma
+0.71, NEES 0.91; x3 0.29 ms, sigma 0.50, NEES 0.42; x4 0.29 ms, sigma 0.48 (6 seeds). The terms
 follow a's bias (refreshed when it moves) and the instants (re-preintegrated at a re-cut);
 when c is dropped, the satellites hanging on it hang on the frame after it; a satellite
 leaves the window with a (marginalised with it, with a's chunks). Not across an IMU gap,
@@ -57,6 +67,7 @@ from typing import NamedTuple
 import gtsam
 import numpy as np
 import scipy.linalg
+from scipy.spatial.transform import Rotation
 
 from .window import Keyframe
 
@@ -70,7 +81,8 @@ class Satellite:
     pim_ac: object
     gravity: np.ndarray
     f: float = 0.0          # t / T: b's time fraction from a to c
-    dR: np.ndarray = None   # R_a^T R_b
+    dR: np.ndarray = None   # dR_ab: the IMU's rotation from a to b (b's rotation is R_a dR_ab bridged, pose)
+    dRc: np.ndarray = None  # dR_ac: ... from a to c
     D: np.ndarray = None    # dp_ab - f dp_ac (a's body frame)
     G: np.ndarray = None    # 1/2 g t (t - T) (world)
     dV: np.ndarray = None   # dv_ab (a's body frame)
@@ -93,7 +105,7 @@ class Satellite:
         return s
 
     def _terms(self, bias):
-        """(dR, D, dV) at a bias (GTSAM's bias-corrected prediction from an identity state:
+        """(dR_ab, dR_ac, D, dV) at a bias (GTSAM's bias-corrected prediction from an identity state:
         p_j = p_i + v_i dt + 1/2 g dt^2 + R_i dp, v_j = v_i + g dt + R_i dv)."""
         g = self.gravity
         nav = gtsam.NavState()
@@ -103,7 +115,8 @@ class Satellite:
         f = float(t / max(T, 1e-9))
         dp_ab = np.asarray(pb.position()) - 0.5 * g * t * t
         dp_ac = np.asarray(pc.position()) - 0.5 * g * T * T
-        return pb.attitude().matrix(), dp_ab - f * dp_ac, np.asarray(pb.velocity()) - g * t
+        return (pb.attitude().matrix(), pc.attitude().matrix(), dp_ab - f * dp_ac,
+                np.asarray(pb.velocity()) - g * t)
 
     def refresh(self, bias):
         """The IMU terms at a's bias now, and Mb: the satellite's pose perturbation (its own
@@ -118,15 +131,21 @@ class Satellite:
         self.t = t
         self.f = float(t / max(T, 1e-9))
         self.G = 0.5 * self.gravity * t * (t - T)
-        self.dR, self.D, self.dV = self._terms(bias)
+        self.dR, self.dRc, self.D, self.dV = self._terms(bias)
         bv = np.asarray(bias.vector(), float)
         self.bias_at = bv
+        dRbc = self.dR.T @ self.dRc
         Mb = np.zeros((6, 6))
         for k, eps in enumerate((1e-3,) * 3 + (1e-4,) * 3):
             b2 = bv.copy()
             b2[k] += eps
-            dR2, D2, _ = self._terms(gtsam.imuBias.ConstantBias(b2[:3], b2[3:]))
-            Mb[:3, k] = gtsam.Rot3.Logmap(gtsam.Rot3(self.dR.T @ dR2)) / eps
+            dR2, dRc2, D2, _ = self._terms(gtsam.imuBias.ConstantBias(b2[:3], b2[3:]))
+            # the bridge (pose): R_b = R_a dR_ab Exp(f dR_bc delta), delta = Log(dR_ac^T R_a^T R_c);
+            # a bias change turns dR_ab by m_ab and dR_ac by m_ac, so delta by -m_ac (to
+            # first order in delta, which is the IMU's disagreement with the window, ~1e-4 rad)
+            m_ab = gtsam.Rot3.Logmap(gtsam.Rot3(self.dR.T @ dR2)) / eps
+            m_ac = gtsam.Rot3.Logmap(gtsam.Rot3(self.dRc.T @ dRc2)) / eps
+            Mb[:3, k] = m_ab - self.f * dRbc @ m_ac
             Mb[3:, k] = self.dR.T @ (D2 - self.D) / eps      # R_b^T R_a dD
         self.Mb = Mb
         self.info = None
@@ -138,18 +157,22 @@ class Satellite:
             self.info = np.linalg.inv(noise_cov(self.pim_ab, self.pim_ac))
         return self.info
 
-    def pose(self, Ra, pa, pc):
-        """(R_b, p_b) from the parents' rotation R_a and positions p_a, p_c."""
-        return Ra @ self.dR, (1 - self.f) * pa + self.f * pc + Ra @ self.D + self.G
+    def pose(self, Ra, pa, Rc, pc):
+        """(R_b, p_b) from the parents' rotations R_a, R_c and positions p_a, p_c
+        (bridged_rotations)."""
+        Rb = bridged_rotations(self.dR[None], self.dRc[None], np.array([self.f]), Ra[None], Rc[None])[0][0]
+        return Rb, (1 - self.f) * pa + self.f * pc + Ra @ self.D + self.G
 
     def velocity(self, Ra, va):
+        """b's velocity from a's rotation and velocity (the IMU's, unbridged: it only
+        predicts image velocities)."""
         return va + self.gravity * self.t + Ra @ self.dV
 
     def maps(self, Ra, Rc):
         """(M_a, M_c), 6x6 each: the satellite's pose perturbation (GTSAM tangent [rot,
         trans], T <- T Exp(d)) from its parents' perturbations, d_b = M_a d_a + M_c d_c
         (pose_maps for this one satellite)."""
-        Ma, Mc = pose_maps(self.dR[None], self.D[None], np.array([self.f]), Ra[None], Rc[None])
+        Ma, Mc = pose_maps(self.dR[None], self.dRc[None], self.D[None], np.array([self.f]), Ra[None], Rc[None])
         return Ma[0], Mc[0]
 
 
@@ -159,8 +182,9 @@ NOISE_FLOOR = (1e-6, 1e-6)
 
 def noise_cov(pim_ab, pim_ac) -> np.ndarray:
     """The covariance (6 x 6, the satellite's own tangent [rot, trans]) of its pose error
-    from the IMU's white noise, given its parents' states: R_b = R_a dR_ab errs by dR_ab's
-    error; p_b by R_a (e_p,ab - f e_p,ac), the position errors of the two preintegrations
+    from the IMU's white noise, given its parents' states: R_b errs by dR_ab's error less f
+    times dR_ac's (the bridge, pose: the a -> c disagreement is shared out by the time
+    fraction); p_b by R_a (e_p,ab - f e_p,ac), the position errors of the two preintegrations
     (a's velocity is eliminated through p_c, so the error of dp_ac enters).
 
     From GTSAM's own preintegration covariances (the estimator's noise model): the wheel's
@@ -194,7 +218,7 @@ def noise_cov(pim_ab, pim_ac) -> np.ndarray:
     Ex = np.zeros((6, 9))
     Ex[:3, :3] = Ex[3:, 3:6] = np.eye(3)
     Ey = np.zeros((6, 9))
-    Ey[3:, 3:6] = f * np.eye(3)
+    Ey[:3, :3] = Ey[3:, 3:6] = f * np.eye(3)        # the bridged rotation, like the position
     Ce = Ex @ Sx @ Ex.T + Ey @ Sy @ Ey.T - Ex @ Sxy @ Ey.T - Ey @ Sxy.T @ Ex.T
     Rt = np.kron(np.eye(2), dR_ab.matrix().T)         # a's frame -> b's tangent
     Ce = Rt @ Ce @ Rt.T
@@ -202,21 +226,69 @@ def noise_cov(pim_ab, pim_ac) -> np.ndarray:
     return Ce + np.diag([NOISE_FLOOR[0] ** 2] * 3 + [NOISE_FLOOR[1] ** 2] * 3)
 
 
-def pose_maps(dR, D, f, Ra, Rc):
-    """Satellite.maps for S satellites at once ((S,3,3), (S,3), (S,), (S,3,3), (S,3,3)).
-    From R_b = R_a Exp(w_a) dR = R_b Exp(dR^T w_a) and
-    dp_b = (1 - f) R_a r_a + f R_c r_c - R_a [D]x w_a, r_b = R_b^T dp_b."""
-    S = f.size
-    dRT = dR.transpose(0, 2, 1)
-    Dx = np.zeros((S, 3, 3))
-    Dx[:, 0, 1], Dx[:, 0, 2], Dx[:, 1, 2] = -D[:, 2], D[:, 1], -D[:, 0]
-    Dx[:, 1, 0], Dx[:, 2, 0], Dx[:, 2, 1] = D[:, 2], -D[:, 1], D[:, 0]
-    RbT = np.matmul(dRT, Ra.transpose(0, 2, 1))
-    Ma = np.zeros((S, 6, 6))
-    Ma[:, :3, :3] = dRT
-    Ma[:, 3:, :3] = -np.matmul(dRT, Dx)
-    Ma[:, 3:, 3:] = (1 - f)[:, None, None] * dRT
-    Mc = np.zeros((S, 6, 6))
+def _hat(w: np.ndarray) -> np.ndarray:
+    """(S, 3) vectors -> (S, 3, 3) skew matrices."""
+    K = np.zeros((w.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return K
+
+
+def _jr(w: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """SO(3)'s right Jacobian Jr(w) (Exp(w + d) = Exp(w) Exp(Jr d)) or its inverse, for (S, 3)
+    rotation vectors at once (gtsam.Rot3.ExpmapDerivative / LogmapDerivative are one call
+    per vector)."""
+    th = np.linalg.norm(w, axis=1)
+    K = _hat(w)
+    K2 = np.matmul(K, K)
+    small = th < 1e-5
+    t = np.where(small, 1.0, th)
+    if inverse:
+        a = np.full(th.shape, 0.5)
+        b = np.where(small, 1.0 / 12.0, 1.0 / t ** 2 - (1 + np.cos(t)) / (2 * t * np.sin(t)))
+    else:
+        a = np.where(small, -0.5, -(1 - np.cos(t)) / t ** 2)
+        b = np.where(small, 1.0 / 6.0, (t - np.sin(t)) / t ** 3)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * K2
+
+
+def bridged_rotations(dR, dRc, f, Ra, Rc):
+    """(R_b (S,3,3), u (S,3), delta (S,3)) of S satellites: the IMU's rotation from a, with
+    the IMU's disagreement with the window over a -> c shared out by the time fraction,
+
+        delta = Log(dR_ac^T R_a^T R_c)        (c's frame: what the gyro got wrong over a -> c)
+        R_b   = R_a dR_ab Exp(u),  u = f dR_bc delta
+
+    Why: the gyro's error is a random walk plus the bias error's ramp from a; the window's
+    R_c knows its end value, and a ramp or a walk pinned at both ends is f times it at b
+    (the mean of a Brownian bridge). R_a dR_ab alone carries all of it: with keyframes 3x
+    further apart (1.5 s) the gyro's walk alone, 2e-4 rad at b, is what 0.4 ms of td turns the
+    image at 0.5 rad/s, and td took it up (IMU noise only, no pixel noise, 1.0 m/s slalom: td
+    error RMS 0.58 ms, 0.40 without satellites). The position is bridged the same way
+    already (a's velocity is eliminated through p_c)."""
+    E = np.matmul(np.matmul(dRc.transpose(0, 2, 1), Ra.transpose(0, 2, 1)), Rc)
+    delta = Rotation.from_matrix(E).as_rotvec()
+    dRbc = np.matmul(dR.transpose(0, 2, 1), dRc)
+    u = f[:, None] * np.einsum("sij,sj->si", dRbc, delta)
+    return np.matmul(np.matmul(Ra, dR), _expmap(u)), u, delta
+
+
+def pose_maps(dR, dRc, D, f, Ra, Rc):
+    """Satellite.maps for S satellites at once ((S,3,3), (S,3,3), (S,3), (S,), (S,3,3), (S,3,3)).
+    The rotation (bridged_rotations): R_a -> R_a Exp(w_a), R_c -> R_c Exp(w_c) move delta by
+    Jr^-1(delta) (w_c - R_c^T R_a w_a) and R_b by w_b = R_b^T R_a w_a + Jr(u) f dR_bc d(delta).
+    The position: dp_b = (1 - f) R_a r_a + f R_c r_c - R_a [D]x w_a, r_b = R_b^T dp_b."""
+    Rb, u, delta = bridged_rotations(dR, dRc, f, Ra, Rc)
+    RbT = Rb.transpose(0, 2, 1)
+    RbTa = np.matmul(RbT, Ra)
+    K = f[:, None, None] * np.matmul(np.matmul(_jr(u), np.matmul(dR.transpose(0, 2, 1), dRc)),
+                                     _jr(delta, inverse=True))
+    Ma = np.zeros((f.size, 6, 6))
+    Ma[:, :3, :3] = RbTa - np.matmul(K, np.matmul(Rc.transpose(0, 2, 1), Ra))
+    Ma[:, 3:, :3] = -np.matmul(RbTa, _hat(D))
+    Ma[:, 3:, 3:] = (1 - f)[:, None, None] * RbTa
+    Mc = np.zeros((f.size, 6, 6))
+    Mc[:, :3, :3] = K
     Mc[:, 3:, 3:] = f[:, None, None] * np.matmul(RbT, Rc)
     return Ma, Mc
 
@@ -276,7 +348,8 @@ class Layout(NamedTuple):
     si: np.ndarray           # (nF,) a frame's satellite index, or -1
     pa: np.ndarray           # (S,) slots of each satellite's parents
     pc: np.ndarray
-    dR: np.ndarray           # (S, 3, 3)
+    dR: np.ndarray           # (S, 3, 3) dR_ab
+    dRc: np.ndarray          # (S, 3, 3) dR_ac
     D: np.ndarray            # (S, 3)
     G: np.ndarray            # (S, 3)
     Mb: np.ndarray           # (S, 6, 6) d pose / d bias of a
@@ -294,7 +367,8 @@ def layout(window: list, sats: list, imu_noise: bool = True) -> Layout:
     return Layout([it[2] for it in items], np.array([it[3] for it in items], np.int64),
                   np.array([it[4] for it in items], np.int64),
                   np.array([slot[st.a] for st in sats], np.int64), np.array([slot[st.c] for st in sats], np.int64),
-                  np.array([st.dR for st in sats]).reshape(-1, 3, 3), np.array([st.D for st in sats]).reshape(-1, 3),
+                  np.array([st.dR for st in sats]).reshape(-1, 3, 3), np.array([st.dRc for st in sats]).reshape(-1, 3, 3),
+                  np.array([st.D for st in sats]).reshape(-1, 3),
                   np.array([st.G for st in sats]).reshape(-1, 3), np.array([st.Mb for st in sats]).reshape(-1, 6, 6),
                   np.array([st.bias_at for st in sats]).reshape(-1, 6), np.array([st.f for st in sats], float),
                   len(window), np.array([st.noise_info() for st in sats]).reshape(-1, 6, 6) if imu_noise and sats else None)
@@ -316,7 +390,7 @@ def frame_map(lay: Layout, Rs: np.ndarray) -> FrameMap:
     sb = np.full(n, -1, np.int64)
     C = np.zeros((n, 6, 6))
     Bm = np.zeros((n, 6, 6))
-    Ma, Mc = pose_maps(lay.dR, lay.D, lay.f, Rs[lay.pa], Rs[lay.pc])
+    Ma, Mc = pose_maps(lay.dR, lay.dRc, lay.D, lay.f, Rs[lay.pa], Rs[lay.pc])
     m = si >= 0
     sa[m], sc[m], sb[m] = lay.pa[si[m]], lay.pc[si[m]], nW + lay.pa[si[m]]
     A[m], C[m], Bm[m] = Ma[si[m]], Mc[si[m]], lay.Mb[si[m]]
@@ -342,7 +416,7 @@ def frame_poses(lay: Layout, Rs: np.ndarray, ps: np.ndarray, bias: np.ndarray | 
     if lay.f.size:
         f = lay.f[:, None]
         Ra = Rs[lay.pa]
-        Rb = np.matmul(Ra, lay.dR)
+        Rb = bridged_rotations(lay.dR, lay.dRc, lay.f, Ra, Rs[lay.pc])[0]
         pb = (1 - f) * ps[lay.pa] + f * ps[lay.pc] + np.einsum("sij,sj->si", Ra, lay.D) + lay.G
         if bias is not None:
             d = np.einsum("sij,sj->si", lay.Mb, bias[lay.pa] - lay.bias_at)      # [rot, trans]
@@ -357,9 +431,7 @@ def _expmap(w: np.ndarray) -> np.ndarray:
     """Rodrigues' formula for (S, 3) rotation vectors, vectorised (gtsam.Rot3.Expmap is one
     call per vector)."""
     th = np.linalg.norm(w, axis=1)
-    K = np.zeros((w.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    K = _hat(w)
     small = th < 1e-8
     ths = np.where(small, 1.0, th)
     a = np.where(small, 1.0, np.sin(ths) / ths)[:, None, None]
