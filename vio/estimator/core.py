@@ -313,16 +313,16 @@ class Estimator:
     def _kf_policy(self) -> dict:
         """The keyframe policy's settings now: while dropped frames become satellites their
         observations stay, so keyframes may be window.satellites_kf_factor further apart
-        (the window spans more time at the same number of states). Not within
-        window.start_span_s of a clock step's onset, either side of it (the rolled-back
-        frames before it, dropped at 3x the spacing, were written up to 0.085 m off on a
-        3.4 m/s slalom, 0.027 m at 1x; the start after an initialisation has no satellites
-        at all)."""
+        (the window spans more time at the same number of states). Not for the frames
+        within window.start_span_s before a clock step's onset (those a rollback replays:
+        dropped at 3x the spacing, they were written up to 0.085 m off on a 3.4 m/s slalom,
+        0.027 m at 1x; 1x on both sides of the onset: that run's ATE 1.7x its clean run's,
+        1.4x with this)."""
         kc = self.cfg["window"]
         k = float(kc["satellites_kf_factor"])
         t = self.window[-1].t_state
         if k == 1.0 or not self._sats_on(t) or any(
-                abs(t - float(st["onset_t_cam_s"])) < float(kc["start_span_s"]) for st in self.clock.steps):
+                -float(kc["start_span_s"]) < t - float(st["onset_t_cam_s"]) < 0.0 for st in self.clock.steps):
             return kc
         return {**kc, "kf_parallax_px": k * float(kc["kf_parallax_px"]),
                 "kf_max_interval_s": k * float(kc["kf_max_interval_s"])}
