@@ -54,7 +54,8 @@ when c is dropped, the satellites hanging on it hang on the frame after it; a sa
 leaves the window with a (marginalised with it, with a's chunks). Not across an IMU gap,
 and not in the first window.start_span_s after an initialisation (the core's gate: there
 they pulled td, 2.5-3 sigma on motion starts, td NEES 2.03 from static starts; the cause
-is not understood).
+is not understood, and not the unbridged rotation: bridged and without this gate, td NEES
+2.28 on 10 static-start figure-8s, 1.35 with it).
 
 Owns: the satellite records and the frame -> slot maps. Must not touch: values, factors,
 the prior (the core passes poses, biases and preintegrations in)."""
