@@ -39,6 +39,10 @@ def make_params(imu_calib: ImuCalib, gravity: float = 9.81, noise_scale: float =
     return p
 
 
+# preintegrations an ImuBuffer keeps (the satellites of one keyframe interval ask for the
+# same a -> b and a -> c again at every drop while no solve has moved a's bias)
+PIM_CACHE = 64
+
 # pieces shorter than this are skipped (two samples with the same stamp, or an interval end
 # on a sample)
 MIN_PIECE_S = 1e-9
@@ -96,6 +100,7 @@ class ImuBuffer:
         self.period = float(np.median(pos)) if pos.size else 0.0
         big = np.nonzero(d > gap_periods * self.period)[0] if self.period > 0 else np.zeros(0, int)
         self.gaps = np.column_stack([self.t[big], self.t[big + 1]]) if big.size else np.zeros((0, 2))
+        self._pims: dict = {}
 
     def gap_within(self, t0: float, t1: float) -> float:
         """Seconds of [t0, t1] that fall inside IMU gaps."""
@@ -110,9 +115,21 @@ class ImuBuffer:
         return pieces(self.t, self.gyro, self.accel, t0, t1)
 
     def preintegrate(self, params, bias: gtsam.imuBias.ConstantBias, t0: float, t1: float):
+        """The preintegration over [t0, t1] at bias. The last PIM_CACHE are kept and returned
+        again for the same (params, bias, t0, t1): the result is the same object, which no
+        caller changes (GTSAM's factors copy it; the satellites only predict with it). On a
+        170 s sequence with satellites the same intervals were integrated 4.4x over."""
+        key = (id(params), float(t0), float(t1), np.asarray(bias.vector(), float).tobytes())
+        hit = self._pims.get(key)
+        if hit is not None and hit[0] is params:      # (params held: its id is not reused)
+            return hit[1]
         pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
         dt, g, a = self.segments(t0, t1)
-        return integrate_pieces(pim, dt, g, a, bias.gyroscope(), bias.accelerometer())
+        pim = integrate_pieces(pim, dt, g, a, bias.gyroscope(), bias.accelerometer())
+        if len(self._pims) >= PIM_CACHE:
+            del self._pims[next(iter(self._pims))]
+        self._pims[key] = (params, pim)
+        return pim
 
     def window(self, t0: float, t1: float):
         i0 = np.searchsorted(self.t, t0, side="left")
