@@ -78,3 +78,25 @@ def test_bias_is_removed_before_the_pre_rotation():
     pim = buf.preintegrate(_params(), gtsam.imuBias.ConstantBias(ba, b), 0.1, 0.9)
     ref = _closed_form(0.8)
     assert np.linalg.norm(np.asarray(pim.deltaVij()) - ref) == pytest.approx(0, abs=2e-5 * np.linalg.norm(ref))
+
+
+def test_the_buffer_reuses_a_preintegration_only_for_the_same_params_bias_and_interval():
+    """ImuBuffer.preintegrate keeps its last results: the same (params, bias, t0, t1) gives
+    the same object; a different bias, interval or params object integrates again, and what
+    it gives is what a buffer without the kept results gives."""
+    t, gyro, accel = _samples()
+    buf, fresh = ImuBuffer(t, gyro, accel), ImuBuffer(t, gyro, accel)
+    p, p2 = _params(), _params()
+    b0 = gtsam.imuBias.ConstantBias(np.zeros(3), np.zeros(3))
+    b1 = gtsam.imuBias.ConstantBias(np.zeros(3), np.array([0.0, 0.0, 0.1]))
+    first = buf.preintegrate(p, b0, 0.1, 0.6)
+    assert buf.preintegrate(p, b0, 0.1, 0.6) is first
+    for args in ((p, b1, 0.1, 0.6), (p, b0, 0.1, 0.7), (p2, b0, 0.1, 0.6)):
+        got = buf.preintegrate(*args)
+        assert got is not first
+        want = fresh.preintegrate(*args)
+        np.testing.assert_array_equal(got.deltaRij().matrix(), want.deltaRij().matrix())
+        np.testing.assert_array_equal(got.deltaPij(), want.deltaPij())
+        assert got.deltaTij() == want.deltaTij()
+    # the gyro bias changes the rotation: the kept result for b0 was not handed out for b1
+    assert not np.allclose(buf.preintegrate(p, b1, 0.1, 0.6).deltaRij().matrix(), first.deltaRij().matrix())

@@ -13,8 +13,11 @@ window slot, global dims]. Must not touch: values, factors, the prior, the landm
 (it reads points; the caller writes them back)."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 import scipy.sparse
 
 from vio.factors.reprojection import reprojection
@@ -206,45 +209,41 @@ class VisionTerm:
     def _normal_equations_mapped(F, w, lm, nL: int, ng: int, proj) -> dict:
         """normal_equations over satellite frames mapped onto slots (proj). Each observation
         still sees one landmark from one frame; a frame's normal equations are formed as
-        before and then carried onto its one or two slots (6x6 maps), and the landmark
-        coupling of each observation onto its slots by one bincount (several observations
-        of a landmark now meet in one slot: the keyframe's and its satellites')."""
+        before and then carried onto its blocks (6x6 maps), and so is the landmark coupling
+        of its observations (several observations of a landmark now meet in one block: the
+        keyframe's and its satellites')."""
         n = w.shape[0]
         nW, nF = proj.nW, proj.nF
         D = 6 * nW + ng
         OL, OLs, Hll, gl = VisionTerm._landmark_sums(F, lm, nL, ng)
-        Bt = np.empty((D, 3, nL))
-        # the pose coupling (n, 3, 6) per observation, onto its blocks: Bt[6 s + i, m, l]
-        OLp = OL[:, :, :6]
-        base = ((np.arange(6)[None, :, None] * 3 + np.arange(3)[None, None, :]) * nL)   # (1, 6, 3)
-        idx, wts = [], []
-        for k, (blk, M) in enumerate(proj.parts):
-            bo = blk[w]
-            m = bo >= 0
-            if not m.any():
-                continue
-            if k == 0:                      # the first part: a keyframe's is its own pose, M = I
-                sat = proj.sat[w]
-                Q = OLp.transpose(0, 2, 1).copy()
-                if sat.any():
-                    Q[sat] = np.matmul(OLp[sat], M[w[sat]]).transpose(0, 2, 1)
-            else:
-                Q = np.matmul(OLp[m], M[w[m]]).transpose(0, 2, 1)
-            idx.append((((6 * bo[m]) * 3 * nL + lm[m])[:, None, None] + base).ravel())
-            wts.append(Q.ravel())
-        Bt[:6 * nW] = 0.0 if not idx else np.bincount(
-            np.concatenate(idx), weights=np.concatenate(wts), minlength=6 * nW * 3 * nL).reshape(6 * nW, 3, nL)
+        Bt = np.zeros((D, 3, nL))
         Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
-        # per frame: the normal equations of [J_pose | J_glob | r] (one product per frame,
-        # observations in frame order), then carried onto the slots all frames at once
+        # frame by frame (observations in frame order): the pose coupling J_point' J_pose
+        # (n_f, 3, 6) of a frame's observations carried onto each of its blocks by one
+        # product with that part's M (a keyframe's own pose: M = I), added at the frame's
+        # landmarks (each once per frame: no lost adds); and the normal equations of
+        # [J_pose | J_glob | r] by one product per frame. (Per observation, a batched
+        # (n, 3, 6) x (6, 6) matmul per part plus one bincount was 3-4x slower.)
+        OLp = OL[:, :, :6]
         cols = np.r_[0:6 + ng, 9 + ng]
         Fx = F[:, :, cols].reshape(2 * n, 7 + ng)
         wb = np.searchsorted(w, np.arange(nF + 1))
         O = np.zeros((nF, 7 + ng, 7 + ng))
+        # (a keyframe's first part is its own pose, M = I: no product)
+        parts = [(blk, M, ~proj.sat if k == 0 else np.zeros(nF, bool)) for k, (blk, M) in enumerate(proj.parts)]
         for f in range(nF):
-            a, b = 2 * wb[f], 2 * wb[f + 1]
-            if a < b:
-                O[f] = Fx[a:b].T @ Fx[a:b]
+            a, b = wb[f], wb[f + 1]
+            if a == b:
+                continue
+            O[f] = Fx[2 * a:2 * b].T @ Fx[2 * a:2 * b]
+            lmf = lm[a:b]
+            Of = OLp[a:b]
+            for blk, M, own in parts:
+                bk = int(blk[f])
+                if bk < 0:
+                    continue
+                Q = Of if own[f] else (Of.reshape(-1, 6) @ M[f]).reshape(b - a, 3, 6)
+                Bt[6 * bk:6 * bk + 6, :, lmf] += Q.transpose(2, 1, 0)
         Hff, Hfg, gf = O[:, :6, :6], O[:, :6, 6:6 + ng], -O[:, :6, 6 + ng]
         # the (block, block) sums by one bincount over (pair, entry) (np.add.at on 6x6
         # blocks was 10x slower): for every two parts of a frame, M1^T Hff M2
@@ -418,21 +417,59 @@ class VisionTerm:
         """Schur complement of the landmark blocks (damped by lam x their diagonal: the same
         damping back_substitute uses, so an LM step solves ONE damped system): the reduced
         (H, g) over the pose and global dims, and the landmark blocks' inverses (and with
-        want_c, C = B Hll^-1, (D, 3L) component-major). With satellites' pose errors (vis
-        "nuis") these are eliminated next (eliminate_nuisance), unless not `nuisance`; the
-        system before that is kept in vis["full"]."""
+        want_c, C = B Hll^-1 as a Coupling: C @ x for a component-major x of 3L). With
+        satellites' pose errors (vis "nuis") these are eliminated next (eliminate_nuisance),
+        unless not `nuisance`; the system before that is kept in vis["full"].
+
+        By the blocks' Cholesky factors Hll = U U' (U lower, closed form per 3x3): with
+        W = B U^-T, B Hll^-1 B' = W W', one symmetric rank-3L update (BLAS syrk, half the
+        product's flops) from a W of 6 multiply-adds per (D, L) plane (C = B Hll^-1 took 9).
+        Together 2x faster than forming C; a block that is not positive definite after its
+        ridge (roundoff on a point seen along one ray) takes the inverse-based way."""
         Hll = VisionTerm.damped_landmark_blocks(vis, lam, floor)
         Hinv = inv3(Hll)
         Bt3 = vis["Bt"]                                           # (D,3,L)
         D = Bt3.shape[0]
-        # C = B Hinv landmark by landmark: each component plane of C is three multiply-adds
-        # of contiguous (D, L) planes, then one product (einsum's generic loop, or a batched
-        # matmul over (L, D, 3) plus the transposes, were 3-5x slower)
+        Li = None if "nuis" in vis else _inv_chol3(Hll)
+        if Li is None:
+            C_ = VisionTerm._coupling_c(Bt3, Hinv)
+            B2 = Bt3.reshape(D, -1)
+            H, g = VisionTerm._reduced_by_c(vis, C_, B2)
+            cpl = Coupling(C_, None)
+        else:
+            # W = B U^-T: column m of landmark l is sum_k B[:, k, l] Li[l, m, k] (Li = U^-1, lower)
+            W = np.empty_like(Bt3)
+            W[:, 0] = Bt3[:, 0] * Li[:, 0, 0]
+            W[:, 1] = Bt3[:, 0] * Li[:, 1, 0] + Bt3[:, 1] * Li[:, 1, 1]
+            W[:, 2] = Bt3[:, 0] * Li[:, 2, 0] + Bt3[:, 1] * Li[:, 2, 1] + Bt3[:, 2] * Li[:, 2, 2]
+            W = W.reshape(D, -1)
+            # (W' is Fortran-ordered: syrk with trans computes W W' without a copy; upper half)
+            S = scipy.linalg.blas.dsyrk(1.0, W.T, trans=1, lower=0)
+            S = np.triu(S) + np.triu(S, 1).T
+            H = vis["Hxx"] - S
+            cpl = Coupling(W, Li)
+            g = vis["gx"] - cpl @ vis["gl"].T.ravel()
+        if "nuis" in vis and nuisance:
+            vis["full"] = (H, g)
+            H, g, aux = VisionTerm.eliminate_nuisance(H, g, vis["nuis"])
+            vis.setdefault("nuis_aux", {})[_damping_key(lam, floor)] = aux
+        return (H, g, Hinv, cpl) if want_c else (H, g, Hinv)
+
+    @staticmethod
+    def _coupling_c(Bt3, Hinv):
+        """C = B Hinv landmark by landmark, (D, 3L) component-major: each component plane of
+        C is three multiply-adds of contiguous (D, L) planes (einsum's generic loop, or a
+        batched matmul over (L, D, 3) plus the transposes, were 3-5x slower)."""
         C_ = np.empty_like(Bt3)
         for m in range(3):
             C_[:, m] = Bt3[:, 0] * Hinv[:, 0, m] + Bt3[:, 1] * Hinv[:, 1, m] + Bt3[:, 2] * Hinv[:, 2, m]
-        C_ = C_.reshape(D, -1)
-        B2 = Bt3.reshape(D, -1)
+        return C_.reshape(Bt3.shape[0], -1)
+
+    @staticmethod
+    def _reduced_by_c(vis, C_, B2):
+        """(H, g) of the landmark elimination from C = B Hll^-1 (eliminate_landmarks' way
+        with satellites' pose errors, and its fallback)."""
+        D = B2.shape[0]
         if "nuis" not in vis:
             H = vis["Hxx"] - C_ @ B2.T
         else:
@@ -448,12 +485,7 @@ class VisionTerm:
             H[np.ix_(sd, x)] = Hsx
             H[np.ix_(x, sd)] = Hsx.T
             H[np.ix_(sd, sd)] = vis["Hxx"][np.ix_(sd, sd)] - (Cs @ Bs.T).toarray()
-        g = vis["gx"] - C_ @ vis["gl"].T.ravel()
-        if "nuis" in vis and nuisance:
-            vis["full"] = (H, g)
-            H, g, aux = VisionTerm.eliminate_nuisance(H, g, vis["nuis"])
-            vis.setdefault("nuis_aux", {})[_damping_key(lam, floor)] = aux
-        return (H, g, Hinv, C_) if want_c else (H, g, Hinv)
+        return H, vis["gx"] - C_ @ vis["gl"].T.ravel()
 
     @staticmethod
     def eliminate_nuisance(H: np.ndarray, g: np.ndarray, nuis):
@@ -610,3 +642,44 @@ def measured_image_velocities(window: list):
             if dt != 0:
                 vel[i] = (b[0] - a[0]) / dt
         kf.vel = vel
+
+
+class Coupling(NamedTuple):
+    """C = B Hll^-1 (the landmark coupling over the inverse landmark blocks) of an
+    elimination, kept as W = B U^-T and Li = U^-1 (Hll = U U'): C = W Li, so C @ x is
+    W @ (Li x per landmark); Li None: W is C itself. x: component-major, 3L."""
+    W: np.ndarray
+    Li: np.ndarray | None
+
+    def __matmul__(self, x):
+        if self.Li is None:
+            return self.W @ x
+        L = self.Li.shape[0]
+        y = np.einsum("lmk,kl->ml", self.Li, np.asarray(x).reshape(3, L))
+        return self.W @ y.ravel()
+
+
+def _inv_chol3(A: np.ndarray):
+    """U^-1 (lower, (L, 3, 3)) of the Cholesky factors A = U U' of symmetric 3x3 blocks, in
+    closed form (numpy's batched cholesky loops in LAPACK per matrix); None when a block is
+    not positive definite."""
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u00 = np.sqrt(a)
+        u10, u20 = b / u00, c / u00
+        p11 = d - u10 * u10
+        u11 = np.sqrt(p11)
+        u21 = (e - u20 * u10) / u11
+        p22 = f - u20 * u20 - u21 * u21
+        u22 = np.sqrt(p22)
+    if not (np.all(a > 0) and np.all(p11 > 0) and np.all(p22 > 0)):
+        return None
+    Li = np.zeros_like(A)
+    Li[:, 0, 0] = 1.0 / u00
+    Li[:, 1, 1] = 1.0 / u11
+    Li[:, 2, 2] = 1.0 / u22
+    Li[:, 1, 0] = -u10 * Li[:, 0, 0] * Li[:, 1, 1]
+    Li[:, 2, 1] = -u21 * Li[:, 1, 1] * Li[:, 2, 2]
+    Li[:, 2, 0] = -(u20 * Li[:, 0, 0] + u21 * Li[:, 1, 0]) * Li[:, 2, 2]
+    return Li
