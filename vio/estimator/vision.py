@@ -216,15 +216,16 @@ class VisionTerm:
         nW, nF = proj.nW, proj.nF
         D = 6 * nW + ng
         OL, OLs, Hll, gl = VisionTerm._landmark_sums(F, lm, nL, ng)
-        Bt = np.zeros((D, 3, nL))
-        Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
         # frame by frame (observations in frame order): the pose coupling J_point' J_pose
         # (n_f, 3, 6) of a frame's observations carried onto each of its blocks by one
         # product with that part's M (a keyframe's own pose: M = I), added at the frame's
-        # landmarks (each once per frame: no lost adds); and the normal equations of
-        # [J_pose | J_glob | r] by one product per frame. (Per observation, a batched
-        # (n, 3, 6) x (6, 6) matmul per part plus one bincount was 3-4x slower.)
-        OLp = OL[:, :, :6]
+        # landmarks (each once per frame: no lost adds) in a landmark-major array (whole
+        # rows: the (D, 3, L) layout's scattered columns were 1.5x slower to add to); and the
+        # normal equations of [J_pose | J_glob | r] by one product per frame. (Per
+        # observation, a batched (n, 3, 6) x (6, 6) matmul per part plus one bincount was
+        # 1.4x slower, a sparse sum of the products 1.5x.)
+        OLp = np.ascontiguousarray(OL[:, :, :6])             # (n, 3, 6): [obs, point dim, pose dim]
+        BL = np.zeros((nL, nW, 6, 3))
         cols = np.r_[0:6 + ng, 9 + ng]
         Fx = F[:, :, cols].reshape(2 * n, 7 + ng)
         wb = np.searchsorted(w, np.arange(nF + 1))
@@ -243,7 +244,10 @@ class VisionTerm:
                 if bk < 0:
                     continue
                 Q = Of if own[f] else (Of.reshape(-1, 6) @ M[f]).reshape(b - a, 3, 6)
-                Bt[6 * bk:6 * bk + 6, :, lmf] += Q.transpose(2, 1, 0)
+                BL[lmf, bk] += Q.transpose(0, 2, 1)
+        Bt = np.empty((D, 3, nL))
+        Bt[:6 * nW] = BL.reshape(nL, 6 * nW, 3).transpose(1, 2, 0)
+        Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
         Hff, Hfg, gf = O[:, :6, :6], O[:, :6, 6:6 + ng], -O[:, :6, 6 + ng]
         # the (block, block) sums by one bincount over (pair, entry) (np.add.at on 6x6
         # blocks was 10x slower): for every two parts of a frame, M1^T Hff M2
@@ -444,8 +448,11 @@ class VisionTerm:
             W[:, 2] = Bt3[:, 0] * Li[:, 2, 0] + Bt3[:, 1] * Li[:, 2, 1] + Bt3[:, 2] * Li[:, 2, 2]
             W = W.reshape(D, -1)
             # (W' is Fortran-ordered: syrk with trans computes W W' without a copy; upper half)
-            S = scipy.linalg.blas.dsyrk(1.0, W.T, trans=1, lower=0)
-            S = np.triu(S) + np.triu(S, 1).T
+            if W.size:
+                S = scipy.linalg.blas.dsyrk(1.0, W.T, trans=1, lower=0)
+                S = np.triu(S) + np.triu(S, 1).T
+            else:                                   # (no landmark, or no dims: BLAS refuses)
+                S = np.zeros((D, D))
             H = vis["Hxx"] - S
             cpl = Coupling(W, Li)
             g = vis["gx"] - cpl @ vis["gl"].T.ravel()
