@@ -24,6 +24,9 @@ import numpy as np
 PENDING, ACTIVE = 1, 2
 # the table is compacted only once it has this many slots, and most of them are dead
 COMPACT_MIN_SLOTS = 4096
+# a pending chunk that does not fit its rays loses its worst observation and is tried again
+# at once, at most this many times per call (each round drops one observation per chunk)
+TRIANGULATION_ROUNDS = 4
 
 
 class Landmarks:
@@ -100,7 +103,20 @@ class Landmarks:
         """Triangulate (or re-admit) pending chunks from the camera poses (Rwc, pwc) of the
         window's frames: a point needs min_parallax_deg of parallax (with the track's seed ray
         from before the window), a depth within [min_depth_m, max_depth_m] in every frame and
-        must fit the rays it was made from (presolve_gate_factor x chi2_gate)."""
+        must fit the rays it was made from (presolve_gate_factor x chi2_gate). A chunk that
+        does not fit loses its worst observation and is tried again at once from the rest,
+        up to TRIANGULATION_ROUNDS times. Why at once: one observation a solve, with frames
+        propagated between keyframe solves (window.max_iterations_not_keyframe 0), left 12 %
+        of a 30 %-bad-match slalom's observations pending until they left the window (10,337
+        against 727 solving every frame; ATE 0.044 -> 0.057 m over 6 seeds)."""
+        for _ in range(TRIANGULATION_ROUNDS):
+            if not self._triangulate_round(window, Rwc, pwc, sigma_n, residual_scale, counters):
+                break
+
+    def _triangulate_round(self, window: list, Rwc: np.ndarray, pwc: np.ndarray, sigma_n: float,
+                           residual_scale: float, counters) -> int:
+        """One round of triangulate_pending; returns how many observations it dropped (0:
+        another round would change nothing)."""
         vc = self.vc
         # vectorised over the pending chunks (a Python loop per chunk was 9 % of a run)
         cs, ws, xs, jss = [], [], [], []
@@ -113,7 +129,7 @@ class Landmarks:
             jss.append(js)
         c_all = np.concatenate(cs)
         if not c_all.size:
-            return
+            return 0
         w_all = np.concatenate(ws)
         xy_all = np.concatenate(xs)
         j_all = np.concatenate(jss)
@@ -125,7 +141,7 @@ class Landmarks:
         # a chunk needs 2 observations with an initial point, 3 without
         go = count >= np.where(init, 2, 3)
         if not go.any():
-            return
+            return 0
         # unit rays of every observation in the world
         h = np.column_stack([xy_all, np.ones(xy_all.shape[0])])
         d = np.einsum("nij,nj->ni", Rwc[w_all], h)
@@ -183,29 +199,31 @@ class Landmarks:
         # no ray fits: not only a point too far or behind the cameras) loses its worst
         misfit = np.zeros(chunks.size, bool)
         np.logical_or.at(misfit, ci, ~(e2 <= gross))
-        self._drop_worst(fail & ~init & (count > 3) & misfit, ci, e2, window, w_all, j_all, counters)
+        dropped = self._drop_worst(fail & ~init & (count > 3) & misfit, ci, e2, window, w_all, j_all, counters)
         good = ok & ~bad
         self.P[chunks[good]] = P[good]
         self.state[chunks[good]] = ACTIVE
+        return dropped
 
     @staticmethod
-    def _drop_worst(which: np.ndarray, ci, e2, window, w_all, j_all, counters):
+    def _drop_worst(which: np.ndarray, ci, e2, window, w_all, j_all, counters) -> int:
         """Each chunk of `which` (new triangulations with a ray they do not fit, at least 4
         observations) loses its worst observation, the largest reprojection error (a
         non-finite one: behind the camera plane); it stays pending and is triangulated again
-        at the next frame from the rest. Why: a chunk is refused if any one of its
+        from the rest (triangulate_pending's next round). Returns how many it dropped. Why: a chunk is refused if any one of its
         observations is a bad match, and stays refused while that observation is in the
         window; with 30 % displaced matches 70 % of the chunks never entered (a 1.4 m/s
         slalom: 610 chunks used instead of 2043, td sigma 1.4 ms instead of 0.7)."""
         rows = np.nonzero(which[ci])[0]
         if not rows.size:
-            return
+            return 0
         score = np.where(np.isfinite(e2[rows]), e2[rows], np.inf)
         order = rows[np.lexsort((score, ci[rows]))]               # by chunk, worst last
         worst = order[np.r_[ci[order][1:] != ci[order][:-1], True]]
         for n in worst:
             window[int(w_all[n])].chunk[int(j_all[n])] = -1
         counters.obs_rejected_triangulation += int(worst.size)
+        return int(worst.size)
 
     def drop_observations(self, window: list, ob: dict, bad: np.ndarray):
         """Take the observations `bad` of `ob` out of their chunks for good; chunks left with
