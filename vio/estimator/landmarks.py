@@ -108,7 +108,8 @@ class Landmarks:
         up to TRIANGULATION_ROUNDS times. Why at once: one observation a solve, with frames
         propagated between keyframe solves (window.max_iterations_not_keyframe 0), left 12 %
         of a 30 %-bad-match slalom's observations pending until they left the window (10,337
-        against 727 solving every frame; ATE 0.044 -> 0.057 m over 6 seeds)."""
+        against 727 when every frame was solved): ATE 0.057 m over 6 seeds (0.044 solving
+        every frame), with the rounds 0.037 m."""
         for _ in range(TRIANGULATION_ROUNDS):
             if not self._triangulate_round(window, Rwc, pwc, sigma_n, residual_scale, counters):
                 break

@@ -7,6 +7,7 @@ landmark point L(k)). Must not touch: values,
 factors, the prior (vio.estimator.core owns them)."""
 from __future__ import annotations
 
+import copy
 import functools
 from dataclasses import dataclass
 
@@ -34,6 +35,15 @@ class Keyframe:
     @property
     def t_state(self) -> float:
         return self.t_cam + self.s_lin
+
+    def __deepcopy__(self, memo):
+        """A snapshot's copy (Estimator.snapshot): only `chunk` is changed in place later
+        (observations leave their chunks, compaction renumbers them); the other arrays are
+        only ever replaced, so they are shared. copy.deepcopy's generic walk over every
+        frame's arrays was 4 % of a run."""
+        new = copy.copy(self)
+        new.chunk = self.chunk.copy()
+        return new
 
 
 def layout(window: list, n_theta: int, ext: bool, kept: list = ()):
