@@ -43,7 +43,10 @@ def test_injected_td_recovered_with_right_sign(slalom_late, tmp_path):
     # 150 tracks a frame: no kept landmarks (window.kept_landmarks_max_tracks)
     assert s["kept_landmarks"] == 0 and s["median_tracks_per_frame"] > 60
     assert s["counters"]["landmarks_kept"] == 0
-    assert s["counters"]["frames_propagated"] == 0          # every frame solved (default)
+    # (default) the window is solved at keyframes: a frame the next one drops is propagated,
+    # not solved, and its observations stay as a satellite's
+    assert s["counters"]["frames_propagated"] > 0.25 * s["frames"], s["counters"]
+    assert s["counters"]["satellites"] > 0.25 * s["frames"], s["counters"]
     c = s["counters"]                     # no floor (default): the flying points' refusals
     assert c["lm_tries_refused"] > 0.5 * c["lm_iterations"], c
     # the words: the signed td, its sigma, and "late" by the same number (about the 30 ms

@@ -345,11 +345,12 @@ def test_two_ray_triangulation_and_depth_gate():
 
 
 def test_a_bad_match_costs_a_new_point_that_observation_not_the_point():
-    """A chunk whose triangulation does not fit its rays (one observation a bad match, 30 px
-    off) loses its worst observation - that one - and is triangulated at the next call from
-    the rest; a chunk of only 3 observations keeps them (and stays pending)."""
+    """A chunk whose triangulation does not fit its rays (bad matches, 30 px off) loses its
+    worst observation - a bad one - and is triangulated again at once from the rest, one
+    observation a round (two bad ones: two rounds, in the same call); a chunk of only 3
+    observations keeps them (and stays pending)."""
     P = np.array([0.3, -0.2, 4.0])
-    n = 6
+    n = 7
     centres = np.column_stack([0.2 * np.arange(n), np.zeros(n), np.zeros(n)])
     Rwc = np.repeat(np.eye(3)[None], n, 0)
 
@@ -357,26 +358,25 @@ def test_a_bad_match_costs_a_new_point_that_observation_not_the_point():
         chunks_rejected_depth = 0
         obs_rejected_triangulation = 0
 
-    for n_obs, bad_at in ((6, 2), (3, 1)):
+    for n_obs, bad_at in ((6, (2,)), (7, (2, 5)), (3, (1,))):
         lm = Landmarks(CFG["vision"])
         win = []
         for i, c in enumerate(centres[:n_obs]):
             q = P - c
-            xy = q[:2] / q[2] + (np.array([30.0, -10.0]) / 400 if i == bad_at else 0.0)
+            xy = q[:2] / q[2] + (np.array([30.0, -10.0]) / 400 if i in bad_at else 0.0)
             win.append(_kf(i, 0.1 * i, [7], [xy]))
             lm.attach(win[-1])
         c = win[0].chunk[0]
         Cnt.obs_rejected_triangulation = 0
         lm.triangulate_pending(win, Rwc[:n_obs], centres[:n_obs], sigma_n=1.0 / 400, residual_scale=1.0,
                                counters=Cnt)
-        assert lm.state[c] == PENDING                   # the bad match spoils the first try
         if n_obs == 3:
+            assert lm.state[c] == PENDING                # spoilt, and too short to lose one
             assert Cnt.obs_rejected_triangulation == 0 and all(kf.chunk[0] == c for kf in win)
             continue
-        assert Cnt.obs_rejected_triangulation == 1
-        assert [int(kf.chunk[0] == c) for kf in win] == [1, 1, 0, 1, 1, 1]     # that one left
-        lm.triangulate_pending(win, Rwc, centres, sigma_n=1.0 / 400, residual_scale=1.0, counters=Cnt)
-        assert lm.state[c] == ACTIVE
+        assert Cnt.obs_rejected_triangulation == len(bad_at)
+        assert [int(kf.chunk[0] == c) for kf in win] == [int(i not in bad_at) for i in range(n_obs)]
+        assert lm.state[c] == ACTIVE                      # from the rest, in the same call
         np.testing.assert_allclose(lm.P[c], P, atol=1e-9)
 
 

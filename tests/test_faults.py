@@ -249,10 +249,16 @@ def test_clock_step_onset_on_slow_motion_is_the_first_shifted_frame(tmp_path):
     assert -1e-6 <= step["onset_t_cam_s"] - first_shifted < 0.06, (step, first_shifted)
     # the pre-step frames keep the offset from before the step entered the window: frozen at
     # the td the straddling window had already pulled (-11.5 -> -6.5 ms), the new td ended
-    # 3.4 ms short (-48.6 +- 0.43 ms for -52, 8 sigma); now -51.6 +- 0.43
-    assert abs(s["td_final_s"] + 0.052) < min(1e-3, 3 * s["td_sigma_s"]), s["td_final_words"]
+    # 3.4 ms short (-48.6 +- 0.43 ms for -52, 8 sigma); then -51.6 +- 0.43. Frozen, they
+    # carry that offset's own error into the new td (the landmarks they place are where the
+    # IMU was at their instants), which the new td's sigma does not count: the error is
+    # held to the two sigmas together (windows solved at keyframes: the td before the step
+    # +0.53 +- 0.62 ms off, the new one +0.60 +- 0.19 ms: that error, inherited)
+    t, td, sg = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", usecols=(0, 1, 2), unpack=True)
+    sig_pre = sg[t < step["onset_t_cam_s"] - 0.1][-1]
+    assert abs(s["td_final_s"] + 0.052) < min(1e-3, 3 * np.hypot(s["td_sigma_s"], sig_pre)), \
+        (s["td_final_words"], sig_pre)
     assert abs(step["size_s"] + 0.040) < 1e-3, step
-    t, td = np.loadtxt(tmp_path / "run" / "td.csv", delimiter=",", usecols=(0, 1), unpack=True)
     after = (t > step["t_s"] + 2.0) & (t < step["t_s"] + 5.0)
     assert np.all(np.abs(td[after] + 0.052) < 1.5e-3)
 

@@ -50,9 +50,11 @@ IMU_EDGE_S = 1e-3
 # failure.propagation_tolerance_m_s + this x the new initialisation's velocity sigma
 REANCHOR_SIGMAS = 3.0
 # clock steps (vio.estimator.core.Estimator.apply_step): a snapshot of the estimator every
-# this many frames, this many kept (4 s at 20 Hz: a step is found 3-5 frames after its onset)
+# this many frames, this many kept (2 s at 20 Hz: a step is found 3-5 frames after its onset
+# when every frame is solved, up to 1.1 s after it when frames between keyframes are
+# propagated - a 40 ms step on a 3.4 m/s slalom - and the snapshots must reach before it)
 STEP_SNAPSHOT_EVERY = 4
-STEP_SNAPSHOTS = 5
+STEP_SNAPSHOTS = 10
 # a frame interval off the period by more than this x the period shows a step's onset
 STEP_STAMP_JUMP = 0.25
 # [s] the good states kept for a rewind span failure.rewind_s and this much more
