@@ -220,7 +220,8 @@ class VisionTerm:
         # (n_f, 3, 6) of a frame's observations carried onto each of its blocks by one
         # product with that part's M (a keyframe's own pose: M = I), added at the frame's
         # landmarks (each once per frame: no lost adds) in a landmark-major array (whole
-        # rows: the (D, 3, L) layout's scattered columns were 1.5x slower to add to); and the
+        # rows: adding into the (D, 3, L) layout's scattered columns was a third of the
+        # function's time); and the
         # normal equations of [J_pose | J_glob | r] by one product per frame. (Per
         # observation, a batched (n, 3, 6) x (6, 6) matmul per part plus one bincount was
         # 1.4x slower, a sparse sum of the products 1.5x.)
@@ -426,10 +427,11 @@ class VisionTerm:
         unless not `nuisance`; the system before that is kept in vis["full"].
 
         By the blocks' Cholesky factors Hll = U U' (U lower, closed form per 3x3): with
-        W = B U^-T, B Hll^-1 B' = W W', one symmetric rank-3L update (BLAS syrk, half the
-        product's flops) from a W of 6 multiply-adds per (D, L) plane (C = B Hll^-1 took 9).
-        Together 2x faster than forming C; a block that is not positive definite after its
-        ridge (roundoff on a point seen along one ray) takes the inverse-based way."""
+        W = B U^-T, B Hll^-1 B' = W W', one symmetric rank-3L update (BLAS syrk) from a W of
+        6 multiply-adds per (D, L) plane (C = B Hll^-1 took 9): measured 2.6 against 3.0 ms
+        on a 121-dim, 600-landmark window (the syrk itself is no faster here than the
+        general product). A block that is not positive definite after its ridge (roundoff on
+        a point seen along one ray) takes the inverse-based way."""
         Hll = VisionTerm.damped_landmark_blocks(vis, lam, floor)
         Hinv = inv3(Hll)
         Bt3 = vis["Bt"]                                           # (D,3,L)
