@@ -492,15 +492,18 @@ class Estimator:
                 mask_obs=None, jac_at=None):
         """The vision term at (values, P); jac_at = (values, P) of its Jacobians (_jac_at).
         With satellites the blocks are mapped onto the window slots at the point the
-        Jacobians are taken."""
-        _, proj = self._frames(values)
+        Jacobians are taken (the map only then: a cost alone needs none, and a cost is
+        asked for at every Levenberg-Marquardt try)."""
         Rs, ps = self._frame_poses(values)
         Tbc = values.atPose3(C(0)) if self.ext else self.T_bc0
+        proj = None
         if jac_at is not None and want_jac:
             jv, jP = jac_at
             _, proj = self._frames(jv)
             jac_at = (*self._frame_poses(jv), jv.atPose3(C(0)) if self.ext else self.T_bc0, jP)
         else:
+            if want_jac:
+                _, proj = self._frames(values)
             jac_at = None
         return self.vision.linearise(ob, Rs, ps, Tbc, np.asarray(values.atVector(T(0)), float), P,
                                      self.n_glob if n_glob is None else n_glob, want_jac=want_jac,

@@ -232,7 +232,7 @@ class VisionTerm:
         wb = np.searchsorted(w, np.arange(nF + 1))
         O = np.zeros((nF, 7 + ng, 7 + ng))
         # (a keyframe's first part is its own pose, M = I: no product)
-        parts = [(blk, M, ~proj.sat if k == 0 else np.zeros(nF, bool)) for k, (blk, M) in enumerate(proj.parts)]
+        own_parts = [(blk, M, ~proj.sat if k == 0 else np.zeros(nF, bool)) for k, (blk, M) in enumerate(proj.parts)]
         for f in range(nF):
             a, b = wb[f], wb[f + 1]
             if a == b:
@@ -240,7 +240,7 @@ class VisionTerm:
             O[f] = Fx[2 * a:2 * b].T @ Fx[2 * a:2 * b]
             lmf = lm[a:b]
             Of = OLp[a:b]
-            for blk, M, own in parts:
+            for blk, M, own in own_parts:
                 bk = int(blk[f])
                 if bk < 0:
                     continue
