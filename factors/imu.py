@@ -118,7 +118,8 @@ class ImuBuffer:
         """The preintegration over [t0, t1] at bias. The last PIM_CACHE are kept and returned
         again for the same (params, bias, t0, t1): the result is the same object, which no
         caller changes (GTSAM's factors copy it; the satellites only predict with it). On a
-        170 s sequence with satellites the same intervals were integrated 4.4x over."""
+        170 s sequence with satellites 9,096 preintegrations were asked for, 3,340 of them
+        distinct."""
         key = (id(params), float(t0), float(t1), np.asarray(bias.vector(), float).tobytes())
         hit = self._pims.get(key)
         if hit is not None and hit[0] is params:      # (params held: its id is not reused)
