@@ -211,9 +211,9 @@ class Landmarks:
         """Each chunk of `which` (new triangulations with a ray they do not fit, at least 4
         observations) loses its worst observation, the largest reprojection error (a
         non-finite one: behind the camera plane); it stays pending and is triangulated again
-        from the rest (triangulate_pending's next round). Returns how many it dropped. Why: a chunk is refused if any one of its
-        observations is a bad match, and stays refused while that observation is in the
-        window; with 30 % displaced matches 70 % of the chunks never entered (a 1.4 m/s
+        from the rest (triangulate_pending's next round). Returns how many it dropped. Why:
+        a chunk is refused if any one of its observations is a bad match, and stays refused
+        while that observation is in the window; with 30 % displaced matches 70 % of the chunks never entered (a 1.4 m/s
         slalom: 610 chunks used instead of 2043, td sigma 1.4 ms instead of 0.7)."""
         rows = np.nonzero(which[ci])[0]
         if not rows.size:
