@@ -170,6 +170,60 @@ def test_time_model_coefficients_and_gate():
     assert tm.excitation(tm.gate_sigma / 2) == pytest.approx(4.0) and tm.excitation(np.inf) == 0.0
 
 
+def test_gate_holds_td_when_the_imu_sees_constant_velocity():
+    """A window that claims to pin td is still held when the IMU says constant velocity
+    (spread below td.excitation_imu_spread, rate below td.excitation_min_rate_dps), with the
+    same hysteresis as the sigma: leaving needs the IMU below 1/gate_hysteresis x them."""
+    tm = TimeModel(CFG, [], "online", 0.0)
+    s, r, h = tm.imu_spread, tm.imu_rate, tm.gate_hysteresis
+    ok = 0.5 * tm.gate_sigma
+    assert tm.gate(ok, (1.0, 0.0)) == "held"                     # constant velocity: held
+    assert tm.gate(ok, (1.01 * s, 0.0)) == "estimating"          # a manoeuvre
+    assert tm.gate(ok, (0.5 * (1 + 1 / h) * s, 0.0)) == "estimating"   # between: stays
+    assert tm.gate(ok, (0.99 * s / h, 0.0)) == "held"
+    assert tm.gate(ok, (0.5 * (1 + 1 / h) * s, 0.0)) == "held"   # and stays held
+    assert tm.gate(ok, (1.0, 1.01 * r)) == "estimating"          # a steady turn: no spread
+    assert tm.gate(2 * tm.gate_sigma, (100.0, 1.0)) == "held"    # the sigma still decides too
+    assert tm.gate(ok) == "estimating"                           # no IMU figures: sigma alone
+
+
+def test_imu_motion_excitation_against_known_signals():
+    """ImuTerm.motion_excitation on synthetic 200 Hz IMU data of known noise: constant
+    velocity reads ~1 (white noise only, whatever the bias), a 0.3 m/s^2 1 Hz acceleration
+    reads its RMS over the bin mean's noise, a steady 2 deg/s turn its rate."""
+    from vio.datasets.types import ImuCalib
+    from vio.estimator.imu_term import ImuTerm
+    from vio.factors.imu import ImuBuffer
+    rng = np.random.default_rng(3)
+    nd_g, nd_a, hz = 1.7e-4, 2.0e-3, 200.0
+    cal = ImuCalib(T_BS=np.eye(4), rate_hz=hz, gyroscope_noise_density=nd_g, gyroscope_random_walk=1e-5,
+                   accelerometer_noise_density=nd_a, accelerometer_random_walk=1e-3)
+    t = np.arange(0, 6.0, 1 / hz)
+    sig_g, sig_a = nd_g * np.sqrt(hz), nd_a * np.sqrt(hz)        # per-sample white noise
+    bias = gtsam.imuBias.ConstantBias(np.array([0.1, 0.0, 0.0]), np.array([0.01, -0.02, 0.005]))
+
+    def term(gyro, acc):
+        g = gyro + np.array([0.01, -0.02, 0.005]) + sig_g * rng.standard_normal((t.size, 3))
+        a = acc + np.array([0.1, 0.0, 9.81]) + sig_a * rng.standard_normal((t.size, 3))
+        return ImuTerm(CFG["imu"], ImuBuffer(t, g, a), cal)
+
+    zero = np.zeros((t.size, 3))
+    spread, rate = term(zero, zero).motion_excitation(0.5, 5.5, bias)
+    assert 0.8 < spread < 1.25 and rate < 1e-3
+    acc = zero.copy()
+    acc[:, 0] = 0.3 * np.sin(2 * np.pi * t)
+    b = 2 * CFG["imu"]["rate_window_ms"] * 1e-3
+    # a 1 Hz sine over 50 ms bins keeps 99.6 % of its amplitude; one axis of three
+    expect = np.sqrt((0.3 ** 2 / 2 * 0.996 ** 2) / 3 + (nd_a / np.sqrt(b)) ** 2) / (nd_a / np.sqrt(b))
+    spread, _ = term(zero, acc).motion_excitation(0.5, 5.5, bias)
+    assert spread == pytest.approx(expect, rel=0.05) and spread > 10
+    turn = zero.copy()
+    turn[:, 2] = np.deg2rad(2.0)
+    spread, rate = term(turn, zero).motion_excitation(0.5, 5.5, bias)
+    assert spread < 1.25 and rate == pytest.approx(np.deg2rad(2.0), rel=0.02)
+    assert term(zero, zero).motion_excitation(1.0, 1.1, bias) == (np.inf, np.inf)   # too short
+
+
 def test_keyframe_policy_parallax_interval_and_thinning():
     wc = dict(CFG["window"], kf_parallax_px=20.0, kf_max_interval_s=0.5)
     f = 400.0

@@ -573,6 +573,12 @@ class Estimator:
         return cov
 
     # ------------------------------------------------------------------ optimisation
+    def _imu_motion(self, values):
+        """The IMU's departure from constant velocity over the window (ImuTerm.
+        motion_excitation), at the newest keyframe's bias: the gate's second condition."""
+        a, b = self.window[0], self.window[-1]
+        return self.imu_term.motion_excitation(a.t_state, b.t_state, values.atConstantBias(B(b.id)))
+
     def _presolve_gate(self, ob, P):
         """Reject what cannot be right before the solve (VisionTerm.presolve_rejects)."""
         bad, near = self.vision.presolve_rejects(ob, *self._whitened_errors(ob, P))
@@ -644,7 +650,7 @@ class Estimator:
                 sigma_win = window_td_sigma(Hw, th0, self.tm.n)
                 gate["excitation"] = self.tm.excitation(sigma_win)
                 if gate["status"] is None:
-                    gate["status"] = self.tm.gate(sigma_win)
+                    gate["status"] = self.tm.gate(sigma_win, self._imu_motion(values))
                 if gate["status"] not in ("estimating", "step"):
                     free[th0:th0 + self.tm.n] = False
             return Linearised(H, g, vis, Hn, gn, cost_v + cost_f + cost_p, cost_v, Hfp, gfp)

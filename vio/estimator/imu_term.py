@@ -71,6 +71,40 @@ class ImuTerm:
             return None
         return means[0] - bias.gyroscope(), means[1] - bias.accelerometer()
 
+    def motion_excitation(self, t0: float, t1: float, bias) -> tuple[float, float]:
+        """(spread, rate) of the IMU's smooth signal over [t0, t1]: how far the motion departs
+        from constant velocity, which is the one motion where a time shift is exactly a
+        shift along the track (td unobservable at every order, however the features move).
+        The samples are averaged over bins of 2 x imu.rate_window_ms (rotor vibration out);
+        spread = the larger RMS deviation of the gyro or the accelerometer bin means from
+        their own mean, in units of a bin mean's white noise (the sensor's noise densities,
+        not noise_scale's inflated ones): ~1.0 for constant velocity and orientation, > 10
+        for any manoeuvre measured here. rate = |mean gyro - bias| [rad/s]: a steady turn
+        has no spread and still moves the image by omega x td. (inf, inf) when the span has
+        fewer than 4 bins with samples (too short to tell: the window-information gate
+        decides alone)."""
+        b = 2.0 * self.rate_window_s
+        i0 = np.searchsorted(self.imu.t, t0, side="left")
+        i1 = np.searchsorted(self.imu.t, t1, side="right")
+        k = np.floor((self.imu.t[i0:i1] - t0) / b).astype(np.int64)
+        if not k.size:
+            return np.inf, np.inf
+        cnt = np.bincount(k)
+        have = cnt > 0
+        if have.sum() < 4:
+            return np.inf, np.inf
+        spread = 0.0
+        rate = np.inf
+        for sig, dens, own in ((self.imu.gyro[i0:i1], self.imu_calib.gyroscope_noise_density, True),
+                               (self.imu.accel[i0:i1], self.imu_calib.accelerometer_noise_density, False)):
+            m = np.stack([np.bincount(k, sig[:, j], cnt.size) for j in range(3)], 1)[have] / cnt[have, None]
+            noise = dens / np.sqrt(b) if dens > 0 else np.inf
+            rms = np.sqrt(((m - m.mean(0)) ** 2).sum(1).mean() / 3.0)
+            spread = max(spread, rms / noise)
+            if own:
+                rate = float(np.linalg.norm(m.mean(0) - bias.gyroscope()))
+        return float(spread), rate
+
     def motion_at(self, pose: gtsam.Pose3, rates):
         """(body rate, world acceleration) for a shift along the motion; without IMU samples
         the body is taken as not rotating and not accelerating."""

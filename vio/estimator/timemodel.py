@@ -37,6 +37,8 @@ class TimeModel:
         self.gate_sigma = tdc["gate_sigma_ms"] * 1e-3
         self.gate_hysteresis = float(tdc["gate_hysteresis"])
         self._estimating = False         # the gate's last decision (hysteresis)
+        self.imu_spread = float(tdc["excitation_imu_spread"])
+        self.imu_rate = np.deg2rad(float(tdc["excitation_min_rate_dps"]))
         self.recut = tdc["recut_threshold_ms"] * 1e-3
         self.held = td_mode != "online"
         self.last_good_td = td_init_s
@@ -69,13 +71,27 @@ class TimeModel:
                           "rolling_shutter": mc["rolling_shutter_prior_sigma_us"] * 1e-6}[m]
                          for m in self.models])
 
-    def gate(self, sigma_window: float) -> str:
-        """Estimated when the window alone pins td to better than td.gate_sigma_ms; once
-        estimating, until its sigma exceeds td.gate_hysteresis x that (a window near the
-        threshold otherwise flips between held and estimating from frame to frame, and every
-        held frame's information on td is lost)."""
+    def gate(self, sigma_window: float, imu_motion: tuple[float, float] = (np.inf, np.inf)) -> str:
+        """Estimated when the window alone pins td to better than td.gate_sigma_ms and the
+        IMU says the window is not at constant velocity (imu_motion = ImuTerm.
+        motion_excitation: spread >= td.excitation_imu_spread or rate >=
+        td.excitation_min_rate_dps); once estimating, until its sigma exceeds
+        td.gate_hysteresis x that, or the IMU's figures fall below 1/td.gate_hysteresis x
+        theirs (a window near a threshold otherwise flips between held and estimating from
+        frame to frame, and every held frame's information on td is lost).
+
+        Why the IMU test: on a straight 3.4 m/s drive at constant speed (backend bench's
+        corridor, spread 1.0) the window's own sigma fell from 95 to 9 ms over 30 s with no
+        excitation at all, and td went to -30 ms for a true -12 with sigma 4.5 (4 sigma).
+        That information comes from the estimate's own small velocity and bias errors (the
+        image velocity that multiplies td is the state's), not from the motion. Constant
+        velocity makes a time shift exactly a shift along the track, so no model can measure
+        td there; the IMU sees that directly, independent of the estimate."""
+        f = 1.0 / self.gate_hysteresis if self._estimating else 1.0
         limit = self.gate_sigma * (self.gate_hysteresis if self._estimating else 1.0)
-        self._estimating = bool(sigma_window < limit)
+        spread, rate = imu_motion
+        moving = spread >= self.imu_spread * f or rate >= self.imu_rate * f
+        self._estimating = bool(sigma_window < limit and moving)
         return "estimating" if self._estimating else "held"
 
     def excitation(self, sigma_window: float) -> float:
