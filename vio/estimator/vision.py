@@ -23,6 +23,7 @@ import scipy.sparse
 from vio.factors.reprojection import reprojection
 
 from .landmarks import ACTIVE
+from .kernels import chol_whiten, mapped_normal_equations, minus_upper_symmetric, whitened_rows
 from .linalg import inv3
 
 # median of a chi-square with 2 degrees of freedom: a frame's (or the window's) residual
@@ -111,43 +112,66 @@ class VisionTerm:
             sel = mask_obs
         w = ob["w"][sel]
         lm = ob["lm"][sel]
-        args = (ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel], theta)
-        lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm], *args,
-                           want_jacobians=want_jac and jac_at is None, want_ext=self.ext)
-        if want_jac and jac_at is not None:
-            Rj, pj, Tj, Pj = jac_at
-            lj = reprojection(Rj[w], pj[w], Tj.rotation().matrix(), Tj.translation(), Pj[lm], *args,
-                              want_jacobians=True, want_ext=self.ext)
-            lj.r, lj.depth = lin.r, lin.depth
-            lin = lj
-        r = lin.r / self.sigma_n
-        e = np.sqrt((r * r).sum(1))
+        ng = n_glob
+        nL = P.shape[0]
         k = self.huber
+        if jac_at is None:
+            # the common case: residuals, robust weights and whitened rows in one compiled
+            # pass (vio.estimator.kernels.whitened_rows; tests/test_kernels.py holds it to
+            # the numpy definition below)
+            _, depth, e, F = self._kernel_rows(ob, sel, Rs, ps, Tbc, theta, P, want_jac, theta_free)
+        else:
+            args = (ob["z"][sel], ob["v"][sel], ob["coeff"][sel], ob["s_lin"][sel], theta)
+            lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm], *args,
+                               want_jacobians=False, want_ext=self.ext)
+            depth = lin.depth
+            e = np.sqrt(((lin.r / self.sigma_n) ** 2).sum(1))
+            if want_jac:
+                Rj, pj, Tj, Pj = jac_at
+                lj = reprojection(Rj[w], pj[w], Tj.rotation().matrix(), Tj.translation(), Pj[lm], *args,
+                                  want_jacobians=True, want_ext=self.ext)
+                lj.r = lin.r
+                F = self.rows_from(lj, e, theta_free, ng)
         inl = e <= k
         cost = float(np.where(inl, 0.5 * e * e, k * e - 0.5 * k * k).sum())
-        cost += BEHIND_CAMERA_COST * float(np.sum(lin.depth < BEHIND_CAMERA_DEPTH_M))
+        cost += BEHIND_CAMERA_COST * float(np.sum(depth < BEHIND_CAMERA_DEPTH_M))
         if not want_jac:
             return cost, None
-        wt = np.where(inl, 1.0, k / np.maximum(e, 1e-12))
+        vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, proj)
+        vis["rows"] = (F, w, lm, nL)     # for the clock-step test (with_split_column)
+        vis["proj"] = proj
+        return cost, vis
+
+    def _kernel_rows(self, ob, sel, Rs, ps, Tbc, theta, P, want_jac=True, theta_free=True):
+        """(r, depth, e, F) of the observations sel by kernels.whitened_rows."""
+        return whitened_rows(
+            np.ascontiguousarray(Rs, dtype=np.float64), np.ascontiguousarray(ps, dtype=np.float64),
+            np.asarray(ob["w"][sel], np.int64), np.ascontiguousarray(Tbc.rotation().matrix()),
+            np.ascontiguousarray(Tbc.translation(), dtype=np.float64), np.ascontiguousarray(P, dtype=np.float64),
+            np.asarray(ob["lm"][sel], np.int64), np.ascontiguousarray(ob["z"][sel], dtype=np.float64),
+            np.ascontiguousarray(ob["v"][sel], dtype=np.float64),
+            np.ascontiguousarray(ob["coeff"][sel], dtype=np.float64),
+            np.ascontiguousarray(ob["s_lin"][sel], dtype=np.float64), np.asarray(theta, np.float64),
+            float(self.sigma_n), float(self.huber), bool(want_jac), bool(theta_free), bool(self.ext))
+
+    def rows_from(self, lin, e, theta_free: bool, ng: int) -> np.ndarray:
+        """The whitened, Huber-weighted rows F = sqrt(weight)/sigma_n [J_pose | J_glob |
+        J_point | r] (n, 2, 10 + ng) of a reprojection linearisation and its whitened error
+        norms e: the definition the compiled kernels.whitened_rows follows."""
+        k = self.huber
+        wt = np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
         sw = np.sqrt(wt)[:, None, None] / self.sigma_n
         Jg = lin.J_theta if theta_free else np.zeros_like(lin.J_theta)
         if self.ext:
             Jg = np.concatenate([Jg, lin.J_ext], axis=2)
-        ng = n_glob
-        nL = P.shape[0]
-        n = w.shape[0]
-        # whitened rows F = [J_pose | J_glob | J_point | r] (n, 2, K), one per observation
-        K = 10 + ng
-        F = np.empty((n, 2, K))
+        n = e.shape[0]
+        F = np.empty((n, 2, 10 + ng))
         F[:, :, :6] = lin.J_pose
         F[:, :, 6:6 + ng] = Jg
         F[:, :, 6 + ng:9 + ng] = lin.J_point
         F[:, :, 9 + ng] = lin.r
         F *= sw
-        vis = VisionTerm.normal_equations(F, w, lm, nL, nW, ng, proj)
-        vis["rows"] = (F, w, lm, nL)     # for the clock-step test (with_split_column)
-        vis["proj"] = proj
-        return cost, vis
+        return F
 
     @staticmethod
     def normal_equations(F, w, lm, nL: int, nW: int, ng: int, proj=None) -> dict:
@@ -156,136 +180,26 @@ class VisionTerm:
         of nL). With proj (a FrameMap) w are frames (proj.nF of them, in time order) and the
         blocks are over proj.nW 6-dim blocks: each frame's pose Jacobian J becomes J M on
         each of its parts (a keyframe: its pose, M = I; a satellite: a's pose, c's pose and
-        a's bias)."""
-        if proj is not None:
-            return VisionTerm._normal_equations_mapped(F, w, lm, nL, ng, proj)
-        n = w.shape[0]
-        D = 6 * nW + ng
-        OL, OLs, Hll, gl = VisionTerm._landmark_sums(F, lm, nL, ng)
-        Bt = np.zeros((D, 3, nL))
-        rows = (6 * w)[:, None] + np.arange(6)[None]
-        Bt[rows, :, lm[:, None]] = OL[:, :, :6].transpose(0, 2, 1)   # one obs per (lm, slot)
-        Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
-        # per keyframe: the normal equations of [J_pose | J_glob | r] by one product per frame
-        # (the observations are in keyframe order)
-        Hxx = np.zeros((D, D))
-        gx = np.zeros(D)
-        G = np.zeros((ng + 1, ng + 1))
-        cols = np.r_[0:6 + ng, 9 + ng]
-        Fx = F[:, :, cols].reshape(2 * n, 7 + ng)
-        wb = np.searchsorted(w, np.arange(nW + 1))
-        for s_ in range(nW):
-            a, b = 2 * wb[s_], 2 * wb[s_ + 1]
-            if a == b:
-                continue
-            Fs = Fx[a:b]
-            O = Fs.T @ Fs
-            sl = slice(6 * s_, 6 * s_ + 6)
-            Hxx[sl, sl] = O[:6, :6]
-            Hxx[sl, 6 * nW:] = O[:6, 6:6 + ng]
-            Hxx[6 * nW:, sl] = O[6:6 + ng, :6]
-            gx[sl] = -O[:6, 6 + ng]
-            G += O[6:, 6:]
-        Hxx[6 * nW:, 6 * nW:] = G[:ng, :ng]
-        gx[6 * nW:] = -G[:ng, ng]
-        return dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
-
-    @staticmethod
-    def _landmark_sums(F, lm, nL: int, ng: int):
-        """(OL, OLs, Hll, gl): per observation J_point' [J_pose | J_glob | J_point | r]
-        (n, 3, K), its sums per landmark (nL, 3, K), and from them the landmark blocks and
-        gradients. The landmark sums as one sparse (landmark x observation) product: 7x
-        faster than np.add.reduceat over the sorted (n, 3, K) blocks."""
-        n, K = F.shape[0], F.shape[2]
-        Jl = F[:, :, 6 + ng:9 + ng]
-        OL = Jl[:, 0, :, None] * F[:, 0, None, :] + Jl[:, 1, :, None] * F[:, 1, None, :]
-        order = np.argsort(lm, kind="stable")
-        lb = np.searchsorted(lm[order], np.arange(nL + 1))
-        S = scipy.sparse.csr_matrix((np.ones(n), order, lb), shape=(nL, n))
-        OLs = np.asarray(S @ OL.reshape(n, 3 * K)).reshape(nL, 3, K)
-        return OL, OLs, OLs[:, :, 6 + ng:9 + ng], -OLs[:, :, 9 + ng]
-
-    @staticmethod
-    def _normal_equations_mapped(F, w, lm, nL: int, ng: int, proj) -> dict:
-        """normal_equations over satellite frames mapped onto slots (proj). Each observation
-        still sees one landmark from one frame; a frame's normal equations are formed as
-        before and then carried onto its blocks (6x6 maps), and so is the landmark coupling
-        of its observations (several observations of a landmark now meet in one block: the
-        keyframe's and its satellites')."""
-        n = w.shape[0]
-        nW, nF = proj.nW, proj.nF
-        D = 6 * nW + ng
-        OL, OLs, Hll, gl = VisionTerm._landmark_sums(F, lm, nL, ng)
-        # frame by frame (observations in frame order): the pose coupling J_point' J_pose
-        # (n_f, 3, 6) of a frame's observations carried onto each of its blocks by one
-        # product with that part's M (a keyframe's own pose: M = I), added at the frame's
-        # landmarks (each once per frame: no lost adds) in a landmark-major array (whole
-        # rows: adding into the (D, 3, L) layout's scattered columns was a third of the
-        # function's time); and the
-        # normal equations of [J_pose | J_glob | r] by one product per frame. (Per
-        # observation, a batched (n, 3, 6) x (6, 6) matmul per part plus one bincount was
-        # 1.4x slower, a sparse sum of the products 1.5x.)
-        OLp = np.ascontiguousarray(OL[:, :, :6])             # (n, 3, 6): [obs, point dim, pose dim]
-        BL = np.zeros((nL, nW, 6, 3))
-        cols = np.r_[0:6 + ng, 9 + ng]
-        Fx = F[:, :, cols].reshape(2 * n, 7 + ng)
-        wb = np.searchsorted(w, np.arange(nF + 1))
-        O = np.zeros((nF, 7 + ng, 7 + ng))
-        # (a keyframe's first part is its own pose, M = I: no product)
-        own_parts = [(blk, M, ~proj.sat if k == 0 else np.zeros(nF, bool)) for k, (blk, M) in enumerate(proj.parts)]
-        for f in range(nF):
-            a, b = wb[f], wb[f + 1]
-            if a == b:
-                continue
-            O[f] = Fx[2 * a:2 * b].T @ Fx[2 * a:2 * b]
-            lmf = lm[a:b]
-            Of = OLp[a:b]
-            for blk, M, own in own_parts:
-                bk = int(blk[f])
-                if bk < 0:
-                    continue
-                Q = Of if own[f] else (Of.reshape(-1, 6) @ M[f]).reshape(b - a, 3, 6)
-                BL[lmf, bk] += Q.transpose(0, 2, 1)
-        Bt = np.empty((D, 3, nL))
-        Bt[:6 * nW] = BL.reshape(nL, 6 * nW, 3).transpose(1, 2, 0)
-        Bt[6 * nW:] = OLs[:, :, 6:6 + ng].transpose(2, 1, 0)
-        Hff, Hfg, gf = O[:, :6, :6], O[:, :6, 6:6 + ng], -O[:, :6, 6 + ng]
-        # the (block, block) sums by one bincount over (pair, entry) (np.add.at on 6x6
-        # blocks was 10x slower): for every two parts of a frame, M1^T Hff M2
-        blocks, pairs, Hgs, gps, gslot = [], [], [], [], []
-        parts = [(blk, M, blk >= 0) for blk, M in proj.parts]
-        for b1, M1, m1 in parts:
-            M1t = M1[m1].transpose(0, 2, 1)
-            M1H = np.matmul(M1t, Hff[m1])
-            for b2, M2, m2 in parts:
-                both = m2[m1]
-                if not both.any():
-                    continue
-                blocks.append(np.matmul(M1H[both], M2[m1][both]))
-                pairs.append(b1[m1][both] * nW + b2[m1][both])
-            Hgs.append(np.matmul(M1t, Hfg[m1]))
-            gps.append(np.einsum("fji,fj->fi", M1[m1], gf[m1]))
-            gslot.append(b1[m1])
-        pr = np.concatenate(pairs)
-        HB = np.bincount((pr[:, None] * 36 + np.arange(36)).ravel(),
-                         weights=np.concatenate(blocks).ravel(), minlength=nW * nW * 36).reshape(nW, nW, 6, 6)
-        gsl = np.concatenate(gslot)
-        Hg = np.bincount((gsl[:, None] * (6 * ng) + np.arange(6 * ng)).ravel(),
-                         weights=np.concatenate(Hgs).ravel(), minlength=nW * 6 * ng).reshape(nW, 6, ng)
-        gp = np.bincount((gsl[:, None] * 6 + np.arange(6)).ravel(),
-                         weights=np.concatenate(gps).ravel(), minlength=nW * 6).reshape(nW, 6)
-        Hxx = np.empty((D, D))
-        gx = np.empty(D)
-        P6 = 6 * nW
-        Hxx[:P6, :P6] = HB.transpose(0, 2, 1, 3).reshape(P6, P6)
-        Hxx[:P6, P6:] = Hg.reshape(P6, ng)
-        Hxx[P6:, :P6] = Hxx[:P6, P6:].T
-        G = O[:, 6:, 6:].sum(0)
-        Hxx[P6:, P6:] = G[:ng, :ng]
-        gx[:P6] = gp.ravel()
-        gx[P6:] = -G[:ng, ng]
+        a's bias). One compiled pass over the observations (vio.estimator.kernels): the
+        numpy form was a Python loop over frames and parts, 3.8 against 0.9 ms on captured
+        4,400-observation windows (tests/test_satellites.py checks it against the dense
+        chain rule)."""
+        if proj is None:
+            nF = nW
+            blk = np.arange(nW, dtype=np.int64)[None]
+            Ms = np.empty((1, nW, 6, 6))
+            own = np.ones((1, nW), bool)
+        else:
+            nW, nF = proj.nW, proj.nF
+            blk = np.stack([np.asarray(b, np.int64) for b, _ in proj.parts])
+            Ms = np.ascontiguousarray(np.stack([M for _, M in proj.parts]), dtype=np.float64)
+            own = np.zeros(blk.shape, bool)
+            own[0] = ~proj.sat          # a keyframe's first part is its own pose (M = I)
+        Bt, Hxx, gx, Hll, gl = mapped_normal_equations(
+            np.ascontiguousarray(F, dtype=np.float64), np.asarray(w, np.int64), np.asarray(lm, np.int64),
+            int(nL), int(ng), int(nW), int(nF), blk, Ms, own)
         vis = dict(Hll=Hll, gl=gl, Bt=Bt, Hxx=Hxx, gx=gx)
-        if proj.nuisance is not None:
+        if proj is not None and proj.nuisance is not None:
             vis["nuis"] = proj.nuisance_dims(ng)
         return vis
 
@@ -430,32 +344,30 @@ class VisionTerm:
         W = B U^-T, B Hll^-1 B' = W W', one symmetric rank-3L update (BLAS syrk) from a W of
         6 multiply-adds per (D, L) plane (C = B Hll^-1 took 9): measured 2.6 against 3.0 ms
         on a 121-dim, 600-landmark window (the syrk itself is no faster here than the
-        general product). A block that is not positive definite after its ridge (roundoff on
-        a point seen along one ray) takes the inverse-based way."""
+        general product); U^-1 and W in one compiled pass (kernels.chol_whiten). A block that
+        is not positive definite after its ridge (roundoff on a point seen along one ray)
+        takes the inverse-based way."""
         Hll = VisionTerm.damped_landmark_blocks(vis, lam, floor)
         Hinv = inv3(Hll)
         Bt3 = vis["Bt"]                                           # (D,3,L)
         D = Bt3.shape[0]
-        Li = None if "nuis" in vis else _inv_chol3(Hll)
-        if Li is None:
+        ok, Li, W = (False, None, None) if "nuis" in vis else chol_whiten(
+            np.ascontiguousarray(Bt3, dtype=np.float64), np.ascontiguousarray(Hll, dtype=np.float64))
+        if not ok:
+            Li = None
             C_ = VisionTerm._coupling_c(Bt3, Hinv)
             B2 = Bt3.reshape(D, -1)
             H, g = VisionTerm._reduced_by_c(vis, C_, B2)
             cpl = Coupling(C_, None)
         else:
-            # W = B U^-T: column m of landmark l is sum_k B[:, k, l] Li[l, m, k] (Li = U^-1, lower)
-            W = np.empty_like(Bt3)
-            W[:, 0] = Bt3[:, 0] * Li[:, 0, 0]
-            W[:, 1] = Bt3[:, 0] * Li[:, 1, 0] + Bt3[:, 1] * Li[:, 1, 1]
-            W[:, 2] = Bt3[:, 0] * Li[:, 2, 0] + Bt3[:, 1] * Li[:, 2, 1] + Bt3[:, 2] * Li[:, 2, 2]
+            # W = B U^-T, Li = U^-1 (kernels.chol_whiten: one compiled pass)
             W = W.reshape(D, -1)
             # (W' is Fortran-ordered: syrk with trans computes W W' without a copy; upper half)
             if W.size:
                 S = scipy.linalg.blas.dsyrk(1.0, W.T, trans=1, lower=0)
-                S = np.triu(S) + np.triu(S, 1).T
+                H = minus_upper_symmetric(np.ascontiguousarray(vis["Hxx"]), S)
             else:                                   # (no landmark, or no dims: BLAS refuses)
-                S = np.zeros((D, D))
-            H = vis["Hxx"] - S
+                H = vis["Hxx"].copy()
             cpl = Coupling(W, Li)
             g = vis["gx"] - cpl @ vis["gl"].T.ravel()
         if "nuis" in vis and nuisance:
@@ -536,9 +448,8 @@ class VisionTerm:
     # ------------------------------------------------------------------ residuals and gates
     def whitened_errors(self, ob, Rs, ps, Tbc, theta, P):
         """Per observation: the whitened squared reprojection error (2 dof), and the depth."""
-        lin = reprojection(Rs[ob["w"]], ps[ob["w"]], Tbc.rotation().matrix(), Tbc.translation(), P[ob["lm"]],
-                           ob["z"], ob["v"], ob["coeff"], ob["s_lin"], theta, want_jacobians=False)
-        return ((lin.r / self.sigma_n) ** 2).sum(1), lin.depth
+        _, depth, e, _ = self._kernel_rows(ob, slice(None), Rs, ps, Tbc, theta, P, want_jac=False)
+        return e * e, depth
 
     def frame_gates(self, ob, e2):
         """Per observation, the chi-square gate scaled by its frame's own residual spread
@@ -666,29 +577,3 @@ class Coupling(NamedTuple):
         L = self.Li.shape[0]
         y = np.einsum("lmk,kl->ml", self.Li, np.asarray(x).reshape(3, L))
         return self.W @ y.ravel()
-
-
-def _inv_chol3(A: np.ndarray):
-    """U^-1 (lower, (L, 3, 3)) of the Cholesky factors A = U U' of symmetric 3x3 blocks, in
-    closed form (numpy's batched cholesky loops in LAPACK per matrix); None when a block is
-    not positive definite."""
-    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
-    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u00 = np.sqrt(a)
-        u10, u20 = b / u00, c / u00
-        p11 = d - u10 * u10
-        u11 = np.sqrt(p11)
-        u21 = (e - u20 * u10) / u11
-        p22 = f - u20 * u20 - u21 * u21
-        u22 = np.sqrt(p22)
-    if not (np.all(a > 0) and np.all(p11 > 0) and np.all(p22 > 0)):
-        return None
-    Li = np.zeros_like(A)
-    Li[:, 0, 0] = 1.0 / u00
-    Li[:, 1, 1] = 1.0 / u11
-    Li[:, 2, 2] = 1.0 / u22
-    Li[:, 1, 0] = -u10 * Li[:, 0, 0] * Li[:, 1, 1]
-    Li[:, 2, 1] = -u21 * Li[:, 1, 1] * Li[:, 2, 2]
-    Li[:, 2, 0] = -(u20 * Li[:, 0, 0] + u21 * Li[:, 1, 0]) * Li[:, 2, 2]
-    return Li

@@ -1,0 +1,97 @@
+"""The compiled vision loops (vio.estimator.kernels) against the numpy definitions they
+replace: the whitened rows against vio.factors.reprojection (itself checked against
+numerical derivatives in test_factors) and VisionTerm.rows_from, with and without the
+extrinsic, td free and fixed, inliers and Huber-weighted outliers. (The mapped normal
+equations are held to the dense chain rule in test_satellites.)"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from vio.configs.loader import load_config
+from vio.estimator.vision import BEHIND_CAMERA_COST, VisionTerm
+from vio.factors.reprojection import reprojection
+
+CFG = load_config()
+
+
+def _problem(rng, n=300, nF=7, nL=60, nt=2):
+    Rs = np.array([gtsam.Rot3.Expmap(rng.normal(scale=0.3, size=3)).matrix() for _ in range(nF)])
+    ps = rng.normal(scale=0.5, size=(nF, 3))
+    Tbc = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(scale=0.1, size=3)), rng.normal(scale=0.05, size=3))
+    w = np.sort(rng.integers(0, nF, n))
+    lm = rng.integers(0, nL, n)
+    # points ~4 m ahead of each observing camera (positive depth)
+    Rc = Rs @ Tbc.rotation().matrix()
+    pc = ps + np.einsum("fij,j->fi", Rs, Tbc.translation())
+    P = np.empty((nL, 3))
+    for l in range(nL):
+        i = np.nonzero(lm == l)[0]
+        f = w[i[0]] if i.size else 0
+        P[l] = pc[f] + Rc[f] @ np.r_[rng.normal(scale=1.0, size=2), 4.0]
+    ob = dict(w=w, lm=lm, z=np.zeros((n, 2)), v=rng.normal(scale=0.5, size=(n, 2)),
+              coeff=rng.normal(size=(n, nt)), s_lin=rng.normal(scale=0.01, size=n))
+    theta = rng.normal(scale=0.01, size=nt)
+    # measurements at the projections plus 1 px noise (focal 450), 40 % of them 6 px off
+    # (Huber-weighted)
+    r0 = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm], ob["z"], ob["v"],
+                      ob["coeff"], ob["s_lin"], theta, want_jacobians=False).r
+    gross = rng.random(n) < 0.4
+    ob["z"] = r0 + rng.normal(scale=1.0 / 450, size=(n, 2)) + gross[:, None] * 6.0 / 450
+    return ob, Rs, ps, Tbc, theta, P
+
+
+@pytest.mark.parametrize("ext", [False, True])
+@pytest.mark.parametrize("theta_free", [True, False])
+def test_whitened_rows_equal_the_numpy_definition(ext, theta_free):
+    rng = np.random.default_rng(5)
+    ob, Rs, ps, Tbc, theta, P = _problem(rng)
+    vt = VisionTerm(CFG["vision"], 450.0, ["exposure"], ext)
+    ng = theta.size + (6 if ext else 0)
+    r, depth, e, F = vt._kernel_rows(ob, slice(None), Rs, ps, Tbc, theta, P, True, theta_free)
+    w, lm = ob["w"], ob["lm"]
+    lin = reprojection(Rs[w], ps[w], Tbc.rotation().matrix(), Tbc.translation(), P[lm], ob["z"], ob["v"],
+                       ob["coeff"], ob["s_lin"], theta, want_jacobians=True, want_ext=ext)
+    e_ref = np.sqrt(((lin.r / vt.sigma_n) ** 2).sum(1))
+    assert (e_ref > vt.huber).mean() > 0.3 and (e_ref <= vt.huber).any()    # both branches
+    np.testing.assert_allclose(r, lin.r, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(depth, lin.depth, rtol=1e-14)
+    np.testing.assert_allclose(e, e_ref, rtol=1e-12)
+    F_ref = vt.rows_from(lin, e_ref, theta_free, ng)
+    assert F.shape == F_ref.shape == (w.size, 2, 10 + ng)
+    np.testing.assert_allclose(F, F_ref, rtol=0, atol=1e-12 * np.abs(F_ref).max())
+    # cost-only: the same residuals, no rows
+    r2, d2, e2, F2 = vt._kernel_rows(ob, slice(None), Rs, ps, Tbc, theta, P, False)
+    assert F2.shape[0] == 0
+    np.testing.assert_array_equal(e2, e)
+
+
+def test_linearise_cost_counts_huber_and_points_behind():
+    """The robust cost from the kernel's norms: quadratic inside the Huber threshold, linear
+    outside, and BEHIND_CAMERA_COST per observation behind a camera (division by a zero or
+    negative depth gives no error, only the penalty)."""
+    rng = np.random.default_rng(8)
+    ob, Rs, ps, Tbc, theta, P = _problem(rng, n=50, nt=1)
+    vt = VisionTerm(CFG["vision"], 450.0, [], False)
+    cost, _ = vt.linearise(ob, Rs, ps, Tbc, theta, P, 1, want_jac=False)
+    _, depth, e, _ = vt._kernel_rows(ob, slice(None), Rs, ps, Tbc, theta, P, False)
+    k = vt.huber
+    assert (e > k).any() and (e <= k).any()
+    expect = np.where(e <= k, 0.5 * e * e, k * e - 0.5 * k * k).sum() + BEHIND_CAMERA_COST * np.sum(depth < 1e-3)
+    assert cost == pytest.approx(expect, rel=1e-12)
+    # one observation's camera moved onto its point's plane: depth 0, a penalty, no exception
+    i = 0
+    f, l = ob["w"][i], ob["lm"][i]
+    Rc = Rs[f] @ Tbc.rotation().matrix()
+    pc = ps[f] + Rs[f] @ Tbc.translation()
+    P2 = P.copy()
+    d = Rc.T @ (P2[l] - pc)
+    P2[l] -= Rc[:, 2] * (d[2] + 1.0)             # 1 m behind the camera
+    c2, _ = vt.linearise(ob, Rs, ps, Tbc, theta, P2, 1, want_jac=False)
+    _, depth, _, _ = vt._kernel_rows(ob, slice(None), Rs, ps, Tbc, theta, P2, False)
+    assert depth[i] == pytest.approx(-1.0) and np.isfinite(c2)
+    assert c2 > BEHIND_CAMERA_COST * int(np.sum(depth < 1e-3))
+    P2[l] = pc                                   # on the camera centre: depth 0
+    c3, _ = vt.linearise(ob, Rs, ps, Tbc, theta, P2, 1, want_jac=False)
+    assert c3 >= BEHIND_CAMERA_COST

@@ -1,0 +1,301 @@
+"""Compiled loops of the vision linearisation (numba): the per-observation work that numpy
+can only do as many small array operations, each paying Python's overhead.
+
+Why by hand: the vision's normal equations are a sum, per observation, of small products
+mapped onto the window's 6-dim blocks (a satellite's observation lands on three). numpy did
+it as a Python loop over frames and parts with a batched product each (about 1,000 small
+array operations per call, 7 ms on a 4,400-observation window); no library forms
+block-sparse normal equations from per-observation Jacobians with such maps (GTSAM's
+HessianFactor does per factor, with a Python call each). Each function here is checked
+against the numpy form it replaced (tests/test_kernels.py) to 1e-12 relative.
+
+Compiled once per machine (numba's cache, next to this file); the first call of a fresh
+install pays the compilation (a few seconds, counted in that run's CPU time)."""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def mapped_normal_equations(F, w, lm, nL, ng, nW, nF, blk, Ms, own):
+    """The vision blocks from whitened rows F (n, 2, K = 10 + ng) = [J_pose | J_glob | J_point
+    | r] of observations in frame order (frame w, landmark lm), each frame's pose Jacobian
+    mapped onto the blocks blk[q, f] (-1: none) by Ms[q, f] (6x6; own[q, f]: the identity)
+    for each part q. Returns (Bt (D, 3, nL), Hxx (D, D), gx (D,), Hll (nL, 3, 3), gl (nL, 3))
+    with D = 6 nW + ng, as VisionTerm.normal_equations."""
+    n = F.shape[0]
+    K = F.shape[2]
+    P = blk.shape[0]
+    D = 6 * nW + ng
+    c0 = 6 + ng                      # first point column
+    nx = 7 + ng                      # [pose | glob | r]
+    # (adding into a landmark-major array and transposing at the end measured no faster)
+    Bt = np.zeros((D, 3, nL))
+    OLs = np.zeros((nL, 3, K))
+    HB = np.zeros((nW, nW, 6, 6))
+    Hg = np.zeros((nW, 6, ng))
+    gp = np.zeros((nW, 6))
+    G = np.zeros((ng + 1, ng + 1))
+    OL = np.zeros((3, K))
+    O = np.zeros((nx, nx))
+    xr = np.zeros(nx)
+    MO = np.zeros((6, 6))
+    i = 0
+    for f in range(nF):
+        if i >= n or w[i] != f:
+            continue
+        O[:, :] = 0.0
+        while i < n and w[i] == f:
+            l = lm[i]
+            # OL = J_point' [J_pose | J_glob | J_point | r] of this observation
+            for p in range(3):
+                for k in range(K):
+                    OL[p, k] = F[i, 0, c0 + p] * F[i, 0, k] + F[i, 1, c0 + p] * F[i, 1, k]
+                    OLs[l, p, k] += OL[p, k]
+            for q in range(P):
+                b = blk[q, f]
+                if b < 0:
+                    continue
+                if own[q, f]:
+                    for c in range(6):
+                        for p in range(3):
+                            Bt[6 * b + c, p, l] += OL[p, c]
+                else:
+                    for c in range(6):
+                        for p in range(3):
+                            s = 0.0
+                            for j in range(6):
+                                s += OL[p, j] * Ms[q, f, j, c]
+                            Bt[6 * b + c, p, l] += s
+            # the frame's normal equations of [J_pose | J_glob | r]
+            for r in range(2):
+                for a in range(6 + ng):
+                    xr[a] = F[i, r, a]
+                xr[6 + ng] = F[i, r, 9 + ng]
+                for a in range(nx):
+                    xa = xr[a]
+                    for b2 in range(a, nx):
+                        O[a, b2] += xa * xr[b2]
+            i += 1
+        for a in range(nx):
+            for b2 in range(a):
+                O[a, b2] = O[b2, a]
+        # carried onto the blocks: M1' Hff M2 for every two parts, M1' Hfg, M1' gf
+        for q1 in range(P):
+            b1 = blk[q1, f]
+            if b1 < 0:
+                continue
+            # MO = M1' Hff
+            for a in range(6):
+                for c in range(6):
+                    if own[q1, f]:
+                        MO[a, c] = O[a, c]
+                    else:
+                        s = 0.0
+                        for j in range(6):
+                            s += Ms[q1, f, j, a] * O[j, c]
+                        MO[a, c] = s
+            for q2 in range(P):
+                b2 = blk[q2, f]
+                if b2 < 0:
+                    continue
+                for a in range(6):
+                    for c in range(6):
+                        if own[q2, f]:
+                            HB[b1, b2, a, c] += MO[a, c]
+                        else:
+                            s = 0.0
+                            for j in range(6):
+                                s += MO[a, j] * Ms[q2, f, j, c]
+                            HB[b1, b2, a, c] += s
+            for a in range(6):
+                for e in range(ng):
+                    if own[q1, f]:
+                        Hg[b1, a, e] += O[a, 6 + e]
+                    else:
+                        s = 0.0
+                        for j in range(6):
+                            s += Ms[q1, f, j, a] * O[j, 6 + e]
+                        Hg[b1, a, e] += s
+                if own[q1, f]:
+                    gp[b1, a] -= O[a, 6 + ng]
+                else:
+                    s = 0.0
+                    for j in range(6):
+                        s += Ms[q1, f, j, a] * O[j, 6 + ng]
+                    gp[b1, a] -= s
+        for a in range(ng + 1):
+            for c in range(ng + 1):
+                G[a, c] += O[6 + a, 6 + c]
+    Hxx = np.zeros((D, D))
+    gx = np.zeros(D)
+    P6 = 6 * nW
+    for b1 in range(nW):
+        for b2 in range(nW):
+            for a in range(6):
+                for c in range(6):
+                    Hxx[6 * b1 + a, 6 * b2 + c] = HB[b1, b2, a, c]
+        for a in range(6):
+            gx[6 * b1 + a] = gp[b1, a]
+            for e in range(ng):
+                Hxx[6 * b1 + a, P6 + e] = Hg[b1, a, e]
+                Hxx[P6 + e, 6 * b1 + a] = Hg[b1, a, e]
+    for a in range(ng):
+        gx[P6 + a] = -G[a, ng]
+        for c in range(ng):
+            Hxx[P6 + a, P6 + c] = G[a, c]
+    Hll = np.empty((nL, 3, 3))
+    gl = np.empty((nL, 3))
+    for l in range(nL):
+        for p in range(3):
+            gl[l, p] = -OLs[l, p, 9 + ng]
+            for c in range(3):
+                Hll[l, p, c] = OLs[l, p, c0 + c]
+            for e in range(ng):
+                Bt[P6 + e, p, l] = OLs[l, p, 6 + e]
+    return Bt, Hxx, gx, Hll, gl
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def whitened_rows(Rs, ps, w, R_bc, p_bc, P, lm, z, v, coeff, s_lin, theta, sigma_n, huber,
+                  want_jac, theta_free, ext):
+    """vio.factors.reprojection's residual and Jacobians of every observation (frame w,
+    landmark lm; body poses Rs, ps by frame, points P by landmark), whitened by sigma_n and
+    Huber-weighted (threshold huber on the whitened norm), fused into the rows VisionTerm.
+    linearise builds: F (n, 2, 10 + ng) = sqrt(weight)/sigma_n [J_pose | J_theta (zero unless
+    theta_free) | J_ext (if ext) | J_point | r], ng = n_theta (+ 6). Returns (r (n, 2)
+    unwhitened, depth (n,), e (n,) whitened norms, F (or an empty array without want_jac))."""
+    n = w.shape[0]
+    nt = theta.shape[0]
+    ng = nt + (6 if ext else 0)
+    K = 10 + ng
+    r = np.empty((n, 2))
+    depth = np.empty(n)
+    e = np.empty(n)
+    F = np.empty((n if want_jac else 0, 2, K))
+    Pb = np.empty(3)
+    Pc = np.empty(3)
+    J = np.empty((2, 3))
+    for i in range(n):
+        f = w[i]
+        l = lm[i]
+        # P_b = R_wb' (P_w - p_wb), P_c = R_bc' (P_b - p_bc)
+        for a in range(3):
+            s = 0.0
+            for b in range(3):
+                s += Rs[f, b, a] * (P[l, b] - ps[f, b])
+            Pb[a] = s
+        for a in range(3):
+            s = 0.0
+            for b in range(3):
+                s += R_bc[b, a] * (Pb[b] - p_bc[b])
+            Pc[a] = s
+        zc = Pc[2]
+        iz = 1.0 / zc
+        x = Pc[0] * iz
+        y = Pc[1] * iz
+        sh = -s_lin[i]
+        for k in range(nt):
+            sh += coeff[i, k] * theta[k]
+        r0 = x - z[i, 0] + sh * v[i, 0]
+        r1 = y - z[i, 1] + sh * v[i, 1]
+        r[i, 0] = r0
+        r[i, 1] = r1
+        depth[i] = zc
+        en = np.sqrt(r0 * r0 + r1 * r1) / sigma_n
+        e[i] = en
+        if not want_jac:
+            continue
+        wt = 1.0 if en <= huber else huber / max(en, 1e-12)
+        sw = np.sqrt(wt) / sigma_n
+        # d r / d P_b rows: iz (R_bc[:, k] - proj_k R_bc[:, 2])
+        for b in range(3):
+            J[0, b] = iz * (R_bc[b, 0] - x * R_bc[b, 2])
+            J[1, b] = iz * (R_bc[b, 1] - y * R_bc[b, 2])
+        for q in range(2):
+            a0, a1, a2 = J[q, 0], J[q, 1], J[q, 2]
+            # rotation: row a times [P_b]x = a x P_b; translation: -a
+            F[i, q, 0] = sw * (a1 * Pb[2] - a2 * Pb[1])
+            F[i, q, 1] = sw * (a2 * Pb[0] - a0 * Pb[2])
+            F[i, q, 2] = sw * (a0 * Pb[1] - a1 * Pb[0])
+            F[i, q, 3] = -sw * a0
+            F[i, q, 4] = -sw * a1
+            F[i, q, 5] = -sw * a2
+            vq = v[i, q]
+            for k in range(nt):
+                F[i, q, 6 + k] = sw * vq * coeff[i, k] if theta_free else 0.0
+            # the point: row a times R_wb'
+            for b in range(3):
+                F[i, q, 6 + ng + b] = sw * (Rs[f, b, 0] * a0 + Rs[f, b, 1] * a1 + Rs[f, b, 2] * a2)
+            F[i, q, 9 + ng] = sw * (r0 if q == 0 else r1)
+        if ext:
+            # d pi / d P_c rows, times [P_c]x (rotation) and -I (lever arm)
+            j00, j02 = iz, -x * iz
+            j11, j12 = iz, -y * iz
+            o = 6 + nt
+            F[i, 0, o + 0] = sw * (-j02 * Pc[1])
+            F[i, 0, o + 1] = sw * (j02 * Pc[0] - j00 * Pc[2])
+            F[i, 0, o + 2] = sw * (j00 * Pc[1])
+            F[i, 0, o + 3] = -sw * j00
+            F[i, 0, o + 4] = 0.0
+            F[i, 0, o + 5] = -sw * j02
+            F[i, 1, o + 0] = sw * (j11 * Pc[2] - j12 * Pc[1])
+            F[i, 1, o + 1] = sw * (j12 * Pc[0])
+            F[i, 1, o + 2] = sw * (-j11 * Pc[0])
+            F[i, 1, o + 3] = 0.0
+            F[i, 1, o + 4] = -sw * j11
+            F[i, 1, o + 5] = -sw * j12
+    return r, depth, e, F
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def chol_whiten(Bt3, A):
+    """(ok, Li (L, 3, 3), W (D, 3, L)): Li = U^-1 of the closed-form Cholesky factors A = U U'
+    (U lower) of the landmark blocks, and W = B U^-T (column m of landmark l: sum_k
+    B[:, k, l] Li[l, m, k]), so that B A^-1 B' = W W'. ok False (and W unset) when a block
+    is not positive definite. One pass, where numpy made seven (D, L) temporaries."""
+    L = A.shape[0]
+    D = Bt3.shape[0]
+    Li = np.zeros((L, 3, 3))
+    W = np.empty((D, 3, L))
+    for l in range(L):
+        a, b, c = A[l, 0, 0], A[l, 0, 1], A[l, 0, 2]
+        d, e, f = A[l, 1, 1], A[l, 1, 2], A[l, 2, 2]
+        if not a > 0:
+            return False, Li, W
+        u00 = np.sqrt(a)
+        u10, u20 = b / u00, c / u00
+        p11 = d - u10 * u10
+        if not p11 > 0:
+            return False, Li, W
+        u11 = np.sqrt(p11)
+        u21 = (e - u20 * u10) / u11
+        p22 = f - u20 * u20 - u21 * u21
+        if not p22 > 0:
+            return False, Li, W
+        u22 = np.sqrt(p22)
+        Li[l, 0, 0] = 1.0 / u00
+        Li[l, 1, 1] = 1.0 / u11
+        Li[l, 2, 2] = 1.0 / u22
+        Li[l, 1, 0] = -u10 * Li[l, 0, 0] * Li[l, 1, 1]
+        Li[l, 2, 1] = -u21 * Li[l, 1, 1] * Li[l, 2, 2]
+        Li[l, 2, 0] = -(u20 * Li[l, 0, 0] + u21 * Li[l, 1, 0]) * Li[l, 2, 2]
+    for i in range(D):
+        for l in range(L):
+            b0, b1, b2 = Bt3[i, 0, l], Bt3[i, 1, l], Bt3[i, 2, l]
+            W[i, 0, l] = b0 * Li[l, 0, 0]
+            W[i, 1, l] = b0 * Li[l, 1, 0] + b1 * Li[l, 1, 1]
+            W[i, 2, l] = b0 * Li[l, 2, 0] + b1 * Li[l, 2, 1] + b2 * Li[l, 2, 2]
+    return True, Li, W
+
+
+@njit(cache=True, nogil=True)
+def minus_upper_symmetric(H, S):
+    """H - S with S given by its upper triangle (BLAS syrk's output), as a full matrix."""
+    D = H.shape[0]
+    out = np.empty((D, D))
+    for i in range(D):
+        for j in range(D):
+            out[i, j] = H[i, j] - (S[i, j] if i <= j else S[j, i])
+    return out
