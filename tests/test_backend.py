@@ -210,21 +210,35 @@ def test_park_is_held_and_does_not_drift(tmp_path):
 
 
 def test_corridor_never_confident_and_wrong(tmp_path):
-    """A 3 m/s straight drive barely excites td. Keyframes alone never pin it to the gate
-    (12 ms): td is held at its initial value throughout. With the dropped frames'
-    observations kept (satellites) the window can pin it to ~5-10 ms and the gate may open:
-    with satellites from the first frames it did for 58 % of these frames (final -11.52 +-
-    4.84 ms for -12); made only from 8 s after the initialisation on (the default) they
-    leave this 10 s drive held. Either way no frame may be confident and wrong: td holds its
-    initial value, or its error is within 3 sigma, and it is never claimed to 1 ms here."""
+    """A 3 m/s straight drive at constant speed: a time shift there is exactly a shift along
+    the track, so td is unobservable. The window's own information still said otherwise from
+    the estimate's small velocity and bias errors: on a 60 s drive (bench/backend_bench.py)
+    it fell from 95 to 9 ms and td went to -30 ms for -12 at sigma 4.5 ms (4 sigma). The
+    IMU sees the constant velocity (td.excitation_imu_spread): td is held, whatever the
+    window claims. Default gate: held at its initial value with its 30 ms prior sigma in
+    every frame after the start's 2 s ramp, with and without satellites. A window-sigma gate
+    of 100 ms (which this short drive's windows pass, as the long drive's pass 12 ms) opens
+    on the ramp, as it should, and must close once the ramp has left the window (~5 s of
+    keyframes): held over the last 1.5 s (before the IMU test it estimated to the end). And
+    no frame is ever confident and wrong."""
     seq = tmp_path / "corr"
     simulate(route="corridor", speed=3.0, duration=10.0, seed=4, effects=["time_offset:td_ms=-12"]).write(seq)
-    for sat in (False, True):
-        run = tmp_path / f"run_{sat}"
-        run_sequence(seq, run, config={"window": {"satellites": sat}}, progress=False)
+    # (a window-sigma gate of 100 ms, which this 10 s drive's windows pass, stands for the
+    # longer drive's: held by the IMU all the same)
+    for sat, gate in ((False, 12.0), (True, 12.0), (True, 100.0)):
+        run = tmp_path / f"run_{sat}_{gate}"
+        run_sequence(seq, run, config={"window": {"satellites": sat}, "td": {"gate_sigma_ms": gate}},
+                     progress=False)
         t, td, sig, st = _td_csv(run)
-        if not sat:
-            assert np.mean(st == "held") > 0.8
+        if gate == 12.0:
+            cruise = t - t[0] > 3.5                 # 1 s still start + 2 s ramp, + a frame
+            assert np.all(st[cruise] == "held"), sat
+            np.testing.assert_allclose(td[cruise], 0.0, atol=1e-9)
+            assert np.all(sig[cruise] >= 0.029), sat   # the 30 ms prior, not claimed smaller
+        else:
+            late = t - t[0] > 8.5
+            assert np.all(st[late] == "held")
+            assert np.ptp(td[late]) == 0.0
         err = np.abs(td - (-0.012))
         stays = np.abs(td - 0.0) < 0.5e-3
         assert np.all(stays | (err < 3 * sig)), (sat, np.max(err / sig))
