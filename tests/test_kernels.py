@@ -95,3 +95,41 @@ def test_linearise_cost_counts_huber_and_points_behind():
     P2[l] = pc                                   # on the camera centre: depth 0
     c3, _ = vt.linearise(ob, Rs, ps, Tbc, theta, P2, 1, want_jac=False)
     assert c3 >= BEHIND_CAMERA_COST
+
+
+def test_so3_log_equals_scipy_at_every_angle():
+    """kernels.so3_log against scipy's Rotation at random rotations, tiny ones (series
+    branch), and angles near pi (the symmetric-part branch), both signs of the axis."""
+    from scipy.spatial.transform import Rotation
+
+    from vio.estimator.kernels import so3_log
+    rng = np.random.default_rng(2)
+    ax = rng.normal(size=(400, 3))
+    ax /= np.linalg.norm(ax, axis=1)[:, None]
+    ang = np.concatenate([rng.uniform(0, np.pi, 100), 10.0 ** rng.uniform(-12, -3, 100),
+                          np.pi - 10.0 ** rng.uniform(-9, -1, 100), rng.uniform(2.9, np.pi, 100)])
+    w = ax * ang[:, None]
+    R = Rotation.from_rotvec(w).as_matrix()
+    got = so3_log(R)
+    np.testing.assert_allclose(got, Rotation.from_matrix(R).as_rotvec(), rtol=0, atol=1e-9)
+    # the angle itself: to roundoff away from pi (near pi the axis sign is a convention)
+    ok = ang < 3.0
+    np.testing.assert_allclose(got[ok], w[ok], rtol=1e-9, atol=1e-15)
+    assert np.array_equal(so3_log(np.eye(3)[None]), np.zeros((1, 3)))
+
+
+def test_image_velocity_equals_the_numpy_chain_rule():
+    """kernels.image_velocity (through predicted_image_velocity) against the same chain rule
+    written with numpy arrays: d/dt pi(P_c), P_b = R' (P - p), dP_b = -om x P_b - R' v."""
+    from vio.estimator.vision import predicted_image_velocity
+    rng = np.random.default_rng(4)
+    ob, Rs, ps, Tbc, theta, P = _problem(rng)
+    ws, Pw = ob["w"], P[ob["lm"]]
+    vw, om = rng.normal(size=(Rs.shape[0], 3)), rng.normal(scale=0.5, size=(Rs.shape[0], 3))
+    Rbc, pbc = Tbc.rotation().matrix(), Tbc.translation()
+    P_b = np.einsum("nji,nj->ni", Rs[ws], Pw - ps[ws])
+    dPb = -np.cross(om[ws], P_b) - np.einsum("nji,nj->ni", Rs[ws], vw[ws])
+    P_c, dPc = (P_b - pbc) @ Rbc, dPb @ Rbc
+    ref = dPc[:, :2] / P_c[:, 2:3] - P_c[:, :2] * dPc[:, 2:3] / P_c[:, 2:3] ** 2
+    got = predicted_image_velocity(ws, Pw, Rs, ps, vw, om, Tbc)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())

@@ -299,3 +299,80 @@ def minus_upper_symmetric(H, S):
         for j in range(D):
             out[i, j] = H[i, j] - (S[i, j] if i <= j else S[j, i])
     return out
+
+
+@njit(cache=True, nogil=True)
+def so3_log(R):
+    """Rotation vectors (S, 3) of rotation matrices R (S, 3, 3) (the SO(3) logarithm, as
+    scipy's Rotation.from_matrix(R).as_rotvec() for orthonormal R). By hand because the
+    satellites ask it for ~40 matrices at a time thousands of times a run: scipy's
+    conversion costs 0.3 ms a call (2 s of a 170 s run), this 2 us. The angle from
+    atan2(|skew|, (trace - 1) / 2), accurate at every angle; near pi, where the skew part
+    vanishes, the axis from the symmetric part's largest diagonal column."""
+    S = R.shape[0]
+    out = np.empty((S, 3))
+    for s in range(S):
+        wx = 0.5 * (R[s, 2, 1] - R[s, 1, 2])
+        wy = 0.5 * (R[s, 0, 2] - R[s, 2, 0])
+        wz = 0.5 * (R[s, 1, 0] - R[s, 0, 1])
+        sn = np.sqrt(wx * wx + wy * wy + wz * wz)            # sin(theta)
+        cs = 0.5 * (R[s, 0, 0] + R[s, 1, 1] + R[s, 2, 2] - 1.0)
+        th = np.arctan2(sn, cs)
+        if cs > -0.99:
+            # theta / sin(theta), by its series below 1e-4 rad (relative error < 1e-17)
+            k = 1.0 + th * th / 6.0 if th < 1e-4 else th / sn
+            out[s, 0], out[s, 1], out[s, 2] = k * wx, k * wy, k * wz
+        else:
+            # R + R' - (tr - 1) I = 2 (1 - cos) a a': the column of the largest diagonal
+            d0 = R[s, 0, 0] - cs
+            d1 = R[s, 1, 1] - cs
+            d2 = R[s, 2, 2] - cs
+            j = 0 if (d0 >= d1 and d0 >= d2) else (1 if d1 >= d2 else 2)
+            a = np.empty(3)
+            for i in range(3):
+                a[i] = 0.5 * (R[s, i, j] + R[s, j, i]) - (cs if i == j else 0.0)
+            nrm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+            # the sign from the skew part (sin(theta) a), which is still resolved here
+            sg = 1.0 if a[0] * wx + a[1] * wy + a[2] * wz >= 0.0 else -1.0
+            for i in range(3):
+                out[s, i] = sg * th * a[i] / nrm
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def image_velocity(ws, P_w, Rs, ps, vw, om, R_bc, p_bc):
+    """vio.estimator.vision.predicted_image_velocity per observation (frame ws, world point
+    P_w): d/dt pi(P_c) for the body moving at vw (world) and turning at om (body), in one
+    pass (numpy: eight (n, 3) temporaries and two gathers, 2 ms a window)."""
+    n = ws.shape[0]
+    out = np.empty((n, 2))
+    Pb = np.empty(3)
+    dPb = np.empty(3)
+    for i in range(n):
+        f = ws[i]
+        for a in range(3):
+            s = 0.0
+            t = 0.0
+            for b in range(3):
+                s += Rs[f, b, a] * (P_w[i, b] - ps[f, b])
+                t += Rs[f, b, a] * vw[f, b]
+            Pb[a] = s
+            dPb[a] = -t
+        # - om x P_b
+        dPb[0] -= om[f, 1] * Pb[2] - om[f, 2] * Pb[1]
+        dPb[1] -= om[f, 2] * Pb[0] - om[f, 0] * Pb[2]
+        dPb[2] -= om[f, 0] * Pb[1] - om[f, 1] * Pb[0]
+        c0 = c1 = c2 = 0.0
+        d0 = d1 = d2 = 0.0
+        for b in range(3):
+            q = Pb[b] - p_bc[b]
+            c0 += R_bc[b, 0] * q
+            c1 += R_bc[b, 1] * q
+            c2 += R_bc[b, 2] * q
+            d0 += R_bc[b, 0] * dPb[b]
+            d1 += R_bc[b, 1] * dPb[b]
+            d2 += R_bc[b, 2] * dPb[b]
+        iz = 1.0 / c2
+        out[i, 0] = d0 * iz - c0 * d2 * iz * iz
+        out[i, 1] = d1 * iz - c1 * d2 * iz * iz
+    return out

@@ -23,7 +23,7 @@ import scipy.sparse
 from vio.factors.reprojection import reprojection
 
 from .landmarks import ACTIVE
-from .kernels import chol_whiten, mapped_normal_equations, minus_upper_symmetric, whitened_rows
+from .kernels import chol_whiten, image_velocity, mapped_normal_equations, minus_upper_symmetric, whitened_rows
 from .linalg import inv3
 
 # median of a chi-square with 2 degrees of freedom: a frame's (or the window's) residual
@@ -518,14 +518,14 @@ def _damping_key(lam: float, floor: float) -> tuple:
 
 def predicted_image_velocity(ws, P_w, Rs, ps, vw, om, Tbc):
     """Image velocity predicted by the state (body velocity vw, body rate om: gyro minus bias)
-    at each keyframe instant: d/dt pi(P_c). Free of pixel noise."""
-    Rbc = Tbc.rotation().matrix()
-    P_b = np.einsum("nji,nj->ni", Rs[ws], P_w - ps[ws])
-    dPb = -np.cross(om[ws], P_b) - np.einsum("nji,nj->ni", Rs[ws], vw[ws])
-    P_c = (P_b - Tbc.translation()) @ Rbc
-    dPc = dPb @ Rbc
-    z = P_c[:, 2:3]
-    return dPc[:, :2] / z - P_c[:, :2] * dPc[:, 2:3] / (z * z)
+    at each keyframe instant: d/dt pi(P_c), P_b = R' (P_w - p), dP_b = -om x P_b - R' vw,
+    P_c = R_bc' (P_b - p_bc). Free of pixel noise. (Compiled: kernels.image_velocity.)"""
+    f64 = np.float64
+    return image_velocity(np.asarray(ws, np.int64), np.ascontiguousarray(P_w, dtype=f64),
+                          np.ascontiguousarray(Rs, dtype=f64), np.ascontiguousarray(ps, dtype=f64),
+                          np.ascontiguousarray(vw, dtype=f64), np.ascontiguousarray(om, dtype=f64),
+                          np.ascontiguousarray(Tbc.rotation().matrix()),
+                          np.ascontiguousarray(Tbc.translation(), dtype=f64))
 
 
 def measured_image_velocities(window: list):
