@@ -40,7 +40,7 @@ def mapped_normal_equations(F, w, lm, nL, ng, nW, nF, blk, Ms, own):
     OL = np.zeros((3, K))
     O = np.zeros((nx, nx))
     xr = np.zeros(nx)
-    MO = np.zeros((6, 6))
+    MO = np.zeros((6, 7 + ng))
     i = 0
     for f in range(nF):
         if i >= n or w[i] != f:
@@ -81,50 +81,33 @@ def mapped_normal_equations(F, w, lm, nL, ng, nW, nF, blk, Ms, own):
         for a in range(nx):
             for b2 in range(a):
                 O[a, b2] = O[b2, a]
-        # carried onto the blocks: M1' Hff M2 for every two parts, M1' Hfg, M1' gf
+        # carried onto the blocks: M1' Hff M2 for every two parts, M1' Hfg, M1' gf (a few
+        # frames' worth of 6x6 products: no shortcut for M = I, which is exact anyway)
         for q1 in range(P):
             b1 = blk[q1, f]
             if b1 < 0:
                 continue
-            # MO = M1' Hff
+            # MO = M1' [Hff | Hfg | gf]
             for a in range(6):
-                for c in range(6):
-                    if own[q1, f]:
-                        MO[a, c] = O[a, c]
-                    else:
-                        s = 0.0
-                        for j in range(6):
-                            s += Ms[q1, f, j, a] * O[j, c]
-                        MO[a, c] = s
+                for c in range(7 + ng):
+                    s = 0.0
+                    for j in range(6):
+                        s += Ms[q1, f, j, a] * O[j, c]
+                    MO[a, c] = s
             for q2 in range(P):
                 b2 = blk[q2, f]
                 if b2 < 0:
                     continue
                 for a in range(6):
                     for c in range(6):
-                        if own[q2, f]:
-                            HB[b1, b2, a, c] += MO[a, c]
-                        else:
-                            s = 0.0
-                            for j in range(6):
-                                s += MO[a, j] * Ms[q2, f, j, c]
-                            HB[b1, b2, a, c] += s
-            for a in range(6):
-                for e in range(ng):
-                    if own[q1, f]:
-                        Hg[b1, a, e] += O[a, 6 + e]
-                    else:
                         s = 0.0
                         for j in range(6):
-                            s += Ms[q1, f, j, a] * O[j, 6 + e]
-                        Hg[b1, a, e] += s
-                if own[q1, f]:
-                    gp[b1, a] -= O[a, 6 + ng]
-                else:
-                    s = 0.0
-                    for j in range(6):
-                        s += Ms[q1, f, j, a] * O[j, 6 + ng]
-                    gp[b1, a] -= s
+                            s += MO[a, j] * Ms[q2, f, j, c]
+                        HB[b1, b2, a, c] += s
+            for a in range(6):
+                for e in range(ng):
+                    Hg[b1, a, e] += MO[a, 6 + e]
+                gp[b1, a] -= MO[a, 6 + ng]
         for a in range(ng + 1):
             for c in range(ng + 1):
                 G[a, c] += O[6 + a, 6 + c]

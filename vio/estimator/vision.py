@@ -187,7 +187,7 @@ class VisionTerm:
         if proj is None:
             nF = nW
             blk = np.arange(nW, dtype=np.int64)[None]
-            Ms = np.empty((1, nW, 6, 6))
+            Ms = np.tile(np.eye(6), (1, nW, 1, 1))
             own = np.ones((1, nW), bool)
         else:
             nW, nF = proj.nW, proj.nF
