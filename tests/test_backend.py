@@ -239,6 +239,9 @@ def test_corridor_never_confident_and_wrong(tmp_path):
             late = t - t[0] > 8.5
             assert np.all(st[late] == "held")
             assert np.ptp(td[late]) == 0.0
+            # and the summary says why: solves the IMU alone held
+            c = json.loads((run / "summary.json").read_text())["counters"]
+            assert c["td_held_constant_velocity"] > 0, c
         err = np.abs(td - (-0.012))
         stays = np.abs(td - 0.0) < 0.5e-3
         assert np.all(stays | (err < 3 * sig)), (sat, np.max(err / sig))

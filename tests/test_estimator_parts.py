@@ -177,13 +177,14 @@ def test_gate_holds_td_when_the_imu_sees_constant_velocity():
     tm = TimeModel(CFG, [], "online", 0.0)
     s, r, h = tm.imu_spread, tm.imu_rate, tm.gate_hysteresis
     ok = 0.5 * tm.gate_sigma
-    assert tm.gate(ok, (1.0, 0.0)) == "held"                     # constant velocity: held
+    assert tm.gate(ok, (1.0, 0.0)) == "held" and tm.held_by_imu  # constant velocity: held
     assert tm.gate(ok, (1.01 * s, 0.0)) == "estimating"          # a manoeuvre
     assert tm.gate(ok, (0.5 * (1 + 1 / h) * s, 0.0)) == "estimating"   # between: stays
     assert tm.gate(ok, (0.99 * s / h, 0.0)) == "held"
     assert tm.gate(ok, (0.5 * (1 + 1 / h) * s, 0.0)) == "held"   # and stays held
     assert tm.gate(ok, (1.0, 1.01 * r)) == "estimating"          # a steady turn: no spread
     assert tm.gate(2 * tm.gate_sigma, (100.0, 1.0)) == "held"    # the sigma still decides too
+    assert not tm.held_by_imu
     assert tm.gate(ok) == "estimating"                           # no IMU figures: sigma alone
 
 

@@ -651,6 +651,7 @@ class Estimator:
                 gate["excitation"] = self.tm.excitation(sigma_win)
                 if gate["status"] is None:
                     gate["status"] = self.tm.gate(sigma_win, self._imu_motion(values))
+                    self.counters.td_held_constant_velocity += int(self.tm.held_by_imu)
                 if gate["status"] not in ("estimating", "step"):
                     free[th0:th0 + self.tm.n] = False
             return Linearised(H, g, vis, Hn, gn, cost_v + cost_f + cost_p, cost_v, Hfp, gfp)

@@ -39,6 +39,7 @@ class Counters:
     frames_propagated: int = 0      # ... of them not solved, IMU-propagated (window.max_iterations_not_keyframe 0)
     static_intervals: int = 0
     frames_td_window: int = 0       # solves after which the window kept window.td_size keyframes (td poorly known)
+    td_held_constant_velocity: int = 0  # solves whose window pinned td but the IMU read constant velocity: held (td.excitation_imu_spread)
     lm_iterations: int = 0
     lm_tries_refused: int = 0       # damped steps that raised the cost (lambda x 10, tried again)
     clock_steps: int = 0

@@ -37,6 +37,7 @@ class TimeModel:
         self.gate_sigma = tdc["gate_sigma_ms"] * 1e-3
         self.gate_hysteresis = float(tdc["gate_hysteresis"])
         self._estimating = False         # the gate's last decision (hysteresis)
+        self.held_by_imu = False         # ... and whether the IMU alone held td
         self.imu_spread = float(tdc["excitation_imu_spread"])
         self.imu_rate = np.deg2rad(float(tdc["excitation_min_rate_dps"]))
         self.recut = tdc["recut_threshold_ms"] * 1e-3
@@ -92,6 +93,7 @@ class TimeModel:
         spread, rate = imu_motion
         moving = spread >= self.imu_spread * f or rate >= self.imu_rate * f
         self._estimating = bool(sigma_window < limit and moving)
+        self.held_by_imu = bool(sigma_window < limit and not moving)
         return "estimating" if self._estimating else "held"
 
     def excitation(self, sigma_window: float) -> float:
