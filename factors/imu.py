@@ -59,8 +59,13 @@ def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: fl
     cuts = np.concatenate([[t0], t[i0:i1], [t1]])
     dt = np.diff(cuts)
     mid = 0.5 * (cuts[:-1] + cuts[1:])
-    g = np.column_stack([np.interp(mid, t, gyro[:, k]) for k in range(3)])
-    a = np.column_stack([np.interp(mid, t, accel[:, k]) for k in range(3)])
+    # only the samples that bracket [t0, t1] (the same values: interp reads a point's two
+    # neighbours, and clamps at the ends as before); on the whole run's arrays each interp
+    # copied a strided column of every sample (65 us a call, 3 % of a 170 s run)
+    lo, hi = max(i0 - 1, 0), min(i1 + 1, t.shape[0])
+    ts = t[lo:hi]
+    g = np.column_stack([np.interp(mid, ts, gyro[lo:hi, k]) for k in range(3)])
+    a = np.column_stack([np.interp(mid, ts, accel[lo:hi, k]) for k in range(3)])
     keep = dt > MIN_PIECE_S
     return dt[keep], g[keep], a[keep]
 

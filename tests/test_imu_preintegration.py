@@ -100,3 +100,21 @@ def test_the_buffer_reuses_a_preintegration_only_for_the_same_params_bias_and_in
         assert got.deltaTij() == want.deltaTij()
     # the gyro bias changes the rotation: the kept result for b0 was not handed out for b1
     assert not np.allclose(buf.preintegrate(p, b1, 0.1, 0.6).deltaRij().matrix(), first.deltaRij().matrix())
+
+
+def test_pieces_values_equal_interpolation_over_the_whole_signal():
+    """pieces() reads only the samples around [t0, t1]; its midpoint values must be those of
+    np.interp over the whole record, bit for bit, also for intervals between two samples,
+    before the first sample and after the last (clamped)."""
+    rng = np.random.default_rng(1)
+    t = np.cumsum(rng.uniform(0.004, 0.006, 500))
+    g, a = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    for t0, t1 in [(0.3, 1.1), (t[10] + 1e-4, t[10] + 2e-4), (t[0] - 0.05, t[3]), (t[-3], t[-1] + 0.05),
+                   (t[-1] + 0.01, t[-1] + 0.02), (t[0] - 0.02, t[0] - 0.01), (t[5], t[9])]:
+        dt, gp, ap = pieces(t, g, a, t0, t1)
+        cuts = np.concatenate([[t0], t[(t > t0) & (t < t1)], [t1]])
+        mid = 0.5 * (cuts[:-1] + cuts[1:])
+        keep = np.diff(cuts) > 1e-9
+        for k in range(3):
+            assert np.array_equal(gp[:, k], np.interp(mid, t, g[:, k])[keep])
+            assert np.array_equal(ap[:, k], np.interp(mid, t, a[:, k])[keep])
