@@ -857,7 +857,9 @@ def _residuals_npz_from_part(part: Path, dest: Path, t_ref_s: float, scalars: di
     needs every array whole in memory, and a memory map of the part file counts as resident
     while it is read: a 5-minute run peaked 190 MB above its running size writing it."""
     n = part.stat().st_size // (10 * 8)
-    with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+    # (deflate level 1: the residuals are float noise, 22.7 MB instead of 22.3 of 30.6, in
+    # 1.06 instead of 1.68 CPU-s on a 170 s run's; np.load reads either)
+    with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
         for name, (dtype, tail, f) in RESIDUAL_COLUMNS.items():
             with zf.open(name + ".npy", "w", force_zip64=True) as fh, open(part, "rb") as src:
                 np.lib.format.write_array_header_1_0(
