@@ -4,13 +4,14 @@ can only do as many small array operations, each paying Python's overhead.
 Why by hand: the vision's normal equations are a sum, per observation, of small products
 mapped onto the window's 6-dim blocks (a satellite's observation lands on three). numpy did
 it as a Python loop over frames and parts with a batched product each (about 1,000 small
-array operations per call, 7 ms on a 4,400-observation window); no library forms
-block-sparse normal equations from per-observation Jacobians with such maps (GTSAM's
-HessianFactor does per factor, with a Python call each). Each function here is checked
-against the numpy form it replaced (tests/test_kernels.py) to 1e-12 relative.
+array operations per call, 3-7 ms a window of up to 4,800 observations, with the box's
+load; compiled 0.7-0.9 ms); no library forms block-sparse normal equations from
+per-observation Jacobians with such maps (GTSAM's HessianFactor does per factor, with a
+Python call each). Each function is held to a definition: tests/test_kernels.py (the numpy
+forms it replaced, scipy's rotation log) and tests/test_satellites.py (the dense chain rule).
 
-Compiled once per machine (numba's cache, next to this file); the first call of a fresh
-install pays the compilation (a few seconds, counted in that run's CPU time)."""
+Compiled once per checkout (numba's cache, next to this file): the first run or test of a
+fresh clone pays about 4 CPU-s for it."""
 from __future__ import annotations
 
 import numpy as np
@@ -289,7 +290,7 @@ def so3_log(R):
     """Rotation vectors (S, 3) of rotation matrices R (S, 3, 3) (the SO(3) logarithm, as
     scipy's Rotation.from_matrix(R).as_rotvec() for orthonormal R). By hand because the
     satellites ask it for ~40 matrices at a time thousands of times a run: scipy's
-    conversion costs 0.3 ms a call (2 s of a 170 s run), this 2 us. The angle from
+    conversion measured 134 us a call for 40 matrices, this 2 us. The angle from
     atan2(|skew|, (trace - 1) / 2), accurate at every angle; near pi, where the skew part
     vanishes, the axis from the symmetric part's largest diagonal column."""
     S = R.shape[0]
@@ -326,7 +327,8 @@ def so3_log(R):
 def image_velocity(ws, P_w, Rs, ps, vw, om, R_bc, p_bc):
     """vio.estimator.vision.predicted_image_velocity per observation (frame ws, world point
     P_w): d/dt pi(P_c) for the body moving at vw (world) and turning at om (body), in one
-    pass (numpy: eight (n, 3) temporaries and two gathers, 2 ms a window)."""
+    pass (numpy: eight (n, 3) temporaries and two gathers; 1.71 against 0.19 ms for 10,000
+    observations of 50 frames)."""
     n = ws.shape[0]
     out = np.empty((n, 2))
     Pb = np.empty(3)

@@ -268,7 +268,7 @@ def bridged_rotations(dR, dRc, f, Ra, Rc):
     error RMS 0.58 ms, 0.40 without satellites). The position is bridged the same way
     already (a's velocity is eliminated through p_c)."""
     E = np.matmul(np.matmul(dRc.transpose(0, 2, 1), Ra.transpose(0, 2, 1)), Rc)
-    delta = so3_log(np.ascontiguousarray(E))         # (scipy's Rotation: 0.3 ms a call)
+    delta = so3_log(np.ascontiguousarray(E))         # (scipy's Rotation: 134 us a call, this 2)
     dRbc = np.matmul(dR.transpose(0, 2, 1), dRc)
     u = f[:, None] * np.einsum("sij,sj->si", dRbc, delta)
     return np.matmul(np.matmul(Ra, dR), _expmap(u)), u, delta

@@ -181,8 +181,8 @@ class VisionTerm:
         blocks are over proj.nW 6-dim blocks: each frame's pose Jacobian J becomes J M on
         each of its parts (a keyframe: its pose, M = I; a satellite: a's pose, c's pose and
         a's bias). One compiled pass over the observations (vio.estimator.kernels): the
-        numpy form was a Python loop over frames and parts, 3.8 against 0.9 ms on captured
-        4,400-observation windows (tests/test_satellites.py checks it against the dense
+        numpy form was a Python loop over frames and parts, 3-5 against 0.7-0.9 ms a window
+        on 40 captured from a slalom (tests/test_satellites.py checks it against the dense
         chain rule)."""
         if proj is None:
             nF = nW
