@@ -137,7 +137,11 @@ class ImuBuffer:
         self._pims[key] = (params, pim)
         return pim
 
+    def span(self, t0: float, t1: float) -> slice:
+        """The samples stamped within [t0, t1] (both ends included)."""
+        return slice(int(np.searchsorted(self.t, t0, side="left")), int(np.searchsorted(self.t, t1, side="right")))
+
     def window(self, t0: float, t1: float):
-        i0 = np.searchsorted(self.t, t0, side="left")
-        i1 = np.searchsorted(self.t, t1, side="right")
-        return self.gyro[i0:i1], self.accel[i0:i1]
+        """(gyro, accel) of the samples within [t0, t1]."""
+        s = self.span(t0, t1)
+        return self.gyro[s], self.accel[s]

@@ -84,9 +84,8 @@ class ImuTerm:
         fewer than 4 bins with samples (too short to tell: the window-information gate
         decides alone)."""
         b = 2.0 * self.rate_window_s
-        i0 = np.searchsorted(self.imu.t, t0, side="left")
-        i1 = np.searchsorted(self.imu.t, t1, side="right")
-        k = np.floor((self.imu.t[i0:i1] - t0) / b).astype(np.int64)
+        sp = self.imu.span(t0, t1)
+        k = np.floor((self.imu.t[sp] - t0) / b).astype(np.int64)
         if not k.size:
             return np.inf, np.inf
         cnt = np.bincount(k)
@@ -95,13 +94,13 @@ class ImuTerm:
             return np.inf, np.inf
         spread = 0.0
         rate = np.inf
-        for sig, dens, own in ((self.imu.gyro[i0:i1], self.imu_calib.gyroscope_noise_density, True),
-                               (self.imu.accel[i0:i1], self.imu_calib.accelerometer_noise_density, False)):
+        for sig, dens, is_gyro in ((self.imu.gyro[sp], self.imu_calib.gyroscope_noise_density, True),
+                                   (self.imu.accel[sp], self.imu_calib.accelerometer_noise_density, False)):
             m = np.stack([np.bincount(k, sig[:, j], cnt.size) for j in range(3)], 1)[have] / cnt[have, None]
             noise = dens / np.sqrt(b) if dens > 0 else np.inf
             rms = np.sqrt(((m - m.mean(0)) ** 2).sum(1).mean() / 3.0)
             spread = max(spread, rms / noise)
-            if own:
+            if is_gyro:
                 rate = float(np.linalg.norm(m.mean(0) - bias.gyroscope()))
         return float(spread), rate
 
