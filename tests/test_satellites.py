@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vio.datasets.sim import simulate
-from vio.estimator.satellites import FrameMap, Satellite, frame_map, frame_poses, layout
+from vio.estimator.satellites import FrameMap, Satellite, bias_derivatives, frame_map, frame_poses, layout
 from vio.estimator.vision import LANDMARK_RIDGE, VisionTerm
 from vio.estimator.window import Keyframe
 from vio.pipeline import run_sequence
@@ -107,6 +107,31 @@ def test_satellite_bias_map_is_its_pose_derivative():
         np.testing.assert_allclose(d, Mb[:, k], rtol=2e-3, atol=1e-4)
     assert np.abs(Mb[3:, :3]).max() > 1e-3          # accel bias moves the position
     assert np.abs(Mb[:3, :3]).max() == 0            # ... not the rotation
+
+
+def test_bias_derivatives_are_gtsams_bias_correction():
+    """bias_derivatives: GTSAM's bias-corrected prediction is linear in the bias change for
+    the position and velocity (the tangent preintegration), so a bias 0.05 m/s^2 / 0.01 rad/s
+    off predicts p, v to roundoff from the derivatives; the rotation's right perturbation
+    matches a central difference at the preintegration's own bias."""
+    rng = np.random.default_rng(7)
+    ab, _, bias = _pims(rng)
+    J = bias_derivatives(ab)
+    assert bias_derivatives(ab) is J                    # once per preintegration
+    b0 = bias.vector()
+    nav = gtsam.NavState()
+    s0 = ab.predict(nav, bias)
+    d = np.r_[rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.01]
+    s1 = ab.predict(nav, gtsam.imuBias.ConstantBias(b0[:3] + d[:3], b0[3:] + d[3:]))
+    np.testing.assert_allclose(np.asarray(s1.position()) - np.asarray(s0.position()), J[3:6] @ d, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s1.velocity()) - np.asarray(s0.velocity()), J[6:9] @ d, rtol=0, atol=1e-12)
+    for k in range(6):
+        e = np.eye(6)[k] * 1e-5
+        rp, rm = (ab.predict(nav, gtsam.imuBias.ConstantBias(b[:3], b[3:])).attitude() for b in (b0 + e, b0 - e))
+        num = gtsam.Rot3.Logmap(rm.between(rp)) / 2e-5
+        np.testing.assert_allclose(J[:3, k], num, rtol=0, atol=2e-4 * max(1.0, np.abs(J[:3]).max()))
+    assert np.abs(J[:3, 3:]).max() > 0.05               # the gyro bias turns the rotation ...
+    assert np.abs(J[:3, :3]).max() == 0                 # ... the accel bias does not
 
 
 def test_satellite_rotation_is_bridged_between_its_parents():

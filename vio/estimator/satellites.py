@@ -121,9 +121,8 @@ class Satellite:
 
     def refresh(self, bias):
         """The IMU terms at a's bias now, and Mb: the satellite's pose perturbation (its own
-        tangent [rot, trans]) per unit change of a's bias (gtsam order [accel, gyro]), by
-        forward differences of GTSAM's bias-corrected prediction (linear in the bias change:
-        the preintegration's own first-order correction). Why the bias is a variable here:
+        tangent [rot, trans]) per unit change of a's bias (gtsam order [accel, gyro]), from
+        the preintegrations' bias derivatives (bias_derivatives). Why the bias is a variable here:
         the satellites are the IMU's, and a poorly known bias bends them by millimetres
         (0.1 m/s^2 over a 0.5 s interval: 3 mm) - held fixed, the solve cannot learn it
         from them and td, 1 mm per ms at 1 m/s, took it up instead (a 1.0 m/s slalom's motion
@@ -133,21 +132,14 @@ class Satellite:
         self.f = float(t / max(T, 1e-9))
         self.G = 0.5 * self.gravity * t * (t - T)
         self.dR, self.dRc, self.D, self.dV = self._terms(bias)
-        bv = np.asarray(bias.vector(), float)
-        self.bias_at = bv
-        dRbc = self.dR.T @ self.dRc
-        Mb = np.zeros((6, 6))
-        for k, eps in enumerate((1e-3,) * 3 + (1e-4,) * 3):
-            b2 = bv.copy()
-            b2[k] += eps
-            dR2, dRc2, D2, _ = self._terms(gtsam.imuBias.ConstantBias(b2[:3], b2[3:]))
-            # the bridge (pose): R_b = R_a dR_ab Exp(f dR_bc delta), delta = Log(dR_ac^T R_a^T R_c);
-            # a bias change turns dR_ab by m_ab and dR_ac by m_ac, so delta by -m_ac (to
-            # first order in delta, which is the IMU's disagreement with the window, ~1e-4 rad)
-            m_ab = gtsam.Rot3.Logmap(gtsam.Rot3(self.dR.T @ dR2)) / eps
-            m_ac = gtsam.Rot3.Logmap(gtsam.Rot3(self.dRc.T @ dRc2)) / eps
-            Mb[:3, k] = m_ab - self.f * dRbc @ m_ac
-            Mb[3:, k] = self.dR.T @ (D2 - self.D) / eps      # R_b^T R_a dD
+        self.bias_at = np.asarray(bias.vector(), float)
+        Jb, Jc = bias_derivatives(self.pim_ab), bias_derivatives(self.pim_ac)
+        # the bridge (pose): R_b = R_a dR_ab Exp(f dR_bc delta), delta = Log(dR_ac^T R_a^T R_c);
+        # a bias change turns dR_ab by m_ab and dR_ac by m_ac, so delta by -m_ac (to first
+        # order in delta, which is the IMU's disagreement with the window, ~1e-4 rad)
+        Mb = np.empty((6, 6))
+        Mb[:3] = Jb[:3] - self.f * (self.dR.T @ self.dRc) @ Jc[:3]
+        Mb[3:] = self.dR.T @ (Jb[3:6] - self.f * Jc[3:6])      # R_b^T R_a dD
         self.Mb = Mb
         self.info = None
 
@@ -175,6 +167,49 @@ class Satellite:
         (pose_maps for this one satellite)."""
         Ma, Mc = pose_maps(self.dR[None], self.dRc[None], self.D[None], np.array([self.f]), Ra[None], Rc[None])
         return Ma[0], Mc[0]
+
+
+# preintegrations whose bias derivatives bias_derivatives keeps (the satellites of one
+# keyframe interval share their a -> c; each is refreshed at every drop and bias move)
+BIAS_DERIVATIVE_CACHE = 128
+# bias steps of those forward differences [accel, gyro] (the position and velocity are linear
+# in the bias, the rotation to O(step): ~1e-4 of its derivative at these)
+BIAS_DERIVATIVE_STEP = (1e-3,) * 3 + (1e-4,) * 3
+_bias_der: dict = {}
+
+
+def bias_derivatives(pim) -> np.ndarray:
+    """(9, 6): the derivatives of a preintegration's bias-corrected prediction from an identity
+    state per unit bias (gtsam order [accel, gyro]) at its own bias: rows [the rotation's
+    right perturbation (dR -> dR Exp(m)), dp, dv] (a's frame; gravity's terms do not depend
+    on the bias). GTSAM's
+    correction is linear in the bias change (xi = xi0 + J (b - b_hat) for xi = [theta, dp,
+    dv], the tangent preintegration; tests/test_satellites.py checks it), so dp and dv are
+    exact and the rotation's is Jr(theta) J_theta, taken at b_hat (within the bias moves a
+    refresh follows, SAT_BIAS_REFRESH, it changes by ~1e-4 of itself). The wheel does not
+    expose the preintegration's bias Jacobians, so they are read off its predictions, once
+    per preintegration (they are shared and never changed in place): before, every refresh
+    differenced two predictions at six biases (4 % of a 170 s run)."""
+    hit = _bias_der.get(id(pim))
+    if hit is not None and hit[0] is pim:
+        return hit[1]
+    b0 = np.asarray(pim.biasHatVector(), float)
+    nav = gtsam.NavState()
+    s0 = pim.predict(nav, gtsam.imuBias.ConstantBias(b0[:3], b0[3:]))
+    R0t = s0.attitude().matrix().T
+    p0, v0 = np.asarray(s0.position()), np.asarray(s0.velocity())
+    J = np.empty((9, 6))
+    for k, eps in enumerate(BIAS_DERIVATIVE_STEP):
+        bk = b0.copy()
+        bk[k] += eps
+        sk = pim.predict(nav, gtsam.imuBias.ConstantBias(bk[:3], bk[3:]))
+        J[:3, k] = gtsam.Rot3.Logmap(gtsam.Rot3(R0t @ sk.attitude().matrix())) / eps
+        J[3:6, k] = (np.asarray(sk.position()) - p0) / eps
+        J[6:9, k] = (np.asarray(sk.velocity()) - v0) / eps
+    if len(_bias_der) >= BIAS_DERIVATIVE_CACHE:
+        del _bias_der[next(iter(_bias_der))]
+    _bias_der[id(pim)] = (pim, J)
+    return J
 
 
 # floors of a satellite's IMU noise (rad, m): its information stays finite on noise-free data
