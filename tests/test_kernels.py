@@ -118,6 +118,42 @@ def test_so3_log_equals_scipy_at_every_angle():
     assert np.array_equal(so3_log(np.eye(3)[None]), np.zeros((1, 3)))
 
 
+def test_so3_exp_and_satellite_poses_equal_their_numpy_definitions():
+    """kernels.so3_exp against scipy (random, tiny and near-zero angles), and the satellites'
+    poses (kernels.satellite_poses, bridged_rotations) against the formulas written with
+    numpy and scipy: delta = Log(dR_ac' R_a' R_c), u = f dR_bc delta, R_b = R_a dR_ab Exp(u),
+    p_b = (1 - f) p_a + f p_c + R_a D + G, then the bias's first-order correction."""
+    from scipy.spatial.transform import Rotation as Rot
+
+    from vio.estimator.kernels import satellite_poses, so3_exp
+    rng = np.random.default_rng(5)
+    w = np.concatenate([rng.normal(size=(50, 3)), rng.normal(size=(50, 3)) * 1e-9, np.zeros((1, 3))])
+    np.testing.assert_allclose(so3_exp(w), Rot.from_rotvec(w).as_matrix(), rtol=0, atol=1e-14)
+    nW, S = 6, 9
+    Rs = Rot.random(nW, random_state=1).as_matrix()
+    ps = rng.normal(size=(nW, 3))
+    pa = rng.integers(0, nW - 1, S)
+    pc = pa + 1
+    dR = Rot.random(S, random_state=2).as_matrix()
+    dRc = dR @ Rot.from_rotvec(rng.normal(size=(S, 3)) * 0.3).as_matrix()
+    D, G, f = rng.normal(size=(S, 3)), rng.normal(size=(S, 3)), rng.uniform(0.1, 0.9, S)
+    Mb, bias_at, bias = rng.normal(size=(S, 6, 6)) * 0.1, rng.normal(size=(S, 6)) * 0.01, rng.normal(size=(nW, 6)) * 0.01
+    for use in (False, True):
+        Rb, pb = satellite_poses(Rs, ps, pa, pc, dR, dRc, D, G, f, Mb, bias_at, bias, use)
+        for s in range(S):
+            Ra, Rc = Rs[pa[s]], Rs[pc[s]]
+            delta = Rot.from_matrix(dRc[s].T @ Ra.T @ Rc).as_rotvec()
+            u = f[s] * (dR[s].T @ dRc[s]) @ delta
+            R_ref = Ra @ dR[s] @ Rot.from_rotvec(u).as_matrix()
+            p_ref = (1 - f[s]) * ps[pa[s]] + f[s] * ps[pc[s]] + Ra @ D[s] + G[s]
+            if use:
+                d = Mb[s] @ (bias[pa[s]] - bias_at[s])
+                p_ref = p_ref + R_ref @ d[3:]
+                R_ref = R_ref @ Rot.from_rotvec(d[:3]).as_matrix()
+            np.testing.assert_allclose(Rb[s], R_ref, rtol=0, atol=1e-13)
+            np.testing.assert_allclose(pb[s], p_ref, rtol=0, atol=1e-13)
+
+
 def test_image_velocity_equals_the_numpy_chain_rule():
     """kernels.image_velocity (through predicted_image_velocity) against the same chain rule
     written with numpy arrays: d/dt pi(P_c), P_b = R' (P - p), dP_b = -om x P_b - R' v."""

@@ -286,6 +286,35 @@ def minus_upper_symmetric(H, S):
 
 
 @njit(cache=True, nogil=True)
+def _log_one(R, out):
+    """The SO(3) logarithm of one rotation matrix R (3, 3) into out (3,) (so3_log)."""
+    wx = 0.5 * (R[2, 1] - R[1, 2])
+    wy = 0.5 * (R[0, 2] - R[2, 0])
+    wz = 0.5 * (R[1, 0] - R[0, 1])
+    sn = np.sqrt(wx * wx + wy * wy + wz * wz)            # sin(theta)
+    cs = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    th = np.arctan2(sn, cs)
+    if cs > -0.99:
+        # theta / sin(theta), by its series below 1e-4 rad (relative error < 1e-17)
+        k = 1.0 + th * th / 6.0 if th < 1e-4 else th / sn
+        out[0], out[1], out[2] = k * wx, k * wy, k * wz
+    else:
+        # R + R' - (tr - 1) I = 2 (1 - cos) a a': the column of the largest diagonal
+        d0 = R[0, 0] - cs
+        d1 = R[1, 1] - cs
+        d2 = R[2, 2] - cs
+        j = 0 if (d0 >= d1 and d0 >= d2) else (1 if d1 >= d2 else 2)
+        a = np.empty(3)
+        for i in range(3):
+            a[i] = 0.5 * (R[i, j] + R[j, i]) - (cs if i == j else 0.0)
+        nrm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        # the sign from the skew part (sin(theta) a), which is still resolved here
+        sg = 1.0 if a[0] * wx + a[1] * wy + a[2] * wz >= 0.0 else -1.0
+        for i in range(3):
+            out[i] = sg * th * a[i] / nrm
+
+
+@njit(cache=True, nogil=True)
 def so3_log(R):
     """Rotation vectors (S, 3) of rotation matrices R (S, 3, 3) (the SO(3) logarithm, as
     scipy's Rotation.from_matrix(R).as_rotvec() for orthonormal R). By hand because the
@@ -296,31 +325,108 @@ def so3_log(R):
     S = R.shape[0]
     out = np.empty((S, 3))
     for s in range(S):
-        wx = 0.5 * (R[s, 2, 1] - R[s, 1, 2])
-        wy = 0.5 * (R[s, 0, 2] - R[s, 2, 0])
-        wz = 0.5 * (R[s, 1, 0] - R[s, 0, 1])
-        sn = np.sqrt(wx * wx + wy * wy + wz * wz)            # sin(theta)
-        cs = 0.5 * (R[s, 0, 0] + R[s, 1, 1] + R[s, 2, 2] - 1.0)
-        th = np.arctan2(sn, cs)
-        if cs > -0.99:
-            # theta / sin(theta), by its series below 1e-4 rad (relative error < 1e-17)
-            k = 1.0 + th * th / 6.0 if th < 1e-4 else th / sn
-            out[s, 0], out[s, 1], out[s, 2] = k * wx, k * wy, k * wz
-        else:
-            # R + R' - (tr - 1) I = 2 (1 - cos) a a': the column of the largest diagonal
-            d0 = R[s, 0, 0] - cs
-            d1 = R[s, 1, 1] - cs
-            d2 = R[s, 2, 2] - cs
-            j = 0 if (d0 >= d1 and d0 >= d2) else (1 if d1 >= d2 else 2)
-            a = np.empty(3)
-            for i in range(3):
-                a[i] = 0.5 * (R[s, i, j] + R[s, j, i]) - (cs if i == j else 0.0)
-            nrm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-            # the sign from the skew part (sin(theta) a), which is still resolved here
-            sg = 1.0 if a[0] * wx + a[1] * wy + a[2] * wz >= 0.0 else -1.0
-            for i in range(3):
-                out[s, i] = sg * th * a[i] / nrm
+        _log_one(R[s], out[s])
     return out
+
+
+@njit(cache=True, nogil=True)
+def _exp_one(wx, wy, wz, out):
+    """Rodrigues' formula: out (3, 3) = Exp([wx, wy, wz]) (below 1e-8 rad, I + K + K^2 / 2)."""
+    th = np.sqrt(wx * wx + wy * wy + wz * wz)
+    if th < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th)
+    # K = [w]x, K^2 = w w' - |w|^2 I
+    out[0, 0] = 1.0 + b * (wx * wx - th * th)
+    out[1, 1] = 1.0 + b * (wy * wy - th * th)
+    out[2, 2] = 1.0 + b * (wz * wz - th * th)
+    out[0, 1] = -a * wz + b * wx * wy
+    out[1, 0] = a * wz + b * wx * wy
+    out[0, 2] = a * wy + b * wx * wz
+    out[2, 0] = -a * wy + b * wx * wz
+    out[1, 2] = -a * wx + b * wy * wz
+    out[2, 1] = a * wx + b * wy * wz
+
+
+@njit(cache=True, nogil=True)
+def so3_exp(w):
+    """Rotation matrices (S, 3, 3) of rotation vectors w (S, 3) (Rodrigues)."""
+    out = np.empty((w.shape[0], 3, 3))
+    for s in range(w.shape[0]):
+        _exp_one(w[s, 0], w[s, 1], w[s, 2], out[s])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _mul(A, B, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True, nogil=True)
+def _tmul(A, B, out):
+    """out = A' B."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def bridged_rotations(dR, dRc, f, Ra, Rc):
+    """(R_b (S,3,3), u (S,3), delta (S,3)) of S satellites (satellites.bridged_rotations says
+    what and why): delta = Log(dR_ac' R_a' R_c), u = f dR_bc delta with dR_bc = dR_ab' dR_ac,
+    R_b = R_a dR_ab Exp(u). Compiled: the satellites' poses are asked for at every cost and
+    linearisation of a solve (numpy's ~15 batched small products a call were 6 % of a run)."""
+    S = f.shape[0]
+    Rb = np.empty((S, 3, 3))
+    u = np.empty((S, 3))
+    delta = np.empty((S, 3))
+    M1 = np.empty((3, 3))
+    M2 = np.empty((3, 3))
+    Eu = np.empty((3, 3))
+    for s in range(S):
+        _mul(Ra[s], dRc[s], M1)                  # R_a dR_ac
+        _tmul(M1, Rc[s], M2)                     # (R_a dR_ac)' R_c = dR_ac' R_a' R_c
+        _log_one(M2, delta[s])
+        _tmul(dR[s], dRc[s], M1)                 # dR_bc
+        for i in range(3):
+            u[s, i] = f[s] * (M1[i, 0] * delta[s, 0] + M1[i, 1] * delta[s, 1] + M1[i, 2] * delta[s, 2])
+        _exp_one(u[s, 0], u[s, 1], u[s, 2], Eu)
+        _mul(Ra[s], dR[s], M1)
+        _mul(M1, Eu, Rb[s])
+    return Rb, u, delta
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def satellite_poses(Rs, ps, pa, pc, dR, dRc, D, G, f, Mb, bias_at, bias, use_bias):
+    """The satellites' body poses (R (S,3,3), p (S,3)) from the window slots' (Rs, ps) and,
+    with use_bias, the first-order correction for their parent's bias now (bias (nW, 6)):
+    d = Mb (bias[pa] - bias_at), p += R d_trans, R <- R Exp(d_rot) (satellites.frame_poses)."""
+    S = f.shape[0]
+    Rb, _, _ = bridged_rotations(dR, dRc, f, Rs[pa], Rs[pc])
+    pb = np.empty((S, 3))
+    d = np.empty(6)
+    E = np.empty((3, 3))
+    R0 = np.empty((3, 3))
+    for s in range(S):
+        a, c = pa[s], pc[s]
+        for i in range(3):
+            pb[s, i] = ((1.0 - f[s]) * ps[a, i] + f[s] * ps[c, i] + G[s, i]
+                        + Rs[a, i, 0] * D[s, 0] + Rs[a, i, 1] * D[s, 1] + Rs[a, i, 2] * D[s, 2])
+        if use_bias:
+            for i in range(6):
+                acc = 0.0
+                for j in range(6):
+                    acc += Mb[s, i, j] * (bias[a, j] - bias_at[s, j])
+                d[i] = acc
+            for i in range(3):
+                pb[s, i] += Rb[s, i, 0] * d[3] + Rb[s, i, 1] * d[4] + Rb[s, i, 2] * d[5]
+            _exp_one(d[0], d[1], d[2], E)
+            R0[:, :] = Rb[s]
+            _mul(R0, E, Rb[s])
+    return Rb, pb
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

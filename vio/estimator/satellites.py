@@ -69,7 +69,7 @@ import gtsam
 import numpy as np
 import scipy.linalg
 
-from .kernels import so3_log
+from . import kernels as _k
 from .window import Keyframe
 
 
@@ -302,11 +302,9 @@ def bridged_rotations(dR, dRc, f, Ra, Rc):
     image at 0.5 rad/s, and td took it up (IMU noise only, no pixel noise, 1.0 m/s slalom: td
     error RMS 0.58 ms, 0.40 without satellites). The position is bridged the same way
     already (a's velocity is eliminated through p_c)."""
-    E = np.matmul(np.matmul(dRc.transpose(0, 2, 1), Ra.transpose(0, 2, 1)), Rc)
-    delta = so3_log(np.ascontiguousarray(E))         # (scipy's Rotation: 134 us a call, this 2)
-    dRbc = np.matmul(dR.transpose(0, 2, 1), dRc)
-    u = f[:, None] * np.einsum("sij,sj->si", dRbc, delta)
-    return np.matmul(np.matmul(Ra, dR), _expmap(u)), u, delta
+    return _k.bridged_rotations(np.ascontiguousarray(dR, dtype=np.float64), np.ascontiguousarray(dRc, dtype=np.float64),
+                                np.ascontiguousarray(f, dtype=np.float64), np.ascontiguousarray(Ra, dtype=np.float64),
+                                np.ascontiguousarray(Rc, dtype=np.float64))
 
 
 def pose_maps(dR, dRc, D, f, Ra, Rc):
@@ -450,26 +448,10 @@ def frame_poses(lay: Layout, Rs: np.ndarray, ps: np.ndarray, bias: np.ndarray | 
     k = kslot >= 0
     R[k], p[k] = Rs[kslot[k]], ps[kslot[k]]
     if lay.f.size:
-        f = lay.f[:, None]
-        Ra = Rs[lay.pa]
-        Rb = bridged_rotations(lay.dR, lay.dRc, lay.f, Ra, Rs[lay.pc])[0]
-        pb = (1 - f) * ps[lay.pa] + f * ps[lay.pc] + np.einsum("sij,sj->si", Ra, lay.D) + lay.G
-        if bias is not None:
-            d = np.einsum("sij,sj->si", lay.Mb, bias[lay.pa] - lay.bias_at)      # [rot, trans]
-            pb = pb + np.einsum("sij,sj->si", Rb, d[:, 3:])
-            Rb = np.matmul(Rb, _expmap(d[:, :3]))
+        use = bias is not None
+        Rb, pb = _k.satellite_poses(np.ascontiguousarray(Rs), np.ascontiguousarray(ps), lay.pa, lay.pc, lay.dR, lay.dRc,
+                                    lay.D, lay.G, lay.f, lay.Mb, lay.bias_at,
+                                    np.ascontiguousarray(bias, dtype=np.float64) if use else np.zeros((1, 6)), use)
         m = si >= 0
         R[m], p[m] = Rb[si[m]], pb[si[m]]
     return R, p
-
-
-def _expmap(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for (S, 3) rotation vectors, vectorised (gtsam.Rot3.Expmap is one
-    call per vector)."""
-    th = np.linalg.norm(w, axis=1)
-    K = _hat(w)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)[:, None, None]
-    b = np.where(small, 0.5, (1 - np.cos(ths)) / (ths * ths))[:, None, None]
-    return np.eye(3)[None] + a * K + b * np.matmul(K, K)
