@@ -469,23 +469,24 @@ class Estimator:
     def _predicted_velocity(self, ws, P_w):
         frames = self._frame_list()
         Rs, ps = self._frame_poses(self.values)
-        Rk = win.pose_arrays(self.values, self.window)[0]
-        slot = {kf.id: w for w, kf in enumerate(self.window)}
-        sat = {s.kf.id: s for s in self.sats}
-        vk = [np.asarray(self.values.atVector(V(kf.id))) for kf in self.window]
-        vw = np.empty((len(frames), 3))
+        vk = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window]).reshape(-1, 3)
+        bg = np.array([self.values.atConstantBias(B(kf.id)).gyroscope() for kf in self.window]).reshape(-1, 3)
+        if self.sats:
+            # a satellite's velocity is the IMU's from its keyframe a (Satellite.velocity), its
+            # rate at a's bias
+            lay = self._layout_frames()
+            Rk = win.pose_arrays(self.values, self.window)[0]
+            parent = np.where(lay.kslot >= 0, lay.kslot, lay.pa[np.maximum(lay.si, 0)])
+            vs = np.array([s.velocity(Rk[slot], vk[slot]) for s, slot in zip(self.sats, lay.pa)]).reshape(-1, 3)
+            vw = np.where((lay.kslot >= 0)[:, None], vk[np.maximum(lay.kslot, 0)], vs[np.maximum(lay.si, 0)] if vs.size else 0.0)
+        else:
+            parent = np.arange(len(frames))
+            vw = vk
         om = np.zeros((len(frames), 3))
         for w, kf in enumerate(frames):
-            s = sat.get(kf.id)
-            parent = kf if s is None else self.window[slot[s.a]]
-            if s is None:
-                vw[w] = vk[slot[kf.id]]
-            else:
-                a = slot[s.a]
-                vw[w] = s.velocity(Rk[a], vk[a])
-            rates = self.imu_term.body_rates(kf.t_state, self.values.atConstantBias(B(parent.id)))
-            if rates is not None:
-                om[w] = rates[0]
+            mean = self.imu_term.gyro_mean(kf.t_state)
+            if mean is not None:
+                om[w] = mean - bg[parent[w]]
         return predicted_image_velocity(ws, P_w, Rs, ps, vw, om, self.T_bc())
 
     def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None,

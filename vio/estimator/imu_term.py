@@ -57,8 +57,19 @@ class ImuTerm:
         (100+ Hz, 0.05 rad/s) in a +-6 ms mean put 20 px/s of made-up image velocity on a
         parked, vibrating platform and pulled td by 6 ms; +-25 ms averages it out and
         attenuates a 3 Hz motion by 4 %. None when there is no sample."""
-        means = self._means.get(t)
+        means = self._raw_means(t)
         if means is None:
+            return None
+        return means[0] - bias.gyroscope(), means[1] - bias.accelerometer()
+
+    def gyro_mean(self, t: float):
+        """The raw gyro mean of body_rates at instant t (bias not removed; None: no sample)."""
+        means = self._raw_means(t)
+        return None if means is None else means[0]
+
+    def _raw_means(self, t: float):
+        means = self._means.get(t)
+        if means is None and t not in self._means:
             # the raw means at an instant are asked for by every solve of a frame's window
             # (the predicted image velocities): kept for the last few hundred instants
             h = self.rate_window_s
@@ -67,9 +78,7 @@ class ImuTerm:
             if len(self._means) >= RATE_CACHE:
                 self._means.clear()
             self._means[t] = means
-        if means is None:
-            return None
-        return means[0] - bias.gyroscope(), means[1] - bias.accelerometer()
+        return means
 
     def motion_excitation(self, t0: float, t1: float, bias) -> tuple[float, float]:
         """(spread, rate) of the IMU's smooth signal over [t0, t1]: how far the motion departs

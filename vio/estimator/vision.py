@@ -45,34 +45,50 @@ class VisionTerm:
         self.theta_models = theta_models
         self.ext = ext
         self.residual_scale = 1.0        # the window's robust residual spread (reject_outliers)
+        self._cat = None                 # _frame_arrays' cache
 
     # ------------------------------------------------------------------ observations
     def build(self, window: list, lmk, predicted_velocity=None) -> dict:
         """The observations of active chunks in the window, as flat arrays in keyframe
         order. predicted_velocity(ws, P_w) replaces the measured image velocities (the
         `vision.velocity: predicted` setting)."""
-        L = []
-        for w, kf in enumerate(window):
-            m = (kf.chunk >= 0) & (lmk.state[kf.chunk] == ACTIVE)
-            js = np.nonzero(m)[0]
-            L.append((np.full(js.shape[0], w), js, kf))
-        ws = np.concatenate([a for a, _, _ in L])
-        cids = np.concatenate([kf.chunk[js] for _, js, kf in L])
-        z = np.concatenate([kf.xy[js] for _, js, kf in L])
-        v = np.concatenate([kf.vel[js] for _, js, kf in L])
-        coeff = np.concatenate([np.repeat(kf.coeff[None], js.shape[0], 0) for _, js, kf in L])
+        cat = self._frame_arrays(window)
+        chunk = np.concatenate([kf.chunk for kf in window]) if window else np.zeros(0, np.int64)
+        sel = np.nonzero((chunk >= 0) & (lmk.state[chunk] == ACTIVE))[0]
+        ws = cat["w"][sel]
+        cids = chunk[sel]
+        z, v, row, tids = cat["xy"][sel], cat["vel"][sel], cat["row"][sel], cat["tid"][sel]
+        coeff = np.array([kf.coeff for kf in window], float).reshape(len(window), -1)[ws]
         if "rolling_shutter" in self.theta_models:
-            k = self.theta_models.index("rolling_shutter")
-            coeff[:, k] = np.concatenate([kf.row_c[js] for _, js, kf in L])
-        s_lin = np.concatenate([np.full(js.shape[0], kf.s_lin) for _, js, kf in L])
-        row = np.concatenate([kf.row_c[js] for _, js, kf in L])
-        tcam = np.concatenate([np.full(js.shape[0], kf.t_cam) for _, js, kf in L])
-        tids = np.concatenate([kf.track_ids[js] for _, js, kf in L])
+            coeff[:, self.theta_models.index("rolling_shutter")] = row
+        s_lin = np.array([kf.s_lin for kf in window], float)[ws]
+        tcam = cat["t_cam"][ws]
         uniq, lm = np.unique(cids, return_inverse=True)
         if self.vc["velocity"] == "predicted" and ws.size and predicted_velocity is not None:
             v = predicted_velocity(ws, lmk.P[uniq][lm])
         return dict(w=ws, cid=cids, lm=lm, uniq=uniq, z=z, v=v, coeff=coeff, s_lin=s_lin,
                     row=row, t_cam=tcam, track_id=tids)
+
+    def _frame_arrays(self, window: list) -> dict:
+        """The frames' observation arrays that do not change (points, velocities, rows, track
+        ids, instants), concatenated in frame order, with each row's frame index: kept while
+        the same frames with the same arrays are asked for (between window changes; build was
+        a Python loop of ~10 concatenations over ~50 frames, twice per keyframe)."""
+        key = [(kf, kf.xy, kf.vel, kf.row_c, kf.track_ids) for kf in window]
+        c = self._cat
+        if c is not None and len(c[0]) == len(key) and all(
+                all(x is y for x, y in zip(k0, k1)) for k0, k1 in zip(c[0], key)):
+            return c[1]
+        n = [kf.xy.shape[0] for kf in window]
+        e2 = np.zeros((0, 2))
+        cat = {"w": np.repeat(np.arange(len(window)), n),
+               "xy": np.concatenate([kf.xy for kf in window]) if window else e2,
+               "vel": np.concatenate([kf.vel for kf in window]) if window else e2,
+               "row": np.concatenate([kf.row_c for kf in window]) if window else np.zeros(0),
+               "tid": np.concatenate([kf.track_ids for kf in window]) if window else np.zeros(0, np.int64),
+               "t_cam": np.array([kf.t_cam for kf in window], float)}
+        self._cat = (key, cat)
+        return cat
 
     @staticmethod
     def subset(ob: dict, keep: np.ndarray) -> dict:
