@@ -399,6 +399,69 @@ def bridged_rotations(dR, dRc, f, Ra, Rc):
     return Rb, u, delta
 
 
+@njit(cache=True, nogil=True)
+def _jr_one(wx, wy, wz, inverse, out):
+    """SO(3)'s right Jacobian Jr(w) (Exp(w + d) = Exp(w) Exp(Jr d)), or its inverse, into
+    out (3, 3): I + a K + b K^2 with K = [w]x (series below 1e-5 rad)."""
+    th = np.sqrt(wx * wx + wy * wy + wz * wz)
+    small = th < 1e-5
+    if inverse:
+        a = 0.5
+        b = 1.0 / 12.0 if small else 1.0 / (th * th) - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
+    else:
+        a = -0.5 if small else -(1.0 - np.cos(th)) / (th * th)
+        b = 1.0 / 6.0 if small else (th - np.sin(th)) / (th * th * th)
+    t2 = th * th
+    out[0, 0] = 1.0 + b * (wx * wx - t2)
+    out[1, 1] = 1.0 + b * (wy * wy - t2)
+    out[2, 2] = 1.0 + b * (wz * wz - t2)
+    out[0, 1] = -a * wz + b * wx * wy
+    out[1, 0] = a * wz + b * wx * wy
+    out[0, 2] = a * wy + b * wx * wz
+    out[2, 0] = -a * wy + b * wx * wz
+    out[1, 2] = -a * wx + b * wy * wz
+    out[2, 1] = a * wx + b * wy * wz
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def pose_maps(dR, dRc, D, f, Ra, Rc):
+    """(M_a, M_c) (S, 6, 6) of S satellites (satellites.pose_maps says what): with R_b, u,
+    delta of bridged_rotations and K = f Jr(u) dR_bc Jr^-1(delta),
+    M_a = [[R_b' R_a - K R_c' R_a, 0], [-R_b' R_a [D]x, (1 - f) R_b' R_a]],
+    M_c = [[K, 0], [0, f R_b' R_c]]."""
+    S = f.shape[0]
+    Rb, u, delta = bridged_rotations(dR, dRc, f, Ra, Rc)
+    Ma = np.zeros((S, 6, 6))
+    Mc = np.zeros((S, 6, 6))
+    A = np.empty((3, 3))
+    Bm = np.empty((3, 3))
+    Cm = np.empty((3, 3))
+    J1 = np.empty((3, 3))
+    J2 = np.empty((3, 3))
+    for s in range(S):
+        _tmul(Rb[s], Ra[s], A)                   # R_b' R_a
+        _tmul(dR[s], dRc[s], Bm)                 # dR_bc
+        _jr_one(u[s, 0], u[s, 1], u[s, 2], False, J1)
+        _mul(J1, Bm, Cm)
+        _jr_one(delta[s, 0], delta[s, 1], delta[s, 2], True, J2)
+        _mul(Cm, J2, J1)                         # Jr(u) dR_bc Jr^-1(delta)
+        _tmul(Rc[s], Ra[s], Bm)                  # R_c' R_a
+        _mul(J1, Bm, Cm)                         # (K / f) R_c' R_a
+        _tmul(Rb[s], Rc[s], Bm)                  # R_b' R_c
+        dx, dy, dz = D[s, 0], D[s, 1], D[s, 2]
+        for i in range(3):
+            # -R_b' R_a [D]x, column by column
+            Ma[s, 3 + i, 0] = -(A[i, 1] * dz - A[i, 2] * dy)
+            Ma[s, 3 + i, 1] = -(-A[i, 0] * dz + A[i, 2] * dx)
+            Ma[s, 3 + i, 2] = -(A[i, 0] * dy - A[i, 1] * dx)
+            for j in range(3):
+                Ma[s, i, j] = A[i, j] - f[s] * Cm[i, j]
+                Ma[s, 3 + i, 3 + j] = (1.0 - f[s]) * A[i, j]
+                Mc[s, i, j] = f[s] * J1[i, j]
+                Mc[s, 3 + i, 3 + j] = f[s] * Bm[i, j]
+    return Ma, Mc
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def satellite_poses(Rs, ps, pa, pc, dR, dRc, D, G, f, Mb, bias_at, bias, use_bias):
     """The satellites' body poses (R (S,3,3), p (S,3)) from the window slots' (Rs, ps) and,

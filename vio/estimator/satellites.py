@@ -262,32 +262,6 @@ def noise_cov(pim_ab, pim_ac) -> np.ndarray:
     return Ce + np.diag([NOISE_FLOOR[0] ** 2] * 3 + [NOISE_FLOOR[1] ** 2] * 3)
 
 
-def _hat(w: np.ndarray) -> np.ndarray:
-    """(S, 3) vectors -> (S, 3, 3) skew matrices."""
-    K = np.zeros((w.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    return K
-
-
-def _jr(w: np.ndarray, inverse: bool = False) -> np.ndarray:
-    """SO(3)'s right Jacobian Jr(w) (Exp(w + d) = Exp(w) Exp(Jr d)) or its inverse, for (S, 3)
-    rotation vectors at once (gtsam.Rot3.ExpmapDerivative / LogmapDerivative are one call
-    per vector)."""
-    th = np.linalg.norm(w, axis=1)
-    K = _hat(w)
-    K2 = np.matmul(K, K)
-    small = th < 1e-5
-    t = np.where(small, 1.0, th)
-    if inverse:
-        a = np.full(th.shape, 0.5)
-        b = np.where(small, 1.0 / 12.0, 1.0 / t ** 2 - (1 + np.cos(t)) / (2 * t * np.sin(t)))
-    else:
-        a = np.where(small, -0.5, -(1 - np.cos(t)) / t ** 2)
-        b = np.where(small, 1.0 / 6.0, (t - np.sin(t)) / t ** 3)
-    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * K2
-
-
 def bridged_rotations(dR, dRc, f, Ra, Rc):
     """(R_b (S,3,3), u (S,3), delta (S,3)) of S satellites: the IMU's rotation from a, with
     the IMU's disagreement with the window over a -> c shared out by the time fraction,
@@ -312,19 +286,8 @@ def pose_maps(dR, dRc, D, f, Ra, Rc):
     The rotation (bridged_rotations): R_a -> R_a Exp(w_a), R_c -> R_c Exp(w_c) move delta by
     Jr^-1(delta) (w_c - R_c^T R_a w_a) and R_b by w_b = R_b^T R_a w_a + Jr(u) f dR_bc d(delta).
     The position: dp_b = (1 - f) R_a r_a + f R_c r_c - R_a [D]x w_a, r_b = R_b^T dp_b."""
-    Rb, u, delta = bridged_rotations(dR, dRc, f, Ra, Rc)
-    RbT = Rb.transpose(0, 2, 1)
-    RbTa = np.matmul(RbT, Ra)
-    K = f[:, None, None] * np.matmul(np.matmul(_jr(u), np.matmul(dR.transpose(0, 2, 1), dRc)),
-                                     _jr(delta, inverse=True))
-    Ma = np.zeros((f.size, 6, 6))
-    Ma[:, :3, :3] = RbTa - np.matmul(K, np.matmul(Rc.transpose(0, 2, 1), Ra))
-    Ma[:, 3:, :3] = -np.matmul(RbTa, _hat(D))
-    Ma[:, 3:, 3:] = (1 - f)[:, None, None] * RbTa
-    Mc = np.zeros((f.size, 6, 6))
-    Mc[:, :3, :3] = K
-    Mc[:, 3:, 3:] = f[:, None, None] * np.matmul(RbT, Rc)
-    return Ma, Mc
+    f64 = np.float64
+    return _k.pose_maps(*(np.ascontiguousarray(x, dtype=f64) for x in (dR, dRc, D, f, Ra, Rc)))
 
 
 class FrameMap:
