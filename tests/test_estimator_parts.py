@@ -576,6 +576,10 @@ def test_frame_gates_are_each_frames_median_scaled_gate():
         np.testing.assert_allclose(got[m], want, rtol=1e-12)
     assert got[w == 2].min() > 3 * k                  # the noisy frame's gate widened
     assert vt.frame_gates({"w": np.zeros(0, int)}, np.zeros(0)).shape == (0,)
+    # in frame order (as build gives them: the compiled path) the same gates, bit for bit
+    order = np.argsort(w, kind="stable")
+    got_sorted = vt.frame_gates({"w": w[order]}, e2[order])
+    np.testing.assert_array_equal(got_sorted, got[order])
 
 
 def test_a_dropped_frame_is_bent_by_its_time_fraction_of_how_the_next_frame_moved():

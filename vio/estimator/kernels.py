@@ -530,3 +530,29 @@ def image_velocity(ws, P_w, Rs, ps, vw, om, R_bc, p_bc):
         out[i, 0] = d0 * iz - c0 * d2 * iz * iz
         out[i, 1] = d1 * iz - c1 * d2 * iz * iz
     return out
+
+
+@njit(cache=True, nogil=True)
+def frame_spreads(w, e2, chi2_median):
+    """Per observation, its frame's residual spread: the median of the frame's e2 over
+    chi2_median, at least 1 (1 for a frame with a NaN), for observations in frame order (w
+    non-decreasing: each frame one run). VisionTerm.frame_gates; its sort of the whole
+    window (numpy's lexsort, ~1 ms a call) was 2 % of a run."""
+    n = w.shape[0]
+    out = np.empty(n)
+    i = 0
+    while i < n:
+        j = i
+        nan = False
+        while j < n and w[j] == w[i]:
+            if np.isnan(e2[j]):
+                nan = True
+            j += 1
+        sp = 1.0
+        if not nan:
+            sp = np.median(e2[i:j]) / chi2_median
+            if not sp > 1.0:
+                sp = 1.0
+        out[i:j] = sp
+        i = j
+    return out

@@ -23,7 +23,7 @@ import scipy.sparse
 from vio.factors.reprojection import reprojection
 
 from .landmarks import ACTIVE
-from .kernels import chol_whiten, image_velocity, mapped_normal_equations, minus_upper_symmetric, whitened_rows
+from .kernels import chol_whiten, frame_spreads, image_velocity, mapped_normal_equations, minus_upper_symmetric, whitened_rows
 from .linalg import inv3
 
 # median of a chi-square with 2 degrees of freedom: a frame's (or the window's) residual
@@ -474,6 +474,9 @@ class VisionTerm:
         w = np.asarray(ob["w"])
         if not w.size:
             return np.zeros(e2.shape)
+        if np.all(w[1:] >= w[:-1]):                 # frame order (build, subset): compiled
+            return self.vc["chi2_gate"] * frame_spreads(w.astype(np.int64), np.ascontiguousarray(e2, dtype=np.float64),
+                                                        CHI2_2DOF_MEDIAN)
         order = np.lexsort((e2, w))
         ws, es = w[order], e2[order]
         starts = np.flatnonzero(np.r_[True, ws[1:] != ws[:-1]])
