@@ -23,15 +23,35 @@ def keep_as_keyframe(a, b, cfg_window: dict, focal: float, min_interval_s: float
     platform, and the window then leaves the drive behind within size/20 Hz, so a park is
     `held` promptly. A frame less than min_interval_s after a is dropped unless the tracks
     thinned out (the start window: its keyframes must span seconds, see StartWindow)."""
-    common, ia, ib = np.intersect1d(a.track_ids, b.track_ids, return_indices=True)
-    thinned = common.size < KEEP_WHEN_TRACKS_BELOW * max(1, a.track_ids.size)
+    n_common, par_norm = _common_parallax(a, b)
+    thinned = n_common < KEEP_WHEN_TRACKS_BELOW * max(1, a.track_ids.size)
     if b.static or thinned:
         return True
     dt = b.t_cam - a.t_cam
     if dt < min_interval_s:
         return False
-    par = float(np.median(np.linalg.norm(a.xy[ia] - b.xy[ib], axis=1))) * focal if common.size else np.inf
+    par = par_norm * focal if n_common else np.inf
     return bool(par >= cfg_window["kf_parallax_px"] or dt >= cfg_window["kf_max_interval_s"])
+
+
+# frame pairs whose common tracks and parallax _common_parallax keeps: the same pair is asked
+# about by the propagation test, the solve and the next frame's keyframe decision
+PARALLAX_CACHE = 8
+_par_cache: dict = {}
+
+
+def _common_parallax(a, b):
+    """(tracks a and b share, their median displacement in normalised units) of two frames
+    (their tracks and points never change once made)."""
+    hit = _par_cache.get((id(a), id(b)))
+    if hit is not None and hit[0] is a and hit[1] is b:
+        return hit[2]
+    common, ia, ib = np.intersect1d(a.track_ids, b.track_ids, return_indices=True)
+    out = (common.size, float(np.median(np.linalg.norm(a.xy[ia] - b.xy[ib], axis=1))) if common.size else 0.0)
+    if len(_par_cache) >= PARALLAX_CACHE:
+        del _par_cache[next(iter(_par_cache))]
+    _par_cache[(id(a), id(b))] = (a, b, out)
+    return out
 
 
 class DroppedFrame(NamedTuple):
