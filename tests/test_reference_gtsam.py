@@ -32,7 +32,6 @@ from vio.datasets.types import ImuCalib
 from vio.estimator import Estimator
 from vio.estimator.landmarks import ACTIVE
 from vio.estimator.timemodel import window_td_sigma
-from vio.estimator.vision import VisionTerm
 from vio.factors.imu import ImuBuffer
 
 TD_TRUE, TD_INIT, TD_LIN = -0.012, -0.010, -0.011   # t_imu = t_cam + td; true, cut, linearised
@@ -338,29 +337,6 @@ def test_damped_step_solves_one_damped_system(run):
         ref = np.linalg.solve(Lam + np.diag(D), eta)
         dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"],
                              c["H_nonvis"], c["g_nonvis"], floor)
-        assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
-        assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
-    # at the damping floor without a landmark floor the landmarks are not damped: the step
-    # reuses the linearisation's elimination (no second one) and is still ONE system, the
-    # pose block damped alone; above the floor the elimination is redone with them damped
-    elim = VisionTerm.eliminate_landmarks
-    n_elim = []
-
-    def counted(*a, **k):
-        n_elim.append(1)
-        return elim(*a, **k)
-    for lam, want in ((LM_LAMBDA_MIN, 0), (10 * LM_LAMBDA_MIN, 1)):
-        n_elim.clear()
-        lm_damp = np.diag(Lam)[n:] * (lam if want else 0.0)
-        D = np.r_[lam * np.maximum(np.diag(c["H"]), LM_DIAG_FLOOR), lm_damp]
-        ref = np.linalg.solve(Lam + np.diag(D), eta)
-        VisionTerm.eliminate_landmarks = staticmethod(counted)
-        try:
-            dx, dP = damped_step(c["H"], c["g"], c["vis"], c["free"], lam, c["vidx"], c["N"],
-                                 c["H_nonvis"], c["g_nonvis"], 0.0)
-        finally:
-            VisionTerm.eliminate_landmarks = staticmethod(elim)
-        assert len(n_elim) == want
         assert vec_err(dx, ref[:n], Lam[:n, :n], power=0.5) < 1e-6
         assert np.abs(dP.ravel() - ref[n:]).max() < 1e-6 * np.abs(ref[n:]).max()
 

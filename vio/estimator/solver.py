@@ -28,11 +28,6 @@ LM_TRIES = 6
 # than MIN_STEP in every coordinate ends the iterations
 CONVERGED_REL_COST = 1e-4
 MIN_STEP = 1e-7
-# at lambda up to this (its floor, where most steps are taken) the landmark blocks are not
-# damped: the step reuses the linearisation's landmark elimination (H) instead of a second
-# one (1.2 ms a step, 4 % of OpenVINS's 170 s sequence; 80 % of its steps are at the floor).
-# Their damping would be 1e-8 of their own diagonal; the pose/global block is still damped.
-LANDMARK_DAMPING_MIN_LAMBDA = LM_LAMBDA_MIN
 # ridge of the marginal-covariance solve (the free block is positive definite in practice)
 COV_RIDGE = 1e-12
 
@@ -43,11 +38,9 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, lan
     the elimination and the back-substitution, the pose/global block by lam x the diagonal of
     the undamped reduced system H (its scale: the information each state has after the
     landmarks), every landmark block also by landmark_floor (window.landmark_damping_floor). With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
-    rebuilt with damped landmarks; without, or at lam <= LANDMARK_DAMPING_MIN_LAMBDA with no
-    floor, H is taken as it is and the landmarks are not damped (lam = 0: H_nonvis not needed).
+    rebuilt with damped landmarks; without, H is taken as it is (lam = 0: H_nonvis not needed).
     (None, None) when the damped system is not positive definite."""
-    damp_lm = H_nonvis is not None and (lam > LANDMARK_DAMPING_MIN_LAMBDA or (lam and landmark_floor))
-    if damp_lm:
+    if lam and H_nonvis is not None:
         Hv, gv, _ = VisionTerm.eliminate_landmarks(vis, lam, landmark_floor)
         Hl, gl = H_nonvis.copy(), g_nonvis.copy()
         Hl[np.ix_(vidx, vidx)] += Hv
@@ -62,7 +55,7 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, lan
         return None, None
     dx = np.zeros(N)
     dx[fi] = scipy.linalg.cho_solve(cf, gl[fi], check_finite=False)
-    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if damp_lm else 0.0, landmark_floor if damp_lm else 0.0)
+    return dx, VisionTerm.back_substitute(vis, dx[vidx], lam if H_nonvis is not None else 0.0, landmark_floor)
 
 
 def marginal_cov(H, free, want_rows):
