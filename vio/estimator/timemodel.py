@@ -12,6 +12,8 @@ vio.estimator.steps).
 Must not touch: values, factors, the prior's matrices (the core applies what it decides)."""
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 THETA_NAMES = ("td", "exposure", "clock_drift", "rolling_shutter")
@@ -46,6 +48,15 @@ class TimeModel:
         # (newest frame's t_cam, theta after its solve): a clock step's pre-step frames are
         # frozen at the offset from before the step's first frames entered
         self.history: list = []
+
+    def __deepcopy__(self, memo):
+        """A snapshot's copy (Estimator.snapshot): the state (the gate's decision, the last
+        good td, the theta history) copied; the configuration sections shared (read only;
+        deep-copying them was most of a snapshot's cost here)."""
+        new = copy.copy(self)
+        new.models = list(self.models)
+        new.history = [(t, th.copy()) for t, th in self.history]
+        return new
 
     def initial(self, td_s: float) -> np.ndarray:
         th = np.zeros(self.n)
