@@ -330,6 +330,21 @@ def so3_log(R):
 
 
 @njit(cache=True, nogil=True)
+def _eye_aK_bK2(wx, wy, wz, t2, a, b, out):
+    """out (3, 3) = I + a K + b K^2 for K = [w]x (K^2 = w w' - |w|^2 I, t2 = |w|^2): the form
+    of Exp and of the right Jacobian."""
+    out[0, 0] = 1.0 + b * (wx * wx - t2)
+    out[1, 1] = 1.0 + b * (wy * wy - t2)
+    out[2, 2] = 1.0 + b * (wz * wz - t2)
+    out[0, 1] = -a * wz + b * wx * wy
+    out[1, 0] = a * wz + b * wx * wy
+    out[0, 2] = a * wy + b * wx * wz
+    out[2, 0] = -a * wy + b * wx * wz
+    out[1, 2] = -a * wx + b * wy * wz
+    out[2, 1] = a * wx + b * wy * wz
+
+
+@njit(cache=True, nogil=True)
 def _exp_one(wx, wy, wz, out):
     """Rodrigues' formula: out (3, 3) = Exp([wx, wy, wz]) (below 1e-8 rad, I + K + K^2 / 2)."""
     th = np.sqrt(wx * wx + wy * wy + wz * wz)
@@ -337,16 +352,7 @@ def _exp_one(wx, wy, wz, out):
         a, b = 1.0, 0.5
     else:
         a, b = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th)
-    # K = [w]x, K^2 = w w' - |w|^2 I
-    out[0, 0] = 1.0 + b * (wx * wx - th * th)
-    out[1, 1] = 1.0 + b * (wy * wy - th * th)
-    out[2, 2] = 1.0 + b * (wz * wz - th * th)
-    out[0, 1] = -a * wz + b * wx * wy
-    out[1, 0] = a * wz + b * wx * wy
-    out[0, 2] = a * wy + b * wx * wz
-    out[2, 0] = -a * wy + b * wx * wz
-    out[1, 2] = -a * wx + b * wy * wz
-    out[2, 1] = a * wx + b * wy * wz
+    _eye_aK_bK2(wx, wy, wz, th * th, a, b, out)
 
 
 @njit(cache=True, nogil=True)
@@ -411,16 +417,7 @@ def _jr_one(wx, wy, wz, inverse, out):
     else:
         a = -0.5 if small else -(1.0 - np.cos(th)) / (th * th)
         b = 1.0 / 6.0 if small else (th - np.sin(th)) / (th * th * th)
-    t2 = th * th
-    out[0, 0] = 1.0 + b * (wx * wx - t2)
-    out[1, 1] = 1.0 + b * (wy * wy - t2)
-    out[2, 2] = 1.0 + b * (wz * wz - t2)
-    out[0, 1] = -a * wz + b * wx * wy
-    out[1, 0] = a * wz + b * wx * wy
-    out[0, 2] = a * wy + b * wx * wz
-    out[2, 0] = -a * wy + b * wx * wz
-    out[1, 2] = -a * wx + b * wy * wz
-    out[2, 1] = a * wx + b * wy * wz
+    _eye_aK_bK2(wx, wy, wz, th * th, a, b, out)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
