@@ -1,5 +1,6 @@
-"""Compiled loops of the vision linearisation (numba): the per-observation work that numpy
-can only do as many small array operations, each paying Python's overhead.
+"""Compiled loops of the vision linearisation and of the satellites' poses (numba): the
+per-observation and per-satellite work that numpy can only do as many small array
+operations, each paying Python's overhead.
 
 Why by hand: the vision's normal equations are a sum, per observation, of small products
 mapped onto the window's 6-dim blocks (a satellite's observation lands on three). numpy did
@@ -7,11 +8,15 @@ it as a Python loop over frames and parts with a batched product each (about 1,0
 array operations per call, 3-7 ms a window of up to 4,800 observations, with the box's
 load; compiled 0.7-0.9 ms); no library forms block-sparse normal equations from
 per-observation Jacobians with such maps (GTSAM's HessianFactor does per factor, with a
-Python call each). Each function is held to a definition: tests/test_kernels.py (the numpy
-forms it replaced, scipy's rotation log) and tests/test_satellites.py (the dense chain rule).
+Python call each); nor SO(3)'s log, exp and right Jacobian for arrays of rotations at
+a few microseconds a call (scipy's Rotation: ~100 us for 40; gtsam: one call per matrix).
+Each function is held to a definition: tests/test_kernels.py (the numpy and scipy forms it
+replaced), tests/test_satellites.py (the dense chain rule, GTSAM's prediction, numerical
+derivatives) and tests/test_estimator_parts.py (the frames' gates).
 
 Compiled once per checkout (numba's cache, next to this file): the first run or test of a
-fresh clone pays about 4 CPU-s for it."""
+fresh clone pays for it (~25 CPU-s on a busy 2-core box: a 170 s run took 62 CPU-s cold,
+33-37 warm)."""
 from __future__ import annotations
 
 import numpy as np
