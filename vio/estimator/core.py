@@ -432,14 +432,18 @@ class Estimator:
         Rs, _ = win.pose_arrays(self.values if values is None else values, self.window)
         return lay.frames, frame_map(lay, Rs)
 
-    def _frame_poses(self, values):
+    def _frame_poses(self, values, states=None):
         """(R, p) of the observing frames' body poses at values (pose_arrays of the window
-        when there are no satellites)."""
-        Rs, ps = win.pose_arrays(values, self.window)
+        when there are no satellites); states: _slot_states(values), when already read."""
         if not self.sats:
-            return Rs, ps
-        bias = np.array([values.atConstantBias(B(kf.id)).vector() for kf in self.window])
+            return win.pose_arrays(values, self.window) if states is None else states[:2]
+        Rs, ps, bias = self._slot_states(values) if states is None else states
         return frame_poses(self._layout_frames(), Rs, ps, bias)
+
+    def _slot_states(self, values):
+        """(R (nW,3,3), p (nW,3), bias (nW,6) in gtsam order [accel, gyro]) of the window slots."""
+        Rs, ps = win.pose_arrays(values, self.window)
+        return Rs, ps, np.array([values.atConstantBias(B(kf.id)).vector() for kf in self.window]).reshape(-1, 6)
 
     def _vision_rows(self) -> np.ndarray:
         """The layout rows of the vision system's dims: the slots' poses, with satellites
@@ -468,14 +472,14 @@ class Estimator:
 
     def _predicted_velocity(self, ws, P_w):
         frames = self._frame_list()
-        Rs, ps = self._frame_poses(self.values)
+        states = self._slot_states(self.values)         # the window's states, read once
+        Rs, ps = self._frame_poses(self.values, states)
+        Rk, bg = states[0], states[2][:, 3:]
         vk = np.array([np.asarray(self.values.atVector(V(kf.id))) for kf in self.window]).reshape(-1, 3)
-        bg = np.array([self.values.atConstantBias(B(kf.id)).gyroscope() for kf in self.window]).reshape(-1, 3)
         if self.sats:
             # a satellite's velocity is the IMU's from its keyframe a (Satellite.velocity), its
             # rate at a's bias
             lay = self._layout_frames()
-            Rk = win.pose_arrays(self.values, self.window)[0]
             parent = np.where(lay.kslot >= 0, lay.kslot, lay.pa[np.maximum(lay.si, 0)])
             vs = np.array([s.velocity(Rk[slot], vk[slot]) for s, slot in zip(self.sats, lay.pa)]).reshape(-1, 3)
             vw = np.where((lay.kslot >= 0)[:, None], vk[np.maximum(lay.kslot, 0)], vs[np.maximum(lay.si, 0)] if vs.size else 0.0)

@@ -182,14 +182,14 @@ def bias_derivatives(pim) -> np.ndarray:
     """(9, 6): the derivatives of a preintegration's bias-corrected prediction from an identity
     state per unit bias (gtsam order [accel, gyro]) at its own bias: rows [the rotation's
     right perturbation (dR -> dR Exp(m)), dp, dv] (a's frame; gravity's terms do not depend
-    on the bias). GTSAM's
-    correction is linear in the bias change (xi = xi0 + J (b - b_hat) for xi = [theta, dp,
-    dv], the tangent preintegration; tests/test_satellites.py checks it), so dp and dv are
-    exact and the rotation's is Jr(theta) J_theta, taken at b_hat (within the bias moves a
-    refresh follows, SAT_BIAS_REFRESH, it changes by ~1e-4 of itself). The wheel does not
-    expose the preintegration's bias Jacobians, so they are read off its predictions, once
-    per preintegration (they are shared and never changed in place): before, every refresh
-    differenced two predictions at six biases (4 % of a 170 s run)."""
+    on the bias). GTSAM's correction is linear in the bias change (xi = xi0 + J (b - b_hat)
+    for xi = [theta, dp, dv], the tangent preintegration; tests/test_satellites.py checks
+    it), so the dp and dv rows are exact and the rotation's, Jr(theta) J_theta, is taken at
+    b_hat (within the bias moves a refresh follows, SAT_BIAS_REFRESH, it changes by ~1e-4 of
+    itself). The wheel does not expose the preintegration's bias Jacobians, so they are read
+    off its predictions, once per preintegration (preintegrations are shared and never
+    changed in place): before, every refresh differenced two predictions at six biases
+    (refreshes were ~5 % of a 170 s run under the profiler)."""
     hit = _bias_der.get(id(pim))
     if hit is not None and hit[0] is pim:
         return hit[1]
