@@ -77,3 +77,10 @@ def test_residuals_npz_streamed_from_the_part_file_equals_savez(tmp_path):
     for k in b.files:
         assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # the float-noise columns are stored (deflate saves ~5 % of them at most of the write's
+    # CPU), the stamps and ids deflated
+    import zipfile
+    from vio.pipeline import RESIDUAL_STORED
+    kinds = {i.filename[:-4]: i.compress_type for i in zipfile.ZipFile(tmp_path / "a.npz").infolist()}
+    assert {k for k, c in kinds.items() if c == zipfile.ZIP_STORED} == set(RESIDUAL_STORED)
+    assert kinds["t_cam_s"] == kinds["track_id"] == zipfile.ZIP_DEFLATED

@@ -850,6 +850,10 @@ RESIDUAL_COLUMNS = {
 }
 
 
+# residuals.npz columns written without deflate (float noise: see _residuals_npz_from_part)
+RESIDUAL_STORED = ("xy", "vel_xy", "residual_xy", "depth_m")
+
+
 def _residuals_npz_from_part(part: Path, dest: Path, t_ref_s: float, scalars: dict,
                              block_rows: int = 1 << 16):
     """residuals.npz (what np.savez_compressed writes, read by np.load) from the streamed part
@@ -857,10 +861,14 @@ def _residuals_npz_from_part(part: Path, dest: Path, t_ref_s: float, scalars: di
     needs every array whole in memory, and a memory map of the part file counts as resident
     while it is read: a 5-minute run peaked 190 MB above its running size writing it."""
     n = part.stat().st_size // (10 * 8)
-    # (deflate level 1: the residuals are float noise, 22.7 MB instead of 22.3 of 30.6, in
-    # 1.06 instead of 1.68 CPU-s on a 170 s run's; np.load reads either)
+    # (deflate level 1 for the stamps, ids and rows, 2.6-59 % of their size; the pixel,
+    # velocity, residual and depth columns are float noise, 94-96 % deflated for 0.7 of the
+    # 1.06 CPU-s that deflating everything took on a 170 s run: those are stored, 23.8 MB
+    # instead of 22.7 of 30.6; np.load reads either)
     with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
         for name, (dtype, tail, f) in RESIDUAL_COLUMNS.items():
+            # (the archive's compression applies to each entry opened by name)
+            zf.compression = zipfile.ZIP_STORED if name in RESIDUAL_STORED else zipfile.ZIP_DEFLATED
             with zf.open(name + ".npy", "w", force_zip64=True) as fh, open(part, "rb") as src:
                 np.lib.format.write_array_header_1_0(
                     fh, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
@@ -870,6 +878,7 @@ def _residuals_npz_from_part(part: Path, dest: Path, t_ref_s: float, scalars: di
                     if blk.size == 0:
                         break
                     fh.write(np.ascontiguousarray(f(blk.reshape(-1, 10), t_ref_s), dtype).tobytes())
+        zf.compression = zipfile.ZIP_DEFLATED
         for name, v in scalars.items():
             with zf.open(name + ".npy", "w") as fh:
                 np.lib.format.write_array(fh, np.asarray(v))
