@@ -45,8 +45,10 @@ def mapped_normal_equations(F, w, lm, nL, ng, nW, nF, blk, Ms, own):
     G = np.zeros((ng + 1, ng + 1))
     OL = np.zeros((3, K))
     O = np.zeros((nx, nx))
-    xr = np.zeros(nx)
+    x0 = np.zeros(nx)
+    x1 = np.zeros(nx)
     MO = np.zeros((6, 7 + ng))
+    T3 = np.zeros((3, 6))
     i = 0
     for f in range(nF):
         if i >= n or w[i] != f:
@@ -68,25 +70,32 @@ def mapped_normal_equations(F, w, lm, nL, ng, nW, nF, blk, Ms, own):
                         for p in range(3):
                             Bt[6 * b + c, p, l] += OL[p, c]
                 else:
+                    # OL[:, :6] M, summed over j in the same order as a dot product would,
+                    # with the inner loop over c (contiguous in M: vectorised)
+                    for p in range(3):
+                        for c in range(6):
+                            T3[p, c] = 0.0
+                        for j in range(6):
+                            a_ = OL[p, j]
+                            for c in range(6):
+                                T3[p, c] += a_ * Ms[q, f, j, c]
                     for c in range(6):
                         for p in range(3):
-                            s = 0.0
-                            for j in range(6):
-                                s += OL[p, j] * Ms[q, f, j, c]
-                            Bt[6 * b + c, p, l] += s
-            # the frame's normal equations of [J_pose | J_glob | r]
-            for r in range(2):
-                for a in range(6 + ng):
-                    xr[a] = F[i, r, a]
-                xr[6 + ng] = F[i, r, 9 + ng]
-                for a in range(nx):
-                    xa = xr[a]
-                    for b2 in range(a, nx):
-                        O[a, b2] += xa * xr[b2]
+                            Bt[6 * b + c, p, l] += T3[p, c]
+            # the frame's normal equations of [J_pose | J_glob | r], both rows at once and the
+            # whole square (a loop the compiler vectorises: 15 % of this function against
+            # the upper triangle row by row); (O + row 0) + row 1 as before, bit for bit
+            for a in range(6 + ng):
+                x0[a] = F[i, 0, a]
+                x1[a] = F[i, 1, a]
+            x0[6 + ng] = F[i, 0, 9 + ng]
+            x1[6 + ng] = F[i, 1, 9 + ng]
+            for a in range(nx):
+                xa0 = x0[a]
+                xa1 = x1[a]
+                for b2 in range(nx):
+                    O[a, b2] = O[a, b2] + xa0 * x0[b2] + xa1 * x1[b2]
             i += 1
-        for a in range(nx):
-            for b2 in range(a):
-                O[a, b2] = O[b2, a]
         # carried onto the blocks: M1' Hff M2 for every two parts, M1' Hfg, M1' gf (a few
         # frames' worth of 6x6 products: no shortcut for M = I, which is exact anyway)
         for q1 in range(P):
