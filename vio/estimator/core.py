@@ -92,6 +92,7 @@ class Estimator:
         # their poses tied to the keyframes around them (vio.estimator.satellites)
         self.sats: list[Satellite] = []
         self._lay = None                 # (key, Layout) of the satellites (_layout_frames)
+        self._gyro_means = None          # (frame instants, means, which exist) (_frame_gyro_means)
         self._sat_version = 0            # bumped when a satellite's terms or parents change
         # ... while td is estimated online and known to less than satellites_td_sigma_ms
         # (their observations cost CPU: a 1.0 m/s slalom keeps 1 frame in 6 as keyframe)
@@ -456,8 +457,21 @@ class Estimator:
         Rbc = Tbc.rotation().matrix()
         return Rs @ Rbc, ps + Rs @ Tbc.translation()
 
-    def _build_obs(self):
-        return self.vision.build(self._frame_list(), self.lmk, self._predicted_velocity)
+    def _build_obs(self, need_landmarks=None):
+        """The window's observations (VisionTerm.build). need_landmarks(uniq) -> mask over
+        the chunks uniq: only their observations get predicted image velocities, the others'
+        are NaN (the marginalisation uses those of the chunks it consumes or keeps alone: the
+        prediction for every observation was half of its build, ~1 ms a keyframe)."""
+        if need_landmarks is None or self.vision.vc["velocity"] != "predicted":
+            return self.vision.build(self._frame_list(), self.lmk, self._predicted_velocity)
+        ob = self.vision.build(self._frame_list(), self.lmk, None)
+        rows = need_landmarks(ob["uniq"])[ob["lm"]]
+        v = np.full_like(ob["v"], np.nan)
+        if rows.any():
+            # (per observation: the same values as predicting all of them)
+            v[rows] = self._predicted_velocity(ob["w"][rows], self.lmk.P[ob["uniq"]][ob["lm"][rows]])
+        ob["v"] = v
+        return ob
 
     def _layout(self):
         return win.layout(self.window, self.tm.n, self.ext, self.kept)
@@ -481,17 +495,29 @@ class Estimator:
             # rate at a's bias
             lay = self._layout_frames()
             parent = np.where(lay.kslot >= 0, lay.kslot, lay.pa[np.maximum(lay.si, 0)])
-            vs = np.array([s.velocity(Rk[slot], vk[slot]) for s, slot in zip(self.sats, lay.pa)]).reshape(-1, 3)
+            # (Satellite.velocity for all of them: the same sums, batched)
+            pa = np.asarray(lay.pa, np.int64)
+            ts = np.array([s.t for s in self.sats], float)
+            dV = np.array([s.dV for s in self.sats], float).reshape(-1, 3)
+            vs = vk[pa] + self.imu_term.gravity * ts[:, None] + np.matmul(Rk[pa], dV[:, :, None])[:, :, 0]
             vw = np.where((lay.kslot >= 0)[:, None], vk[np.maximum(lay.kslot, 0)], vs[np.maximum(lay.si, 0)] if vs.size else 0.0)
         else:
             parent = np.arange(len(frames))
             vw = vk
-        om = np.zeros((len(frames), 3))
-        for w, kf in enumerate(frames):
-            mean = self.imu_term.gyro_mean(kf.t_state)
-            if mean is not None:
-                om[w] = mean - bg[parent[w]]
+        G, have = self._frame_gyro_means(frames)
+        om = np.where(have[:, None], G - bg[parent], 0.0)
         return predicted_image_velocity(ws, P_w, Rs, ps, vw, om, self.T_bc())
+
+    def _frame_gyro_means(self, frames):
+        """(the raw gyro means at the frames' instants (nF, 3), which exist): kept until the
+        frames or their instants change (a Python loop over ~50 frames at every build)."""
+        key = tuple(kf.t_state for kf in frames)
+        if self._gyro_means is None or self._gyro_means[0] != key:
+            means = [self.imu_term.gyro_mean(t) for t in key]
+            have = np.array([m is not None for m in means], bool)
+            G = np.array([np.zeros(3) if m is None else m for m in means], float).reshape(-1, 3)
+            self._gyro_means = (key, G, have)
+        return self._gyro_means[1], self._gyro_means[2]
 
     def _vision(self, ob, values, P, want_jac=True, mask_lm=None, theta_free=True, n_glob=None,
                 mask_obs=None, jac_at=None):
@@ -929,7 +955,9 @@ class Estimator:
         kf0 = self.window[0]
         holding = self.td_mode == "online" and self.status != "estimating" and self.prior is not None
         var_before = float(self._prior_theta_cov()[0, 0]) if holding else None
-        ob = self._build_obs()
+        # the observations used here: of the chunks kf0 anchors (consumed, or kept now) and
+        # of the kept landmarks
+        ob = self._build_obs(lambda u: (self.lmk.first[u] == kf0.id) | (self.lmk.kept_key[u] >= 0))
         self._keep_landmarks(ob, kf0)
         off, N = self._layout()
         vidx = self._vision_rows()
