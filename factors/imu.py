@@ -43,6 +43,11 @@ def make_params(imu_calib: ImuCalib, gravity: float = 9.81, noise_scale: float =
 # same a -> b and a -> c again at every drop while no solve has moved a's bias)
 PIM_CACHE = 64
 
+# starts (params, bias, t0) whose checkpoints an ImuBuffer keeps, and checkpoints per start
+# (a keyframe interval's frames continue the newest; a refresh at a new bias starts again)
+CHECKPOINT_STARTS = 32
+CHECKPOINTS_PER_START = 8
+
 # pieces shorter than this are skipped (two samples with the same stamp, or an interval end
 # on a sample)
 MIN_PIECE_S = 1e-9
@@ -57,6 +62,15 @@ def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: fl
     i0 = np.searchsorted(t, t0, side="right")
     i1 = np.searchsorted(t, t1, side="left")
     cuts = np.concatenate([[t0], t[i0:i1], [t1]])
+    return piece_values(t, gyro, accel, cuts, i0, i1)
+
+
+def piece_values(t, gyro, accel, cuts, i0: int, i1: int):
+    """The pieces between consecutive cuts (part of the cuts of pieces(t0, t1), whose samples
+    inside are t[i0:i1]): (dt, gyro, accel), each piece's value at its midpoint. The same
+    values whichever part of those cuts is asked for (each midpoint is interpolated between
+    the same two samples), so that a preintegration extended piece by piece equals one made
+    at once, bit for bit (ImuBuffer.preintegrate)."""
     dt = np.diff(cuts)
     mid = 0.5 * (cuts[:-1] + cuts[1:])
     # only the samples that bracket [t0, t1] (the same values: interp reads a point's two
@@ -68,6 +82,14 @@ def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: fl
     a = np.column_stack([np.interp(mid, ts, accel[lo:hi, k]) for k in range(3)])
     keep = dt > MIN_PIECE_S
     return dt[keep], g[keep], a[keep]
+
+
+def copy_preintegration(pim):
+    """An independent copy of a GTSAM combined preintegration. Why this way: the wheel wraps
+    no copy constructor, and copy.copy goes through its serialisation (0.3-0.6 ms); a
+    CombinedImuFactor copies the preintegration it is given in C++ and hands out its own copy
+    (kept alive with it): ~10 us."""
+    return gtsam.CombinedImuFactor(0, 1, 2, 3, 4, 5, pim).preintegratedMeasurements()
 
 
 def integrate_pieces(pim, dt: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias_gyro, bias_accel):
@@ -106,6 +128,9 @@ class ImuBuffer:
         big = np.nonzero(d > gap_periods * self.period)[0] if self.period > 0 else np.zeros(0, int)
         self.gaps = np.column_stack([self.t[big], self.t[big + 1]]) if big.size else np.zeros((0, 2))
         self._pims: dict = {}
+        # (id(params), t0, bias) -> (params, {sample index m: preintegration over the whole
+        # pieces from t0 to sample m - 1}) (_integrate)
+        self._checkpoints: dict = {}
 
     def gap_within(self, t0: float, t1: float) -> float:
         """Seconds of [t0, t1] that fall inside IMU gaps."""
@@ -124,18 +149,58 @@ class ImuBuffer:
         again for the same (params, bias, t0, t1): the result is the same object, which no
         caller changes (GTSAM's factors copy it; the satellites only predict with it). On a
         170 s sequence with satellites 9,096 preintegrations were asked for, 3,340 of them
-        distinct."""
+        distinct. A new one continues the longest one kept from the same (params, bias, t0)
+        that ends at a sample before t1 (_checkpoint): the frames of a keyframe interval ask
+        for a -> b, a -> c, a -> d ... at one bias, and each was integrated from a again
+        (329,636 GTSAM steps for 68,000 samples on that sequence)."""
         key = (id(params), float(t0), float(t1), np.asarray(bias.vector(), float).tobytes())
         hit = self._pims.get(key)
         if hit is not None and hit[0] is params:      # (params held: its id is not reused)
             return hit[1]
-        pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
-        dt, g, a = self.segments(t0, t1)
-        pim = integrate_pieces(pim, dt, g, a, bias.gyroscope(), bias.accelerometer())
+        pim = self._integrate(params, bias, float(t0), float(t1), key[3])
         if len(self._pims) >= PIM_CACHE:
             del self._pims[next(iter(self._pims))]
         self._pims[key] = (params, pim)
         return pim
+
+    def _integrate(self, params, bias, t0: float, t1: float, bias_key: bytes):
+        """The preintegration over [t0, t1] (pieces: cut at t0, at every sample inside and at
+        t1), continued from the checkpoint of (params, bias, t0) that has integrated the most
+        whole pieces before t1: a preintegration up to a sample is the start of every longer
+        one (GTSAM integrates step by step, piece_values gives the same pieces), so the result
+        is bit for bit the one made from t0. Whole pieces reached are kept as a checkpoint;
+        the last, partial piece goes into a copy."""
+        pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        if t1 <= t0:
+            return pim
+        bg, ba = bias.gyroscope(), bias.accelerometer()
+        t = self.t
+        i0 = int(np.searchsorted(t, t0, side="right"))
+        i1 = int(np.searchsorted(t, t1, side="left"))
+        if i1 > i0:
+            ck = (id(params), t0, bias_key)
+            held = self._checkpoints.get(ck)
+            if held is None or held[0] is not params:
+                held = (params, {})
+            m, base = i0, None
+            for mm, p in held[1].items():
+                if m < mm <= i1:
+                    m, base = mm, p
+            if i1 > m:
+                run = pim if base is None else copy_preintegration(base)
+                cuts = np.concatenate([[t0 if m == i0 else t[m - 1]], t[m:i1]])
+                integrate_pieces(run, *piece_values(t, self.gyro, self.accel, cuts, i0, i1), bg, ba)
+                held[1][i1] = run
+                if len(held[1]) > CHECKPOINTS_PER_START:
+                    del held[1][next(iter(held[1]))]
+                base = run
+            self._checkpoints.pop(ck, None)
+            self._checkpoints[ck] = held                 # (most recently used last)
+            if len(self._checkpoints) > CHECKPOINT_STARTS:
+                del self._checkpoints[next(iter(self._checkpoints))]
+            pim = copy_preintegration(base)
+        last = np.array([t0 if i1 == i0 else t[i1 - 1], t1])
+        return integrate_pieces(pim, *piece_values(t, self.gyro, self.accel, last, i0, i1), bg, ba)
 
     def span(self, t0: float, t1: float) -> slice:
         """The samples stamped within [t0, t1] (both ends included)."""

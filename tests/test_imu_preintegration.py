@@ -118,3 +118,43 @@ def test_pieces_values_equal_interpolation_over_the_whole_signal():
         for k in range(3):
             assert np.array_equal(gp[:, k], np.interp(mid, t, g[:, k])[keep])
             assert np.array_equal(ap[:, k], np.interp(mid, t, a[:, k])[keep])
+
+
+def test_a_preintegration_continued_from_a_checkpoint_equals_one_made_at_once(monkeypatch):
+    """ImuBuffer.preintegrate continues the longest preintegration it has from the same
+    (params, bias, t0) up to a sample before t1 (the frames of a keyframe interval ask for
+    a -> b, a -> c, a -> d ...): the result is the one integrated from t0 (to roundoff: the
+    pre-rotation is batched), for intervals ending between samples, on samples, before a kept
+    end, across a duplicated stamp; and a growing interval integrates each sample once, not
+    once per request."""
+    import vio.factors.imu as fi
+    rng = np.random.default_rng(2)
+    n = 3000
+    t = np.cumsum(rng.uniform(0.002, 0.003, n))
+    t[700] = t[699]                                   # two samples with one stamp
+    gyro, accel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) + [0.0, 0.0, 9.8]
+    p = _params()
+    steps = []
+    real = fi.integrate_pieces
+    monkeypatch.setattr(fi, "integrate_pieces", lambda pim, dt, *a: steps.append(dt.size) or real(pim, dt, *a))
+    buf = ImuBuffer(t, gyro, accel)
+    for trial in range(30):
+        bias = gtsam.imuBias.ConstantBias(rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.01)
+        t0 = float(t[int(rng.integers(0, n - 400))]) if trial % 4 == 0 else float(rng.uniform(t[0], t[-400]))
+        ends = t0 + np.concatenate([np.sort(rng.uniform(0.0, 0.8, 5)), rng.uniform(0.0, 0.8, 5)])
+        ends[::3] = t[np.minimum(np.searchsorted(t, ends[::3]), n - 1)]       # on samples
+        for t1 in ends.tolist():
+            got = buf.preintegrate(p, bias, t0, t1)
+            want = gtsam.PreintegratedCombinedMeasurements(p, bias)
+            real(want, *pieces(t, gyro, accel, t0, t1), bias.gyroscope(), bias.accelerometer())
+            assert got.deltaTij() == pytest.approx(want.deltaTij(), abs=1e-15)
+            for f in ("deltaPij", "deltaVij", "preintMeasCov"):
+                np.testing.assert_allclose(getattr(got, f)(), getattr(want, f)(), rtol=0, atol=1e-13)
+            np.testing.assert_allclose(got.deltaRij().matrix(), want.deltaRij().matrix(), rtol=0, atol=1e-14)
+    # a keyframe interval: a -> each of 40 frames 0.05 s apart at one bias
+    steps.clear()
+    b0 = gtsam.imuBias.ConstantBias()
+    for k in range(1, 41):
+        buf.preintegrate(p, b0, 1.0, 1.0 + 0.05 * k)
+    inside = int(np.sum((t > 1.0) & (t < 3.0)))
+    assert sum(steps) <= inside + 2 * 40, (sum(steps), inside)      # ~820, not ~16,000
