@@ -10,7 +10,7 @@ from typing import Protocol
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
+from numba import njit
 
 
 class ImuCalib(Protocol):
@@ -59,29 +59,89 @@ def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: fl
     the piece's midpoint (= the mean of its two end values)."""
     if t1 <= t0:
         return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-    i0 = np.searchsorted(t, t0, side="right")
-    i1 = np.searchsorted(t, t1, side="left")
+    i0 = int(np.searchsorted(t, t0, side="right"))
+    i1 = int(np.searchsorted(t, t1, side="left"))
     cuts = np.concatenate([[t0], t[i0:i1], [t1]])
-    return piece_values(t, gyro, accel, cuts, i0, i1)
-
-
-def piece_values(t, gyro, accel, cuts, i0: int, i1: int):
-    """The pieces between consecutive cuts (part of the cuts of pieces(t0, t1), whose samples
-    inside are t[i0:i1]): (dt, gyro, accel), each piece's value at its midpoint. The same
-    values whichever part of those cuts is asked for (each midpoint is interpolated between
-    the same two samples), so that a preintegration extended piece by piece equals one made
-    at once, bit for bit (ImuBuffer.preintegrate)."""
-    dt = np.diff(cuts)
-    mid = 0.5 * (cuts[:-1] + cuts[1:])
-    # only the samples that bracket [t0, t1] (the same values: interp reads a point's two
-    # neighbours, and clamps at the ends as before); on the whole run's arrays each interp
-    # copied a strided column of every sample (65 us a call, 3 % of a 170 s run)
+    # only the samples that bracket [t0, t1] (the same values: a midpoint reads its two
+    # neighbours, the ends clamp as before)
     lo, hi = max(i0 - 1, 0), min(i1 + 1, t.shape[0])
-    ts = t[lo:hi]
-    g = np.column_stack([np.interp(mid, ts, gyro[lo:hi, k]) for k in range(3)])
-    a = np.column_stack([np.interp(mid, ts, accel[lo:hi, k]) for k in range(3)])
-    keep = dt > MIN_PIECE_S
-    return dt[keep], g[keep], a[keep]
+    dt, v = piece_values(t[lo:hi], np.hstack([gyro[lo:hi], accel[lo:hi]]), cuts)
+    return dt, v[:, :3], v[:, 3:]
+
+
+def piece_values(t: np.ndarray, sig: np.ndarray, cuts: np.ndarray):
+    """(dt, values (k, 6)) of the pieces between consecutive cuts of the signal sig (n, 6)
+    [gyro, accel] sampled at t, each piece's value at its midpoint as np.interp gives it (its
+    formula on the bracketing samples; before the first sample the first value, from the
+    last on the last). Pieces of at most MIN_PIECE_S are left out. A piece's value depends
+    on its own cuts alone, so a preintegration extended piece by piece equals one made at
+    once (ImuBuffer.preintegrate)."""
+    return _piece_values(np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(sig, dtype=np.float64),
+                         np.ascontiguousarray(cuts, dtype=np.float64), MIN_PIECE_S)
+
+
+@njit(cache=True, nogil=True)
+def _piece_values(t, sig, cuts, min_piece):
+    """piece_values, compiled. Why by hand: numpy's ~25 small array operations a call (six
+    interp calls before, or the vectorised form) cost ~50 us for the ~40 pieces of a frame
+    interval, more than GTSAM's integration of them."""
+    k = cuts.shape[0] - 1
+    n = t.shape[0]
+    dt = np.empty(k)
+    v = np.zeros((k, 6))
+    m = 0
+    j = np.searchsorted(t, 0.5 * (cuts[0] + cuts[1]), side="right") if k > 0 and n else 0
+    for i in range(k):
+        d = cuts[i + 1] - cuts[i]
+        if not d > min_piece:
+            continue
+        x = 0.5 * (cuts[i] + cuts[i + 1])
+        dt[m] = d
+        if n:
+            while j < n and t[j] <= x:                  # t[j - 1] <= x < t[j] (cuts ascend)
+                j += 1
+            if j == 0:
+                v[m, :] = sig[0]
+            elif j >= n:
+                v[m, :] = sig[n - 1]
+            else:
+                lo = j - 1
+                span = t[j] - t[lo]
+                for c in range(6):
+                    s_lo = sig[lo, c]
+                    v[m, c] = (sig[j, c] - s_lo) / span * (x - t[lo]) + s_lo
+        m += 1
+    return dt[:m], v[:m]
+
+
+def half_step_rotated(w: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Exp(w) x for rotation vectors w (k, 3) and vectors x (k, 3) (Rodrigues on the vectors:
+    x + A w × x + B w × (w × x), A = sin|w| / |w|, B = 2 sin^2(|w|/2) / |w|^2, their series
+    below 1e-4 rad). Why by hand: scipy's Rotation costs ~130 us a call (from_rotvec +
+    apply) for the ~40 pieces of a frame interval, more than the integration it feeds."""
+    return _half_step_rotated(np.ascontiguousarray(w, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _half_step_rotated(w, x):
+    out = np.empty_like(x)
+    for i in range(w.shape[0]):
+        w0, w1, w2 = w[i, 0], w[i, 1], w[i, 2]
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        t2 = w0 * w0 + w1 * w1 + w2 * w2
+        th = np.sqrt(t2)
+        if th < 1e-4:
+            A, B = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+        else:
+            h = np.sin(0.5 * th) / th
+            A, B = np.sin(th) / th, 2.0 * h * h
+        c0 = w1 * x2 - w2 * x1
+        c1 = w2 * x0 - w0 * x2
+        c2 = w0 * x1 - w1 * x0
+        out[i, 0] = x0 + A * c0 + B * (w1 * c2 - w2 * c1)
+        out[i, 1] = x1 + A * c1 + B * (w2 * c0 - w0 * c2)
+        out[i, 2] = x2 + A * c2 + B * (w0 * c1 - w1 * c0)
+    return out
 
 
 def copy_preintegration(pim):
@@ -103,8 +163,7 @@ def integrate_pieces(pim, dt: np.ndarray, gyro: np.ndarray, accel: np.ndarray, b
     ba = np.asarray(bias_accel, float)
     if not dt.shape[0]:
         return pim
-    half = Rotation.from_rotvec((gyro - bg) * (0.5 * dt)[:, None])
-    a_rot = half.apply(accel - ba) + ba
+    a_rot = half_step_rotated((gyro - bg) * (0.5 * dt)[:, None], accel - ba) + ba
     for k in range(dt.shape[0]):
         pim.integrateMeasurement(a_rot[k], gyro[k], float(dt[k]))
     return pim
@@ -120,6 +179,7 @@ class ImuBuffer:
         self.t = np.asarray(t_s, np.float64)
         self.gyro = np.asarray(gyro, np.float64)
         self.accel = np.asarray(accel, np.float64)
+        self._sig = np.hstack([self.gyro, self.accel]).reshape(-1, 6)     # piece_values' [gyro, accel]
         # gaps: sample steps longer than gap_periods x the median period (a USB hiccup, a
         # driver restart). Across one the interpolated signal is made up, not measured.
         d = np.diff(self.t)
@@ -189,7 +249,8 @@ class ImuBuffer:
             if i1 > m:
                 run = pim if base is None else copy_preintegration(base)
                 cuts = np.concatenate([[t0 if m == i0 else t[m - 1]], t[m:i1]])
-                integrate_pieces(run, *piece_values(t, self.gyro, self.accel, cuts, i0, i1), bg, ba)
+                dt, v = piece_values(t, self._sig, cuts)
+                integrate_pieces(run, dt, v[:, :3], v[:, 3:], bg, ba)
                 held[1][i1] = run
                 if len(held[1]) > CHECKPOINTS_PER_START:
                     del held[1][next(iter(held[1]))]
@@ -200,7 +261,8 @@ class ImuBuffer:
                 del self._checkpoints[next(iter(self._checkpoints))]
             pim = copy_preintegration(base)
         last = np.array([t0 if i1 == i0 else t[i1 - 1], t1])
-        return integrate_pieces(pim, *piece_values(t, self.gyro, self.accel, last, i0, i1), bg, ba)
+        dt, v = piece_values(t, self._sig, last)
+        return integrate_pieces(pim, dt, v[:, :3], v[:, 3:], bg, ba)
 
     def span(self, t0: float, t1: float) -> slice:
         """The samples stamped within [t0, t1] (both ends included)."""
