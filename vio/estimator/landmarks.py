@@ -336,6 +336,11 @@ class Landmarks:
         n = self.n
         if n < COMPACT_MIN_SLOTS:
             return
+        # the live chunks include every track's current one and every chunk in use: when
+        # those alone are more than a quarter, no need to collect them all (np.unique of the
+        # window's chunks at every marginalisation)
+        if 4 * max(len(self.track_chunk), int(np.count_nonzero(self.state[:n]))) > n:
+            return
         refs = [kf.chunk[kf.chunk >= 0] for kf in window]
         refs.append(np.fromiter(self.track_chunk.values(), np.int64, len(self.track_chunk)))
         refs.append(np.nonzero(self.state[:n] != 0)[0])
