@@ -204,8 +204,8 @@ def optimise_spied(est):
     calls = []
     orig = solver_mod.damped_step
 
-    def spy(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, landmark_floor=0.0):
-        out = orig(H, g, vis, free, lam, vidx, N, H_nonvis, g_nonvis, landmark_floor)
+    def spy(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, landmark_floor=0.0, diag=None):
+        out = orig(H, g, vis, free, lam, vidx, N, H_nonvis, g_nonvis, landmark_floor, diag)
         calls.append(dict(H=H.copy(), g=g.copy(), vis=vis, free=free.copy(), lam=lam, vidx=vidx, N=N,
                           H_nonvis=H_nonvis.copy(), g_nonvis=g_nonvis.copy(), dx=out[0], dP=out[1]))
         return out
@@ -264,6 +264,21 @@ def test_reduced_normal_equations_equal_gtsam_with_landmarks_eliminated(run):
     assert eh < 1e-6 and eg < 1e-6
     # the td row/column on its own (the vision is the only td-pose coupling)
     assert vec_err(H[n - 1], Hr[n - 1], Hr, power=0.0) < 1e-6
+
+
+def test_reduced_diagonal_without_the_elimination_equals_gtsam(run):
+    # a step between the first and the last linearisation needs only the diagonal of the
+    # reduced system (its damping scale): VisionTerm.reduced_diagonal forms it without the
+    # elimination; it must be the diagonal of GTSAM's reduced system and of the one formed
+    from vio.estimator.vision import VisionTerm
+    Lam, _ = full_system(run)
+    n = NS
+    Hr = Lam[:n, :n] - Lam[:n, n:] @ np.linalg.inv(Lam[n:, n:]) @ Lam[n:, :n]
+    c = run["call"]
+    d = c["H_nonvis"].diagonal().copy()
+    d[c["vidx"]] += VisionTerm.reduced_diagonal(c["vis"])
+    assert np.abs(d - np.diag(Hr)).max() < 1e-6 * np.abs(np.diag(Hr)).max()
+    np.testing.assert_allclose(d, np.diag(c["H"]), rtol=1e-12, atol=1e-12 * np.abs(d).max())
 
 
 def test_gauss_newton_step_equals_dense_solve_of_gtsam_system(run):

@@ -650,17 +650,11 @@ class Estimator:
         kept_keys = [L(int(k)) for k in self.lmk.kept_key[ob["uniq"][kept_at]]]
         dx_memo: dict = {}
 
-        def linearise(x, it):
+        def linearise(x, it, final):
             values, P = x
             ja = self._jac_at(values, P, ob)
             cost_v, vis = self._vision(ob, values, P, theta_free=True, jac_at=ja)
             vis, kept_blocks = VisionTerm.split_kept(vis, km)
-            Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
-            if not kept_at.size:
-                # every landmark eliminated: the clock-step test reuses this complement
-                # (before the satellites' nuisance is eliminated: the test's extra column
-                # meets it too)
-                vis["schur"] = (*vis.get("full", (Hv, gv)), C_, Hinv)
             Hf, gf, cost_f, Hth = self.factors.system(values, off, N, split_tag="theta_prior",
                                                       jac_at=None if ja is None else ja[0])
             Hp, gp, cost_p = self._prior_system(values, off, N, memo=dx_memo)
@@ -669,10 +663,34 @@ class Estimator:
             Hn, gn = Hf + Hp, gf + gp
             Hfp, gfp = (Hn.copy(), gn.copy()) if kept_at.size else (Hn, gn)
             VisionTerm.add_kept(Hn, gn, kept_blocks, vidx, lrows)
-            H = Hn.copy()
-            g = gn.copy()
-            H[np.ix_(vidx, vidx)] += Hv
-            g[vidx] += gv
+            cost_all = cost_v + cost_f + cost_p
+
+            def reduced():
+                """The undamped landmark-reduced system (H, g) and its vision part Hv; the
+                complement the clock-step test reuses goes into vis."""
+                Hv, gv, Hinv, C_ = VisionTerm.eliminate_landmarks(vis, want_c=True)
+                if not kept_at.size:
+                    # every landmark eliminated: the clock-step test reuses this complement
+                    # (before the satellites' nuisance is eliminated: the test's extra column
+                    # meets it too)
+                    vis["schur"] = (*vis.get("full", (Hv, gv)), C_, Hinv)
+                H = Hn.copy()
+                g = gn.copy()
+                H[np.ix_(vidx, vidx)] += Hv
+                g[vidx] += gv
+                return H, g, Hv
+
+            if it > 0 and not final:
+                # between the first (the gate's) and the last, the undamped reduction only when
+                # asked for (the last linearisation's covariances and clock-step test): a step
+                # needs only its diagonal
+                dv = VisionTerm.reduced_diagonal(vis)
+                if dv is not None:
+                    diag = Hn.diagonal().copy()
+                    diag[vidx] += dv
+                    return Linearised(None, None, vis, Hn, gn, cost_all, cost_v, Hfp, gfp,
+                                      finish=lambda: reduced()[:2], diag=diag)
+            H, g, Hv = reduced()
             if it == 0:
                 # the gate: the window's own td information, the prior's td taken out
                 Hw = (Hf - Hth) + self._prior_system(values, off, N, drop_theta=True)[0]
@@ -685,7 +703,7 @@ class Estimator:
                     self.counters.td_held_constant_velocity += int(self.tm.held_by_imu)
                 if gate["status"] not in ("estimating", "step"):
                     free[th0:th0 + self.tm.n] = False
-            return Linearised(H, g, vis, Hn, gn, cost_v + cost_f + cost_p, cost_v, Hfp, gfp)
+            return Linearised(H, g, vis, Hn, gn, cost_all, cost_v, Hfp, gfp)
 
         def cost(x):
             values, P = x
@@ -719,6 +737,7 @@ class Estimator:
         (values, P), self.lam, last, n_it, n_refused = levenberg_marquardt(
             (self.values, P), linearise, cost, retract, free, self.lam, max_iterations, vidx, N,
             float(wc["landmark_damping_floor"]))
+        last.form()          # the undamped reduction: the covariances, the clock-step test's complement
         self.counters.lm_iterations += n_it
         self._td_settled = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) <= self.tm.recut
         self.counters.lm_tries_refused += n_refused

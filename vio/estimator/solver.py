@@ -7,8 +7,6 @@ stateful (the state is opaque to it: the core passes how to linearise, cost and 
 and keeps lambda between frames)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import scipy.linalg
 
@@ -32,13 +30,15 @@ MIN_STEP = 1e-7
 COV_RIDGE = 1e-12
 
 
-def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, landmark_floor=0.0):
+def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, landmark_floor=0.0, diag=None):
     """One Levenberg-Marquardt step of the full system (poses, globals and landmarks), every
     variable damped by lam times its diagonal: the landmark blocks by lam x diag(Hll) in both
     the elimination and the back-substitution, the pose/global block by lam x the diagonal of
     the undamped reduced system H (its scale: the information each state has after the
-    landmarks), every landmark block also by landmark_floor (window.landmark_damping_floor). With (H_nonvis, g_nonvis), the non-vision part of H, the reduced system is
-    rebuilt with damped landmarks; without, H is taken as it is (lam = 0: H_nonvis not needed).
+    landmarks; diag: that diagonal, when H itself was not formed), every landmark block also
+    by landmark_floor (window.landmark_damping_floor). With (H_nonvis, g_nonvis), the
+    non-vision part of H, the reduced system is rebuilt with damped landmarks (H may be None
+    then); without, H is taken as it is (lam = 0: H_nonvis not needed).
     (None, None) when the damped system is not positive definite."""
     if lam and H_nonvis is not None:
         Hv, gv, _ = VisionTerm.eliminate_landmarks(vis, lam, landmark_floor)
@@ -47,7 +47,8 @@ def damped_step(H, g, vis, free, lam, vidx, N, H_nonvis=None, g_nonvis=None, lan
         gl[vidx] += gv
     else:
         Hl, gl = H, g
-    Hd = Hl + lam * np.diag(np.maximum(np.diag(H), LM_DIAG_FLOOR))
+    d = np.diag(H) if diag is None else diag
+    Hd = Hl + lam * np.diag(np.maximum(d, LM_DIAG_FLOOR))
     fi = np.nonzero(free)[0]
     try:
         cf = scipy.linalg.cho_factor(Hd[np.ix_(fi, fi)], check_finite=False)
@@ -74,30 +75,46 @@ def marginal_cov(H, free, want_rows):
         return None
 
 
-@dataclass
 class Linearised:
     """The window's normal equations at one linearisation point: the landmark-reduced (H, g),
     the vision blocks of the eliminated landmarks (for the back-substitution), the part
     without them (H_nonvis, g_nonvis: GTSAM factors + prior + the kept landmarks' vision),
     the cost there and the vision's share of it, and (H_factors, g_factors): GTSAM factors
-    + prior alone (None: the same as H_nonvis)."""
-    H: np.ndarray
-    g: np.ndarray
-    vis: dict
-    H_nonvis: np.ndarray
-    g_nonvis: np.ndarray
-    cost: float
-    cost_vision: float
-    H_factors: np.ndarray | None = None
-    g_factors: np.ndarray | None = None
+    + prior alone (None: the same as H_nonvis). (H, g) may be left to finish() (-> (H, g)),
+    formed when first read (the undamped landmark elimination: a step needs only diag, the
+    diagonal of H); `ready` says whether they are formed."""
 
-    def __post_init__(self):
-        if self.H_factors is None:
-            self.H_factors, self.g_factors = self.H_nonvis, self.g_nonvis
+    def __init__(self, H, g, vis: dict, H_nonvis, g_nonvis, cost: float, cost_vision: float,
+                 H_factors=None, g_factors=None, finish=None, diag=None):
+        self._H, self._g, self._finish = H, g, finish
+        self.vis, self.H_nonvis, self.g_nonvis = vis, H_nonvis, g_nonvis
+        self.cost, self.cost_vision = cost, cost_vision
+        self.H_factors, self.g_factors = (H_nonvis, g_nonvis) if H_factors is None else (H_factors, g_factors)
+        self.diag = np.diag(H) if diag is None else diag
+
+    @property
+    def ready(self) -> bool:
+        return self._H is not None
+
+    def form(self):
+        """Form (H, g) now if they were left to finish()."""
+        if self._H is None:
+            self._H, self._g = self._finish()
+
+    @property
+    def H(self):
+        self.form()
+        return self._H
+
+    @property
+    def g(self):
+        self.form()
+        return self._g
 
 
 def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, vidx, N, landmark_floor=0.0):
-    """Iterate: linearise(x, it) -> Linearised; up to LM_TRIES damped steps (lambda x 10 after
+    """Iterate: linearise(x, it, final) -> Linearised (final: no iteration follows this
+    one whatever its step does); up to LM_TRIES damped steps (lambda x 10 after
     each rejected one, / 10 after an accepted one); a step is accepted when cost(retract(x,
     dx, dP)) does not exceed the linearised cost. Stops when no step is accepted, when the
     cost decrease is below CONVERGED_REL_COST, when the step is below MIN_STEP, or after
@@ -107,14 +124,19 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
     gate). Returns (x, lambda clamped to [LM_LAMBDA_MIN, LM_LAMBDA_MAX], the last
     Linearised, the number of linearisations, the number of refused tries)."""
     last, it, refused = None, 0, 0
-    while it < max_iterations(x):
-        lin = linearise(x, it)
+    while True:
+        n_max = max_iterations(x)
+        if it >= n_max:
+            break
+        lin = linearise(x, it, it + 1 >= n_max)
         it += 1
         last = lin
         accepted = converged = False
         for _ in range(LM_TRIES):
-            dx, dP = damped_step(lin.H, lin.g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis,
-                                 landmark_floor)
+            # (the undamped reduced system only when it is the one solved: lam = 0)
+            H, g = (lin.H, lin.g) if lin.ready or not lam else (None, None)
+            dx, dP = damped_step(H, g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis,
+                                 landmark_floor, diag=lin.diag)
             if dx is None:
                 lam *= 10
                 refused += 1

@@ -393,6 +393,22 @@ class VisionTerm:
         return (H, g, Hinv, cpl) if want_c else (H, g, Hinv)
 
     @staticmethod
+    def reduced_diagonal(vis: dict):
+        """The diagonal of eliminate_landmarks(vis)'s H (undamped) without forming it:
+        diag(Hxx) - the row sums of W^2 (W = B U^-T, kernels.chol_whiten), a fifth of the
+        elimination's cost (its syrk is the rest). None where eliminate_landmarks takes
+        another way (satellites' pose errors; a block not positive definite)."""
+        if "nuis" in vis:
+            return None
+        Bt3 = vis["Bt"]
+        ok, _, W = chol_whiten(np.ascontiguousarray(Bt3, dtype=np.float64),
+                               np.ascontiguousarray(VisionTerm.damped_landmark_blocks(vis), dtype=np.float64))
+        if not ok:
+            return None
+        W = W.reshape(Bt3.shape[0], -1)
+        return np.diagonal(vis["Hxx"]) - np.einsum("ij,ij->i", W, W)
+
+    @staticmethod
     def _coupling_c(Bt3, Hinv):
         """C = B Hinv landmark by landmark, (D, 3L) component-major: each component plane of
         C is three multiply-adds of contiguous (D, L) planes (einsum's generic loop, or a
