@@ -65,23 +65,26 @@ def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: fl
     # only the samples that bracket [t0, t1] (the same values: a midpoint reads its two
     # neighbours, the ends clamp as before)
     lo, hi = max(i0 - 1, 0), min(i1 + 1, t.shape[0])
-    dt, v = piece_values(t[lo:hi], np.hstack([gyro[lo:hi], accel[lo:hi]]), cuts)
+    dt, v = piece_values(t[lo:hi], gyro[lo:hi], accel[lo:hi], cuts)
     return dt, v[:, :3], v[:, 3:]
 
 
-def piece_values(t: np.ndarray, sig: np.ndarray, cuts: np.ndarray):
-    """(dt, values (k, 6)) of the pieces between consecutive cuts of the signal sig (n, 6)
-    [gyro, accel] sampled at t, each piece's value at its midpoint as np.interp gives it (its
+def piece_values(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, cuts: np.ndarray):
+    """(dt, values (k, 6) [gyro, accel]) of the pieces between consecutive cuts of the
+    signal (gyro, accel) (n, 3) each sampled at t, each piece's value at its midpoint as np.interp gives it (its
     formula on the bracketing samples; before the first sample the first value, from the
     last on the last). Pieces of at most MIN_PIECE_S are left out. A piece's value depends
     on its own cuts alone, so a preintegration extended piece by piece equals one made at
     once (ImuBuffer.preintegrate)."""
-    return _piece_values(np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(sig, dtype=np.float64),
-                         np.ascontiguousarray(cuts, dtype=np.float64), MIN_PIECE_S)
+    # (writable C arrays: a read-only one is another signature, compiled anew; ImuBuffer's
+    # are its own, the initialiser's are short slices)
+    req = ("C", "W")
+    return _piece_values(np.require(t, np.float64, req), np.require(gyro, np.float64, req),
+                         np.require(accel, np.float64, req), np.require(cuts, np.float64, req), MIN_PIECE_S)
 
 
 @njit(cache=True, nogil=True)
-def _piece_values(t, sig, cuts, min_piece):
+def _piece_values(t, gyro, accel, cuts, min_piece):
     """piece_values, compiled. Why by hand: numpy's ~25 small array operations a call (six
     interp calls before, or the vectorised form) cost ~50 us for the ~40 pieces of a frame
     interval, more than GTSAM's integration of them."""
@@ -100,16 +103,17 @@ def _piece_values(t, sig, cuts, min_piece):
         if n:
             while j < n and t[j] <= x:                  # t[j - 1] <= x < t[j] (cuts ascend)
                 j += 1
-            if j == 0:
-                v[m, :] = sig[0]
-            elif j >= n:
-                v[m, :] = sig[n - 1]
-            else:
-                lo = j - 1
-                span = t[j] - t[lo]
-                for c in range(6):
-                    s_lo = sig[lo, c]
-                    v[m, c] = (sig[j, c] - s_lo) / span * (x - t[lo]) + s_lo
+            for c in range(6):
+                sig = gyro if c < 3 else accel
+                q = c % 3
+                if j == 0:
+                    v[m, c] = sig[0, q]
+                elif j >= n:
+                    v[m, c] = sig[n - 1, q]
+                else:
+                    lo = j - 1
+                    s_lo = sig[lo, q]
+                    v[m, c] = (sig[j, q] - s_lo) / (t[j] - t[lo]) * (x - t[lo]) + s_lo
         m += 1
     return dt[:m], v[:m]
 
@@ -119,7 +123,8 @@ def half_step_rotated(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     x + A w × x + B w × (w × x), A = sin|w| / |w|, B = 2 sin^2(|w|/2) / |w|^2, their series
     below 1e-4 rad). Why by hand: scipy's Rotation costs ~130 us a call (from_rotvec +
     apply) for the ~40 pieces of a frame interval, more than the integration it feeds."""
-    return _half_step_rotated(np.ascontiguousarray(w, dtype=np.float64), np.ascontiguousarray(x, dtype=np.float64))
+    req = ("C", "W")
+    return _half_step_rotated(np.require(w, np.float64, req), np.require(x, np.float64, req))
 
 
 @njit(cache=True, nogil=True)
@@ -176,10 +181,12 @@ class ImuBuffer:
 
     def __init__(self, t_s: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                  gap_periods: float = 5.0):
-        self.t = np.asarray(t_s, np.float64)
-        self.gyro = np.asarray(gyro, np.float64)
-        self.accel = np.asarray(accel, np.float64)
-        self._sig = np.hstack([self.gyro, self.accel]).reshape(-1, 6)     # piece_values' [gyro, accel]
+        # (writable C arrays, copied only if not: the compiled piece_values takes them as
+        # they are, and a read-only array would be another signature to compile)
+        req = ("C", "W")
+        self.t = np.require(t_s, np.float64, req)
+        self.gyro = np.require(gyro, np.float64, req).reshape(-1, 3)
+        self.accel = np.require(accel, np.float64, req).reshape(-1, 3)
         # gaps: sample steps longer than gap_periods x the median period (a USB hiccup, a
         # driver restart). Across one the interpolated signal is made up, not measured.
         d = np.diff(self.t)
@@ -249,7 +256,7 @@ class ImuBuffer:
             if i1 > m:
                 run = pim if base is None else copy_preintegration(base)
                 cuts = np.concatenate([[t0 if m == i0 else t[m - 1]], t[m:i1]])
-                dt, v = piece_values(t, self._sig, cuts)
+                dt, v = piece_values(t, self.gyro, self.accel, cuts)
                 integrate_pieces(run, dt, v[:, :3], v[:, 3:], bg, ba)
                 held[1][i1] = run
                 if len(held[1]) > CHECKPOINTS_PER_START:
@@ -261,7 +268,7 @@ class ImuBuffer:
                 del self._checkpoints[next(iter(self._checkpoints))]
             pim = copy_preintegration(base)
         last = np.array([t0 if i1 == i0 else t[i1 - 1], t1])
-        dt, v = piece_values(t, self._sig, last)
+        dt, v = piece_values(t, self.gyro, self.accel, last)
         return integrate_pieces(pim, dt, v[:, :3], v[:, 3:], bg, ba)
 
     def span(self, t0: float, t1: float) -> slice:
