@@ -3,7 +3,9 @@ estimator's CombinedImuFactors and by the initialiser): the samples are read as 
 piecewise-linear signal, cut exactly at the interval's ends, and each piece is fed to GTSAM
 with its midpoint value and the specific force pre-rotated by half the piece's rotation
 (second order; see integrate_pieces). The estimator can re-cut the intervals whenever the
-keyframe instants move with td. No I/O, no state."""
+keyframe instants move with td. ImuBuffer keeps recent preintegrations and continues a new
+one from a kept one that starts at the same instant and bias. The pieces' values and the
+pre-rotation are compiled (numba, cached per checkout like vio.estimator.kernels). No I/O.
 from __future__ import annotations
 
 from typing import Protocol
