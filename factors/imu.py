@@ -5,7 +5,7 @@ with its midpoint value and the specific force pre-rotated by half the piece's r
 (second order; see integrate_pieces). The estimator can re-cut the intervals whenever the
 keyframe instants move with td. ImuBuffer keeps recent preintegrations and continues a new
 one from a kept one that starts at the same instant and bias. The pieces' values and the
-pre-rotation are compiled (numba, cached per checkout like vio.estimator.kernels). No I/O.
+pre-rotation are compiled (numba, cached per checkout like vio.estimator.kernels). No I/O."""
 from __future__ import annotations
 
 from typing import Protocol
