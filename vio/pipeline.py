@@ -863,7 +863,7 @@ def _residuals_npz_from_part(part: Path, dest: Path, t_ref_s: float, scalars: di
     n = part.stat().st_size // (10 * 8)
     # (deflate level 1 for the stamps, ids and rows, 2.6-59 % of their size; the pixel,
     # velocity, residual and depth columns are float noise, 94-96 % deflated for 0.7 of the
-    # 1.06 CPU-s that deflating everything took on a 170 s run: those are stored, 23.8 MB
+    # 1.06 CPU-s that deflating everything took on a 170 s run: those are stored, 23.6 MB
     # instead of 22.7 of 30.6; np.load reads either)
     with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as zf:
         for name, (dtype, tail, f) in RESIDUAL_COLUMNS.items():
