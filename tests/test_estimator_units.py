@@ -175,3 +175,21 @@ def test_landmark_schur_complement_and_back_substitution_equal_the_dense_solve()
     ref = np.linalg.solve(Hfull, gfull)
     np.testing.assert_allclose(dx, ref[:D], rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(dP.ravel(), ref[D:], rtol=1e-6, atol=1e-8)
+
+
+def test_a_snapshot_copy_of_frames_and_satellites_keeps_its_chunks():
+    """Estimator.snapshot deep-copies the window's frames and the satellites: the copy's
+    chunk ids (the one array changed in place later) are its own, the other arrays are shared
+    (only ever replaced), and the satellite's frame is a copy too."""
+    import copy
+    from vio.estimator.satellites import Satellite
+    from vio.estimator.window import Keyframe
+    kf = Keyframe(3, 1.5, np.zeros(1), 0.0, np.arange(4), np.zeros((4, 2)), np.zeros((4, 2)),
+                  np.zeros(4), np.array([0, 1, -1, 2]))
+    st = Satellite(kf, 1, 4, None, None, np.array([0.0, 0.0, -9.81]), f=0.25, t=0.1)
+    k2, s2 = copy.deepcopy(kf), copy.deepcopy(st)
+    kf.chunk[0] = 7
+    assert k2.chunk[0] == 0 and s2.kf.chunk[0] == 0
+    assert k2.xy is kf.xy and s2.kf is not kf and s2.kf.track_ids is kf.track_ids
+    assert (k2.id, k2.t_cam, s2.a, s2.c, s2.f, s2.t) == (3, 1.5, 1, 4, 0.25, 0.1)
+    assert isinstance(k2, Keyframe) and isinstance(s2, Satellite) and k2.t_state == 1.5

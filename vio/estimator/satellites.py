@@ -95,7 +95,8 @@ class Satellite:
     def __deepcopy__(self, memo):
         """A snapshot's copy (Estimator.snapshot): the frame copied; the preintegrations
         shared (GTSAM objects, replaced and never changed in place)."""
-        new = copy.copy(self)
+        new = object.__new__(Satellite)         # (copy.copy's reduce protocol: ~3x the time)
+        new.__dict__.update(self.__dict__)
         new.kf = copy.deepcopy(self.kf, memo)
         return new
 

@@ -41,7 +41,8 @@ class Keyframe:
         (observations leave their chunks, compaction renumbers them); the other arrays are
         only ever replaced, so they are shared. copy.deepcopy's generic walk over every
         frame's arrays was 4 % of a run."""
-        new = copy.copy(self)
+        new = object.__new__(Keyframe)          # (copy.copy's reduce protocol: ~3x the time)
+        new.__dict__.update(self.__dict__)
         new.chunk = self.chunk.copy()
         return new
 
