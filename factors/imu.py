@@ -73,11 +73,11 @@ def pieces(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t0: float, t1: fl
 
 def piece_values(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, cuts: np.ndarray):
     """(dt, values (k, 6) [gyro, accel]) of the pieces between consecutive cuts of the
-    signal (gyro, accel) (n, 3) each sampled at t, each piece's value at its midpoint as np.interp gives it (its
-    formula on the bracketing samples; before the first sample the first value, from the
-    last on the last). Pieces of at most MIN_PIECE_S are left out. A piece's value depends
-    on its own cuts alone, so a preintegration extended piece by piece equals one made at
-    once (ImuBuffer.preintegrate)."""
+    signal (gyro, accel), each (n, 3), sampled at t: each piece's value at its midpoint as
+    np.interp gives it (its formula on the bracketing samples; before the first sample the
+    first value, from the last on the last). Pieces of at most MIN_PIECE_S are left out. A
+    piece's value depends on its own cuts alone, so a preintegration extended piece by piece
+    equals one made at once (ImuBuffer.preintegrate)."""
     # (writable C arrays: a read-only one is another signature, compiled anew; ImuBuffer's
     # are its own, the initialiser's are short slices)
     req = ("C", "W")
@@ -208,10 +208,6 @@ class ImuBuffer:
         lo = np.maximum(self.gaps[:, 0], t0)
         hi = np.minimum(self.gaps[:, 1], t1)
         return float(np.sum(np.clip(hi - lo, 0.0, None)))
-
-    def segments(self, t0: float, t1: float):
-        """(dt, gyro, accel) pieces covering [t0, t1] (see pieces)."""
-        return pieces(self.t, self.gyro, self.accel, t0, t1)
 
     def preintegrate(self, params, bias: gtsam.imuBias.ConstantBias, t0: float, t1: float):
         """The preintegration over [t0, t1] at bias. The last PIM_CACHE are kept and returned

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from vio.datasets.sim import simulate
-from vio.estimator.satellites import FrameMap, Satellite, bias_derivatives, frame_map, frame_poses, layout
+from vio.estimator.satellites import (FrameMap, Satellite, bias_derivatives, frame_map, frame_poses, layout,
+                                      velocities)
 from vio.estimator.vision import LANDMARK_RIDGE, VisionTerm
 from vio.estimator.window import Keyframe
 from vio.pipeline import run_sequence
@@ -64,7 +65,8 @@ def test_satellite_pose_is_the_imus_whatever_the_velocity():
         Rb, p_b = s.pose(Pa.rotation().matrix(), Pa.translation(), pc.attitude().matrix(), np.asarray(pc.position()))
         np.testing.assert_allclose(Rb, pb.attitude().matrix(), atol=1e-12)
         np.testing.assert_allclose(p_b, np.asarray(pb.position()), atol=1e-10)
-        np.testing.assert_allclose(s.velocity(Pa.rotation().matrix(), va), np.asarray(pb.velocity()), atol=1e-10)
+        np.testing.assert_allclose(velocities([s], Pa.rotation().matrix()[None], va[None])[0],
+                                   np.asarray(pb.velocity()), atol=1e-10)
     # at another bias, after refresh, again GTSAM's (bias-corrected) prediction
     b2 = gtsam.imuBias.ConstantBias(bias.accelerometer() + 0.02, bias.gyroscope() - 0.003)
     s.refresh(b2)

@@ -30,6 +30,7 @@ from .prior import Prior, marginal_prior
 from .recut import recut_window
 from .satellites import Satellite, frame_map, frame_poses
 from .satellites import layout as sat_layout
+from .satellites import velocities as sat_velocities
 from .results import Counters, StageTimes, StepResult
 from .solver import Linearised, levenberg_marquardt, marginal_cov, newest_marginals
 from .stillness import Stillness
@@ -495,11 +496,8 @@ class Estimator:
             # rate at a's bias
             lay = self._layout_frames()
             parent = np.where(lay.kslot >= 0, lay.kslot, lay.pa[np.maximum(lay.si, 0)])
-            # (Satellite.velocity for all of them: the same sums, batched)
             pa = np.asarray(lay.pa, np.int64)
-            ts = np.array([s.t for s in self.sats], float)
-            dV = np.array([s.dV for s in self.sats], float).reshape(-1, 3)
-            vs = vk[pa] + self.imu_term.gravity * ts[:, None] + np.matmul(Rk[pa], dV[:, :, None])[:, :, 0]
+            vs = sat_velocities(self.sats, Rk[pa], vk[pa])
             vw = np.where((lay.kslot >= 0)[:, None], vk[np.maximum(lay.kslot, 0)], vs[np.maximum(lay.si, 0)] if vs.size else 0.0)
         else:
             parent = np.arange(len(frames))

@@ -157,11 +157,6 @@ class Satellite:
         Rb = bridged_rotations(self.dR[None], self.dRc[None], np.array([self.f]), Ra[None], Rc[None])[0][0]
         return Rb, (1 - self.f) * pa + self.f * pc + Ra @ self.D + self.G
 
-    def velocity(self, Ra, va):
-        """b's velocity from a's rotation and velocity (the IMU's, unbridged: it only
-        predicts image velocities)."""
-        return va + self.gravity * self.t + Ra @ self.dV
-
     def maps(self, Ra, Rc):
         """(M_a, M_c), 6x6 each: the satellite's pose perturbation (GTSAM tangent [rot,
         trans], T <- T Exp(d)) from its parents' perturbations, d_b = M_a d_a + M_c d_c
@@ -261,6 +256,18 @@ def noise_cov(pim_ab, pim_ac) -> np.ndarray:
     Ce = Rt @ Ce @ Rt.T
     Ce = 0.5 * (Ce + Ce.T)
     return Ce + np.diag([NOISE_FLOOR[0] ** 2] * 3 + [NOISE_FLOOR[1] ** 2] * 3)
+
+
+def velocities(sats: list, Ra: np.ndarray, va: np.ndarray) -> np.ndarray:
+    """(S, 3): each satellite's velocity from its keyframe a's rotation Ra (S, 3, 3) and
+    velocity va (S, 3), the IMU's and unbridged (it only predicts image velocities):
+    va + g t + Ra dV."""
+    if not sats:
+        return np.zeros((0, 3))
+    g = np.array([s.gravity for s in sats], float).reshape(-1, 3)
+    t = np.array([s.t for s in sats], float)
+    dV = np.array([s.dV for s in sats], float).reshape(-1, 3)
+    return va + g * t[:, None] + np.matmul(Ra, dV[:, :, None])[:, :, 0]
 
 
 def bridged_rotations(dR, dRc, f, Ra, Rc):

@@ -82,7 +82,7 @@ class Linearised:
     the cost there and the vision's share of it, and (H_factors, g_factors): GTSAM factors
     + prior alone (None: the same as H_nonvis). (H, g) may be left to finish() (-> (H, g)),
     formed when first read (the undamped landmark elimination: a step needs only diag, the
-    diagonal of H); `ready` says whether they are formed."""
+    diagonal of H)."""
 
     def __init__(self, H, g, vis: dict, H_nonvis, g_nonvis, cost: float, cost_vision: float,
                  H_factors=None, g_factors=None, finish=None, diag=None):
@@ -91,10 +91,6 @@ class Linearised:
         self.cost, self.cost_vision = cost, cost_vision
         self.H_factors, self.g_factors = (H_nonvis, g_nonvis) if H_factors is None else (H_factors, g_factors)
         self.diag = np.diag(H) if diag is None else diag
-
-    @property
-    def ready(self) -> bool:
-        return self._H is not None
 
     def form(self):
         """Form (H, g) now if they were left to finish()."""
@@ -134,7 +130,7 @@ def levenberg_marquardt(x, linearise, cost, retract, free, lam, max_iterations, 
         accepted = converged = False
         for _ in range(LM_TRIES):
             # (the undamped reduced system only when it is the one solved: lam = 0)
-            H, g = (lin.H, lin.g) if lin.ready or not lam else (None, None)
+            H, g = (lin.H, lin.g) if not lam else (None, None)
             dx, dP = damped_step(H, g, lin.vis, free, lam, vidx, N, lin.H_nonvis, lin.g_nonvis,
                                  landmark_floor, diag=lin.diag)
             if dx is None:
