@@ -133,7 +133,7 @@ class Estimator:
         self._newest_cov = None
         self._last_result: StepResult | None = None
         self._newest_unsolved = False
-        self._td_settled = False         # the last solve moved td by less than td.recut_threshold_ms
+        self._td_settled = False         # the last solve moved td by less than td.settled_threshold_ms
         self.residual_log: list = []
         # where the final residuals of observations leaving the window go (rows of 10
         # floats, VisionTerm.residual_rows): kept in memory unless the caller streams them
@@ -726,7 +726,7 @@ class Estimator:
 
         def max_iterations(x):
             # while td is still moving (convergence, re-cuts) the window gets more iterations
-            moving = abs(float(np.asarray(x[0].atVector(T(0)))[0]) - td_start) > self.tm.recut
+            moving = abs(float(np.asarray(x[0].atVector(T(0)))[0]) - td_start) > self.tm.settled
             if moving:
                 return int(wc["max_iterations_td_moving"])
             # (0 for a passing frame: not solved when it can be propagated; one iteration else)
@@ -737,7 +737,7 @@ class Estimator:
             float(wc["landmark_damping_floor"]))
         last.form()          # the undamped reduction: the covariances, the clock-step test's complement
         self.counters.lm_iterations += n_it
-        self._td_settled = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) <= self.tm.recut
+        self._td_settled = abs(float(np.asarray(values.atVector(T(0)))[0]) - td_start) <= self.tm.settled
         self.counters.lm_tries_refused += n_refused
         self.values = values
         status = gate["status"]
@@ -765,7 +765,7 @@ class Estimator:
         so solving the window with them only moves the other states by information that is
         then thrown away. It is the IMU prediction from that keyframe's solved state instead.
         Not after a clock step (its first solve frees td), nor while td still moves (the
-        last solve moved it by more than td.recut_threshold_ms) or is known to less than
+        last solve moved it by more than td.settled_threshold_ms) or is known to less than
         PROPAGATE_MAX_TD_SIGMA_S (measured on real V1_01 with the camera 30 ms late: with
         either guard alone, td swung between -18 and -37 ms after the motion onset and the
         run diverged, ATE 2.6 m), and only from a keyframe whose joint

@@ -43,6 +43,7 @@ class TimeModel:
         self.imu_spread = float(tdc["excitation_imu_spread"])
         self.imu_rate = np.deg2rad(float(tdc["excitation_min_rate_dps"]))
         self.recut = tdc["recut_threshold_ms"] * 1e-3
+        self.settled = tdc["settled_threshold_ms"] * 1e-3
         self.held = td_mode != "online"
         self.last_good_td = td_init_s
         # (newest frame's t_cam, theta after its solve): a clock step's pre-step frames are
