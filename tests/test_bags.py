@@ -582,3 +582,42 @@ def test_plain_mcap_with_ros1_encoded_messages(sim, tmp_path):
     got = load_recording(out, calib=root)
     assert np.array_equal(got.imu.t_ns, seq.imu.t_ns) and np.array_equal(got.imu.accel, seq.imu.accel)
     _images_equal(got.frames.paths, seq.frames.paths)
+
+
+def test_run_mcap_messages_are_the_bytes_mcap_ros2_encodes(tmp_path):
+    """vio.mcap_out encodes the run's messages by hand (Cdr, for speed): every message type it
+    writes must be byte for byte what mcap_ros2's own encoder makes of the same message
+    (alignment of each field, string lengths with their NUL, fixed arrays without a length,
+    NaN sigmas, odd-length strings before doubles, the path's per-pose alignment)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+    from vio import mcap_out as mo
+    rng = np.random.default_rng(5)
+    defs = mo._msgdefs()
+    enc = {k: serialize_dynamic(k, v)[k] for k, v in defs.items()}
+    t_ns = 1_700_000_000_123_456_789
+    row = np.r_[t_ns * 1e-9, rng.normal(size=7)]
+    cov, vel, omg = rng.normal(size=36), rng.normal(size=3), rng.normal(size=3)
+    odom = {"header": {"stamp": mo._stamp(t_ns), "frame_id": mo.WORLD_FRAME}, "child_frame_id": mo.BODY_FRAME,
+            "pose": {"pose": {"position": dict(zip("xyz", row[1:4])), "orientation": dict(zip("xyzw", row[4:8]))},
+                     "covariance": cov.tolist()},
+            "twist": {"twist": {"linear": dict(zip("xyz", vel)), "angular": dict(zip("xyz", omg))},
+                      "covariance": [0.0] * 36}}
+    assert mo._odometry_cdr(t_ns, row, cov, vel, omg) == enc["nav_msgs/msg/Odometry"](odom)
+    for status, sigma in (("estimating", 2e-5), ("held", float("nan")), ("fixed", 0.0)):
+        r = {"t": 1.7e9 + 0.25, "td_s": -0.012, "sigma_s": sigma, "excitation": 3.5, "status": status}
+        msg = {"header": {"stamp": mo._stamp(t_ns), "frame_id": ""}, "t": r["t"], "td_s": r["td_s"],
+               "sigma_s": sigma, "td_ms": r["td_s"] * 1e3, "sigma_ms": sigma * 1e3,
+               "excitation": r["excitation"], "status": status}
+        assert mo._td_cdr(t_ns, r) == enc[mo.TD_TYPE](msg)
+    for n in (0, 1, 5):
+        tt = t_ns + np.arange(n, dtype=np.int64) * 50_000_000
+        traj = np.c_[tt * 1e-9, rng.normal(size=(n, 7))]
+        msg = {"header": {"stamp": mo._stamp(t_ns), "frame_id": mo.WORLD_FRAME},
+               "poses": [{"header": {"stamp": mo._stamp(int(t)), "frame_id": mo.WORLD_FRAME},
+                          "pose": {"position": dict(zip("xyz", r[1:4])), "orientation": dict(zip("xyzw", r[4:8]))}}
+                         for t, r in zip(tt, traj)]}
+        assert mo._path_cdr(t_ns, tt, traj) == enc["nav_msgs/msg/Path"](msg)
+    diag = mo._diag_message({"findings": [{"effect": "exposure", "confidence": 0.91, "fix": "vio run SEQ --model exposure",
+                                           "evidence": {"slope": 0.48, "note": "odd"}},
+                                          {"effect": "clock_drift", "confidence": 0.1, "evidence": "flat"}]}, t_ns)
+    assert mo._diag_cdr(diag) == enc["diagnostic_msgs/msg/DiagnosticArray"](diag)
