@@ -374,8 +374,9 @@ class Estimator:
         bias = self.values.atConstantBias(B(a.id))
         pim_ac = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, c.t_state)
         for st in hung:
+            # only its a -> c changed: its a -> b is kept (at the bias it was integrated at,
+            # corrected to a's bias now to first order, as _refresh_satellites does)
             st.c, st.pim_ac = c.id, pim_ac
-            st.pim_ab = self.imu_term.imu.preintegrate(self.imu_term.params, bias, a.t_state, st.kf.t_state)
             st.refresh(bias)
         self._sat_version += 1
         if make:
