@@ -242,7 +242,7 @@ class Cdr:
         self.b += np.asarray(values, "<f8").tobytes()
         return self
 
-    def bytes(self) -> bytes:
+    def data(self) -> bytes:
         return bytes(self.b)
 
 
@@ -250,13 +250,13 @@ def _odometry_cdr(t_ns: int, row, cov36, vel, omg) -> bytes:
     """nav_msgs/msg/Odometry: header, child_frame_id, pose (position, orientation, covariance),
     twist (linear, angular, covariance: zeros)."""
     return (Cdr().header(t_ns, WORLD_FRAME).string(BODY_FRAME)
-            .f64(np.concatenate([row[1:8], cov36])).f64(np.concatenate([vel, omg, np.zeros(36)])).bytes())
+            .f64(np.concatenate([row[1:8], cov36])).f64(np.concatenate([vel, omg, np.zeros(36)])).data())
 
 
 def _td_cdr(t_ns: int, r: dict) -> bytes:
     """vio_msgs/msg/TimeOffset (TD_MSG)."""
     return (Cdr().header(t_ns, "").f64([r["t"], r["td_s"], r["sigma_s"], r["td_s"] * 1e3,
-                                        r["sigma_s"] * 1e3, r["excitation"]]).string(r["status"]).bytes())
+                                        r["sigma_s"] * 1e3, r["excitation"]]).string(r["status"]).data())
 
 
 def _path_cdr(t_end: int, t_traj, traj) -> bytes:
@@ -264,7 +264,7 @@ def _path_cdr(t_end: int, t_traj, traj) -> bytes:
     c = Cdr().header(t_end, WORLD_FRAME).u32(len(t_traj))
     for t, r in zip(t_traj.tolist(), traj):
         c.header(int(t), WORLD_FRAME).f64(r[1:8])
-    return c.bytes()
+    return c.data()
 
 
 def _diag_cdr(msg: dict) -> bytes:
@@ -276,7 +276,7 @@ def _diag_cdr(msg: dict) -> bytes:
         c.u32(len(st["values"]))
         for kv in st["values"]:
             c.string(kv["key"]).string(kv["value"])
-    return c.bytes()
+    return c.data()
 
 
 def _stamp(t_ns: int) -> dict:
