@@ -354,10 +354,6 @@ def write_run_mcap(run_dir: str | Path, out: str | Path | None = None,
         def write(topic, datatype, data, t_ns, seq=0):
             w.add_message(channel(topic, datatype), log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
 
-        channel(ODOM_TOPIC, "nav_msgs/msg/Odometry")
-        if td_rows:
-            channel(TD_TOPIC, TD_TYPE)
-        channel(PATH_TOPIC, "nav_msgs/msg/Path")
         # interleave odometry and td in time order (MCAP readers like it ordered)
         events = [(int(t), 0, i) for i, t in enumerate(t_traj)]
         events += [(r["t_ns"], 1, i) for i, r in enumerate(td_rows)]
