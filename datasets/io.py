@@ -882,10 +882,11 @@ def find_mav0(path) -> Path:
 
 
 def load_sequence(path, repair: bool = False, require_images: bool = False,
-                  progress: bool = False) -> Sequence:
+                  progress: bool = False, ground_truth: bool = True) -> Sequence:
     """Read a sequence folder (FORMATS.md). See the module docstring for what is checked and
     what repair=True does. require_images: a missing image file is an error unless
-    cam0/tracks.csv exists."""
+    cam0/tracks.csv exists. ground_truth=False: state_groundtruth_estimate0 is not read (gt
+    None; a third of the reading on OpenVINS's 170 s sequence)."""
     from tqdm import tqdm
 
     mav = find_mav0(path)
@@ -893,7 +894,7 @@ def load_sequence(path, repair: bool = False, require_images: bool = False,
     counters: dict = {}
     imu_dir, cam_dir = mav / "imu0", mav / "cam0"
     gt_path = mav / "state_groundtruth_estimate0" / "data.csv"
-    optional = [cam_dir / n for n in ("exposure.csv", "sequence.csv", "tracks.csv")] + [gt_path]
+    optional = [cam_dir / n for n in ("exposure.csv", "sequence.csv", "tracks.csv")] + ([gt_path] if ground_truth else [])
     steps = 4 + sum(p.is_file() for p in optional)
     bar = tqdm(total=steps, desc=f"loading {root.name}", unit="file", disable=not progress)
 
@@ -951,7 +952,7 @@ def load_sequence(path, repair: bool = False, require_images: bool = False,
                               counter=extra.get("counter"))
 
         gt = None
-        if gt_path.is_file():
+        if ground_truth and gt_path.is_file():
             ref = float(np.median(imu.t_ns)) if len(imu) else None
             gt = load_groundtruth_csv(gt_path, repair, counters, ref_t_ns=ref)
             step("state_groundtruth_estimate0/data.csv")

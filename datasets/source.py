@@ -10,7 +10,9 @@ from vio.datasets.types import Sequence
 
 
 def load_source(source, repair: bool = True, recording: dict | None = None,
-                progress: bool = False) -> Sequence:
+                progress: bool = False, ground_truth: bool = True) -> Sequence:
+    """ground_truth=False: a sequence folder's ground truth is not read (seq.gt None; `vio
+    run` does not use it, `vio eval` reads and checks it)."""
     p = Path(source)
     if not p.exists():
         raise VioError(f"{p} does not exist")
@@ -22,4 +24,4 @@ def load_source(source, repair: bool = True, recording: dict | None = None,
         kw = {k: v for k, v in (recording or {}).items() if v is not None}
         return load_recording(p, progress=progress, **kw)
     from vio.datasets.io import load_sequence
-    return load_sequence(p, repair=repair)
+    return load_sequence(p, repair=repair, ground_truth=ground_truth)

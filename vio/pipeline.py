@@ -187,8 +187,9 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     out.mkdir(parents=True, exist_ok=True)
 
     t_io0 = time.perf_counter()
-    seq = load_source(source, recording=recording, progress=progress)
-    if seq.gt is None and seq.imu is None:
+    # (the ground truth is for `vio eval`: not read here from a sequence folder)
+    seq = load_source(source, recording=recording, progress=progress, ground_truth=False)
+    if seq.imu is None:
         raise VioError(f"{source}: no IMU data")
     pre_report = {}
     if "imu_batch" in models:
