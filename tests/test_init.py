@@ -3,6 +3,9 @@ scene with known analytic motion (and, when present, the project simulator)."""
 from __future__ import annotations
 
 import vio  # noqa: F401  (first: single-threaded BLAS before numpy loads, see vio/__init__)
+import re
+import sys
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -369,6 +372,52 @@ def test_motion_init_on_simulator(route, speed, n):
     # worst frame of the window at 3.4 m/s (0.12 m/s seen on the 6 m-cone slalom, seed 1)
     assert e["v"] < 0.15
     assert e["bg"] < 5e-3
+
+
+def test_motion_init_skips_a_refinement_that_cannot_pass(monkeypatch):
+    """The visual-inertial refinement (a GTSAM Levenberg-Marquardt to convergence, most of a
+    refused try's CPU) is not run when the scale's relative sigma in its graph at its start is
+    above PRECHECK_REFINE_FACTOR x the gate. Here (a 1.4 m/s slalom started in motion, 8
+    frames 0.2 s apart: too little acceleration yet) the start is 0.67 against 4 x 0.1: the
+    try is refused without the optimiser; run anyway, the refinement refuses it too
+    (0.48 > 0.1), from a start sigma above its own."""
+    import gtsam
+    import vio.init as vinit
+    sim = sim_core.simulate(route="slalom", speed=1.4, duration=8 * 4 / 20.0 + 1.0,
+                            still_start_s=0.0, seed=1)
+    seq = sim.seq
+    from vio.factors.camera import CameraModel
+    cam = CameraModel(seq.cam)
+    ft = seq.frames.t_ns[:32:4]
+    tr = seq.tracks
+    obs = [(tr.track_id[tr.t_ns == t], cam.undistort(tr.uv[tr.t_ns == t])) for t in ft]
+    made = []                                # the refinement's optimisers (not the SfM's)
+    real = gtsam.LevenbergMarquardtOptimizer
+
+    def spy(*a):
+        if sys._getframe(1).f_code.co_name == "_vi_refine":
+            made.append(1)
+        return real(*a)
+
+    monkeypatch.setattr(gtsam, "LevenbergMarquardtOptimizer", spy)
+
+    def attempt():
+        return motion_init(seq.imu, ft, obs, seq.cam.T_BS, n_frames=len(ft), focal_px=cam.focal,
+                           gyro_noise_density=seq.imu_calib.gyroscope_noise_density,
+                           accel_noise_density=seq.imu_calib.accelerometer_noise_density,
+                           max_scale_rel_sigma=0.1)
+
+    res = attempt()
+    assert not res.success and "before the visual-inertial refinement" in res.reason, res.reason
+    assert not made
+    start = float(re.search(r"relative sigma ([0-9.]+) >", res.reason).group(1))
+    assert start > vinit.PRECHECK_REFINE_FACTOR * 0.1
+    monkeypatch.setattr(vinit, "PRECHECK_REFINE_FACTOR", np.inf)
+    res = attempt()
+    assert made == [1]
+    assert not res.success and "from the visual-inertial refinement" in res.reason, res.reason
+    refined = float(re.search(r"relative sigma ([0-9.]+) >", res.reason).group(1))
+    assert 0.1 < refined < start
 
 
 def test_static_init_on_simulator():

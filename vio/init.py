@@ -198,6 +198,16 @@ PRECHECK_REL_SIGMA = 1.5
 PRECHECK_NOISE_PX = 0.5          # px, optimistic position noise of a PnP pose (at the median
                                  #   depth, over sqrt(points)) in that pre-check
 PRECHECK_G_FACTOR = 3.0          # x max_g_norm_error: the pre-check refuses only a clear failure
+# ... and the visual-inertial refinement (a GTSAM Levenberg-Marquardt to convergence and its
+# marginals, ~0.4 CPU-s, most of a refused try) is not run when the scale's relative sigma in
+# its own graph at its starting point (the linear alignment) is above this x the gate (its
+# start is where the Huber loss still down-weights: that sigma was 1.0-2.3 x the refined one).
+# Measured on 24 motion starts (init_bench's 7 motion cases x 3 seeds, 3 more seeds of 30 %
+# bad matches, OpenVINS's sequence; 155 refinements, 24 passed): the passing ones started at
+# most 2.24 x their gate (0.67 -> 0.29 at the 0.3 gate; 1.6 x at the 0.1 gate). With it, the
+# initialisation of every one of them is the same to the bit (53 refinements not run; a 30 s
+# motion-start slalom 3-8 % less CPU).
+PRECHECK_REFINE_FACTOR = 4.0
 # Frames and points a motion initialisation needs: 4 frames (3 intervals: velocities,
 # gravity and scale are over-determined), 8 points for a pose (PnP, the two-view solver with
 # the gyro's rotation: RANSAC needs a margin over the 3-6 point minimal sets).
@@ -849,7 +859,7 @@ def _motion_init(imu, frame_t_ns, obs, T_BS, bg0, g_norm, focal_px, min_parallax
         td_shift_sigma_s=td_sigma)
     if refine:
         _vi_refine(result, sfm, pims, T_BS, focal_px, bg0, ba_prior_sigma, bg_prior_sigma,
-                   g_norm)
+                   g_norm, max_scale_rel_sigma)
         rel = result.scale_sigma / result.scale
         if np.isfinite(rel) and rel < DEGENERATE_REL_SIGMA:
             # with noisy sensors a scale known to 0.1 % in seconds is not information but a
@@ -1192,7 +1202,7 @@ def _scale_scan(system, il, ig, g_norm, g_sigma=0.3, n=61):
 
 def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
                focal_px: float, bg0: np.ndarray, ba_prior_sigma: float, bg_prior_sigma: float,
-               g_norm: float) -> None:
+               g_norm: float, max_rel_sigma: float | None = None) -> None:
     """Visual-inertial bundle adjustment of the aligned initial state, in place: body poses,
     velocities, one IMU bias for the window and the landmarks, with GTSAM ImuFactors between
     the frames and reprojection factors through T_BS (GenericProjectionFactorCal3_S2 with a
@@ -1235,6 +1245,12 @@ def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
     info[3:, 3:] = np.eye(3) / 1e-3 ** 2
     graph.add(gtsam.PriorFactorPose3(X(0), vals.atPose3(X(0)),
                                      gtsam.noiseModel.Gaussian.Information(info)))
+    if max_rel_sigma is not None:
+        rel0 = _scale_rel_sigma(graph, vals, n - 1, T_BS)
+        if rel0 is not None and rel0 > PRECHECK_REFINE_FACTOR * max_rel_sigma:
+            raise _Refuse(f"poor conditioning (before the visual-inertial refinement): scale "
+                          f"relative sigma {rel0:.2f} > {PRECHECK_REFINE_FACTOR:g} x "
+                          f"{max_rel_sigma}; too little acceleration")
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
     params.setRelativeErrorTol(1e-6)
@@ -1276,17 +1292,35 @@ def _vi_refine(res: MotionInitResult, sfm: _SfM, pims: list, T_BS: np.ndarray,
     # the refinement's own scale sigma: the posterior sigma of the newest camera centre along
     # the baseline from the first (whose position the gauge prior pins), over that baseline
     res.scale_sigma = res.scale_sigma * res.scale / res.linear_scale
-    try:
-        last = n - 1
-        cov = gtsam.Marginals(graph, out).marginalCovariance(X(last))
-        Rl = out.atPose3(X(last)).rotation().matrix()
-        # Pose3 tangent [rot, trans] in the body frame; the camera centre moves with both
-        J = np.hstack([-Rl @ _skew(T_BS[:3, 3]), Rl])
-        d = c[last] - c[0]
-        u = d / np.linalg.norm(d)
-        sig = float(np.sqrt(u @ J @ cov @ J.T @ u))
+    d = c[n - 1] - c[0]
+    sig = _centre_sigma_along(graph, out, n - 1, T_BS, d)
+    if sig is None:
+        log.info("no marginal covariance from the refinement; keeping the alignment's scale sigma")
+    else:
         res.scale_sigma = res.scale * sig / float(np.linalg.norm(d))
-    except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
-        log.info("no marginal covariance from the refinement (%s); keeping the alignment's "
-                 "scale sigma", err)
     res.refined = True
+
+
+def _scale_rel_sigma(graph, vals, last: int, T_BS: np.ndarray):
+    """The scale's relative sigma in the refinement's graph linearised at vals (its start:
+    the pre-check), as _vi_refine takes it after optimising; None without marginals."""
+    P0, Pl = vals.atPose3(X(0)), vals.atPose3(X(last))
+    d = (Pl.rotation().matrix() @ T_BS[:3, 3] + np.asarray(Pl.translation())
+         - P0.rotation().matrix() @ T_BS[:3, 3] - np.asarray(P0.translation()))
+    sig = _centre_sigma_along(graph, vals, last, T_BS, d)
+    return None if sig is None else sig / float(np.linalg.norm(d))
+
+
+def _centre_sigma_along(graph, vals, last: int, T_BS: np.ndarray, d: np.ndarray):
+    """The posterior sigma, in graph linearised at vals, of body `last`'s camera centre along
+    d (the baseline from the first camera, whose position the gauge prior pins); None when the
+    marginals cannot be had."""
+    try:
+        cov = gtsam.Marginals(graph, vals).marginalCovariance(X(last))
+    except (RuntimeError, ValueError, np.linalg.LinAlgError):
+        return None
+    Rl = vals.atPose3(X(last)).rotation().matrix()
+    # Pose3 tangent [rot, trans] in the body frame; the camera centre moves with both
+    J = np.hstack([-Rl @ _skew(T_BS[:3, 3]), Rl])
+    u = d / np.linalg.norm(d)
+    return float(np.sqrt(u @ J @ cov @ J.T @ u))
