@@ -7,7 +7,7 @@ from pathlib import Path
 HERE = Path(__file__).parent
 SCRIPTS = ["backend_bench.py", "sweep_slalom.py", "diagnose_bench.py", "frontend_bench.py",
            "init_bench.py", "faults_bench.py", "openvins_side_by_side.py", "memory_bench.py",
-           "euroc_v101_gt.py", "nees_bench.py", "td_bound_bench.py"]
+           "euroc_v101_gt.py", "nees_bench.py", "td_bound_bench.py", "speed_budget.py"]
 
 if __name__ == "__main__":
     rc = 0
