@@ -202,9 +202,9 @@ PRECHECK_G_FACTOR = 3.0          # x max_g_norm_error: the pre-check refuses onl
 # marginals, ~0.4 CPU-s, most of a refused try) is not run when the scale's relative sigma in
 # its own graph at its starting point (the linear alignment) is above this x the gate (its
 # start is where the Huber loss still down-weights: that sigma was 1.0-2.3 x the refined one).
-# Measured on 24 motion starts (init_bench's 7 motion cases x 3 seeds, 3 more seeds of 30 %
-# bad matches, OpenVINS's sequence; 155 refinements, 24 passed): the passing ones started at
-# most 2.24 x their gate (0.67 -> 0.29 at the 0.3 gate; 1.6 x at the 0.1 gate). With it, the
+# Measured on 25 motion starts (init_bench's 7 motion cases x 3 seeds, 3 more seeds of 30 %
+# bad matches, OpenVINS's sequence; 155 refinements in 24 of them, 24 passed): the passing
+# ones started at most 2.24 x their gate (0.67 -> 0.29 at the 0.3 gate; 1.6 x at the 0.1 gate). With it, the
 # initialisation of every one of them is the same to the bit (53 refinements not run; a 30 s
 # motion-start slalom 3-8 % less CPU).
 PRECHECK_REFINE_FACTOR = 4.0
