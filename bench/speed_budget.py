@@ -144,9 +144,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--seq", type=Path, help="a sequence folder")
-    g.add_argument("--sim", help="vio simulate arguments (quoted), e.g. \"--route slalom --speed 1.4 --duration 60\"")
-    ap.add_argument("--goal", type=float, help=f"real time per CPU-second (default {OPENVINS_GOAL:g} on OpenVINS's "
-                                               f"sequence, {SIM_GOAL:g} otherwise)")
+    g.add_argument("--sim", help="vio simulate arguments (quoted), e.g. "
+                                 "\"--route slalom --speed 1.4 --duration 60\"")
+    ap.add_argument("--goal", type=float, help=f"real time per CPU-second (default {OPENVINS_GOAL:g} on "
+                                               f"OpenVINS's sequence, {SIM_GOAL:g} otherwise)")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "speed_budget")
     ap.add_argument("--no-profile", action="store_true", help="skip the cProfile run")
     a = ap.parse_args()

@@ -894,7 +894,8 @@ def load_sequence(path, repair: bool = False, require_images: bool = False,
     counters: dict = {}
     imu_dir, cam_dir = mav / "imu0", mav / "cam0"
     gt_path = mav / "state_groundtruth_estimate0" / "data.csv"
-    optional = [cam_dir / n for n in ("exposure.csv", "sequence.csv", "tracks.csv")] + ([gt_path] if ground_truth else [])
+    optional = [cam_dir / n for n in ("exposure.csv", "sequence.csv", "tracks.csv")]
+    optional += [gt_path] if ground_truth else []
     steps = 4 + sum(p.is_file() for p in optional)
     bar = tqdm(total=steps, desc=f"loading {root.name}", unit="file", disable=not progress)
 

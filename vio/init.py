@@ -204,9 +204,10 @@ PRECHECK_G_FACTOR = 3.0          # x max_g_norm_error: the pre-check refuses onl
 # start is where the Huber loss still down-weights: that sigma was 1.0-2.3 x the refined one).
 # Measured on 25 motion starts (init_bench's 7 motion cases x 3 seeds, 3 more seeds of 30 %
 # bad matches, OpenVINS's sequence; 155 refinements in 24 of them, 24 passed): the passing
-# ones started at most 2.24 x their gate (0.67 -> 0.29 at the 0.3 gate; 1.6 x at the 0.1 gate). With it, the
-# initialisation of every one of them is the same to the bit (53 refinements not run; a 30 s
-# motion-start slalom 3-8 % less CPU).
+# ones started at most 2.24 x their gate (0.67 -> 0.29 at the 0.3 gate; 1.6 x at the 0.1
+# gate). With it, the initialisation of every one of them is the same to the bit (53
+# refinements not run; the initialiser's part of a 30 s motion-start slalom 8.0 -> 5.5 s
+# under the profiler).
 PRECHECK_REFINE_FACTOR = 4.0
 # Frames and points a motion initialisation needs: 4 frames (3 intervals: velocities,
 # gravity and scale are over-determined), 8 points for a pose (PnP, the two-view solver with

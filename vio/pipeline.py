@@ -187,7 +187,6 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     out.mkdir(parents=True, exist_ok=True)
 
     t_io0 = time.perf_counter()
-    # (the ground truth is for `vio eval`: not read here from a sequence folder)
     seq = load_source(source, recording=recording, progress=progress, ground_truth=False)
     if seq.imu is None:
         raise VioError(f"{source}: no IMU data")
@@ -222,7 +221,8 @@ def run_sequence(source, out_dir, config=None, progress: bool | None = None, **o
     cam = CameraModel(seq.cam)
     obs = _frame_observations(seq, cam, frontend, cfg, progress, out if write_tracks else None,
                               out / "debug" if debug_frames else None, debug_frames)
-    # the ground truth is for `vio eval`, not the run (~1.6 MB a minute at 200 Hz)
+    # the ground truth is for `vio eval`, not the run (~1.6 MB a minute at 200 Hz): a sequence
+    # folder's is not read (ground_truth=False above), a bag's or TUM-VI's is dropped here
     seq.gt = None
     _return_freed_heap()            # (after the builder's locals, the loaded tracks, are gone)
     t_io = time.perf_counter() - t_io0
